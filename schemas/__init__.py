@@ -1,0 +1,27 @@
+"""Message types, key expressions and strict codecs of the cushion robot bus."""
+
+from .codec import SchemaError, decode, encode, validate
+from .keys import DEFAULT_ROBOT, LATCHED, TOPICS, Keys, key_for, relative, type_for
+from .messages import (
+    MESSAGE_TYPES,
+    CameraFrame,
+    EStop,
+    Gains,
+    Goal,
+    Load,
+    Message,
+    PlantState,
+    Pose2D,
+    Ranges,
+    Reference,
+    SafetyStatus,
+    ServiceStatus,
+    WheelForces,
+)
+
+__all__ = [
+    "CameraFrame", "DEFAULT_ROBOT", "EStop", "Gains", "Goal", "Keys", "LATCHED", "Load",
+    "MESSAGE_TYPES", "Message", "PlantState", "Pose2D", "Ranges", "Reference", "SafetyStatus",
+    "SchemaError", "ServiceStatus", "TOPICS", "WheelForces", "decode", "encode", "key_for",
+    "relative", "type_for", "validate",
+]

@@ -1,0 +1,261 @@
+"""Typed messages of the cushion robot bus (DESIGN §3).
+
+Every payload is a msgspec Struct encoded as JSON (`application/json`), with
+`stamp_ns` on the run's clock (sim or wall, DESIGN §4) and a per-publisher
+`seq`. Every physical float carries both a lower and an upper bound: msgspec
+rejects NaN and infinity only through such bounds (TECH-NOTES §4), and a
+bound on both sides rejects both. Vectors are fixed-length tuples, so a
+wrong length is a decode error.
+
+Symbols follow the paper: X = [x, y, θ], Ẋ, Ẍ; wheel forces u = [f1, f2, f3].
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import msgspec
+from msgspec import Meta, Struct
+
+# Bounds are generous physical limits, not tuning: they exist to reject
+# non-finite values and obvious garbage at the boundary.
+Finite = Annotated[float, Meta(ge=-1e9, le=1e9, description="finite real number")]
+Metres = Annotated[float, Meta(ge=-1e6, le=1e6, description="m")]
+NonNegMetres = Annotated[float, Meta(ge=0.0, le=1e6, description="m, >= 0")]
+Radians = Annotated[float, Meta(ge=-1e6, le=1e6, description="rad")]
+Seconds = Annotated[float, Meta(ge=0.0, le=1e9, description="s, >= 0")]
+Newtons = Annotated[float, Meta(ge=-1e6, le=1e6, description="N")]
+Kilograms = Annotated[float, Meta(ge=0.0, le=1e4, description="kg, >= 0")]
+Probability = Annotated[float, Meta(ge=0.0, le=1.0)]
+Stamp = Annotated[int, Meta(ge=0, description="ns on the run's clock (sim or wall)")]
+Seq = Annotated[int, Meta(ge=0, description="per-publisher sequence number")]
+Count = Annotated[int, Meta(ge=0)]
+Name = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:/-]+$")]
+Text = Annotated[str, Meta(max_length=512)]
+
+Vec3 = tuple[Finite, Finite, Finite]
+"""A 3-vector [x, y, θ] (or its derivatives); units given per field."""
+
+
+class Message(Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Fields every message carries."""
+
+    stamp_ns: Stamp
+    seq: Seq = 0
+
+
+class Pose2D(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Floor-plane pose of the robot (`sense/pose`), 30 Hz from the camera.
+
+    x, y in m, theta in rad (counter-clockwise from the floor x axis);
+    std = 1-sigma uncertainty [σx m, σy m, σθ rad].
+    """
+
+    x: Metres
+    y: Metres
+    theta: Radians
+    std: tuple[NonNegMetres, NonNegMetres, NonNegMetres] = (0.0, 0.0, 0.0)
+    source: Literal["camera", "twin", "estimator", "replay"] = "camera"
+    marker_id: Annotated[int, Meta(ge=-1, le=100000)] = -1
+    frame_id: Name = "floor"
+
+
+class Ranges(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Ultrasonic sector distances (`sense/ranges`), 10–20 Hz.
+
+    Distances in m from the robot's surface to the nearest echo in the
+    sector's cone, clipped to [0, max_range]; a dropout reads max_range and
+    is counted in `dropouts`.
+    """
+
+    d_left: NonNegMetres
+    d_front: NonNegMetres
+    d_right: NonNegMetres
+    max_range: Annotated[float, Meta(gt=0.0, le=100.0, description="m")] = 4.0
+    dropouts: Count = 0
+
+
+class CameraFrame(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """A compressed camera image with metadata (`sense/camera`), 30 Hz."""
+
+    width: Annotated[int, Meta(ge=1, le=16384)]
+    height: Annotated[int, Meta(ge=1, le=16384)]
+    encoding: Literal["jpeg", "png"] = "jpeg"
+    frame_id: Name = "roof_camera"
+    calibration_id: Name = "default"
+    data: bytes
+
+
+class Goal(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Navigation goal (`plan/goal`): x, y in m, tolerance in m."""
+
+    x: Metres
+    y: Metres
+    tolerance: Annotated[float, Meta(gt=0.0, le=100.0, description="m")] = 0.3
+
+
+ReferenceMode = Literal["track", "arrived", "hold", "stop"]
+
+
+class Reference(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Planned reference (`plan/reference`), ≥ 20 Hz.
+
+    Xd [m, m, rad], Xd_dot [m/s, m/s, rad/s], Xd_ddot [m/s², m/s², rad/s²]
+    at `stamp_ns`; between samples the controller extrapolates to second
+    order. `next_ns` is the stamp of the next sample the source promises
+    (0 = unknown): in sim lockstep the controller waits for it, and in any
+    clock a reference past `next_ns` plus a timeout is stale.
+    """
+
+    Xd: Vec3
+    Xd_dot: Vec3
+    Xd_ddot: Vec3
+    mode: ReferenceMode = "track"
+    next_ns: Stamp = 0
+    source: Name = "reference"
+
+
+class Load(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """User load (`control/load`): m in kg, r0 in m (distance C–G).
+
+    Either a point value (m_min = m_max = m) or an interval the gain manager
+    must be robust over.
+    """
+
+    m: Kilograms
+    r0: Annotated[float, Meta(ge=0.0, le=2.0, description="m")] = 0.1
+    m_min: Kilograms | None = None
+    m_max: Kilograms | None = None
+
+
+class Gains(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Controller gains (`control/gains`, latched).
+
+    kp [1/s²], kd [1/s] are the diagonals of Kp, Kd in eq. (6) (negative);
+    a is the safe angular velocity (rad/s); certified_bound is the |θ̇|
+    bound the certificate proves (rad/s), or None for uncertified presets.
+    """
+
+    kp: Vec3
+    kd: Vec3
+    a: Annotated[float, Meta(gt=0.0, le=10.0, description="rad/s")]
+    certified_bound: Annotated[float, Meta(ge=0.0, le=1e3)] | None = None
+    a_plan: Annotated[float, Meta(ge=0.0, le=10.0, description="rad/s")] | None = None
+    alpha_plan: Annotated[float, Meta(ge=0.0, le=1e3, description="rad/s²")] | None = None
+    status: Text = "ok"
+    source: Name = "preset"
+
+
+class WheelForces(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Wheel force command (`cmd/wheels`), 100–500 Hz: f1, f2, f3 in N.
+
+    mode says why the controller commands this: tracking, one of the
+    controlled stops, or idle.
+    """
+
+    f1: Newtons
+    f2: Newtons
+    f3: Newtons
+    mode: Literal["track", "stop_stale_ref", "stop_stale_state", "stop_estop", "idle"] = "track"
+
+
+class PlantState(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Plant state (`state/plant`) at control rate, from the twin or the robot.
+
+    X [m, m, rad], Xdot [m/s, m/s, rad/s]; u_applied [N] is the force
+    actually applied over the step that ended at this stamp (after
+    saturation, watchdog and e-stop); saturated and cmd_stale say why it
+    differs from the command.
+    """
+
+    X: Vec3
+    Xdot: Vec3
+    u_applied: Vec3 = (0.0, 0.0, 0.0)
+    saturated: bool = False
+    cmd_stale: bool = False
+    estop: bool = False
+    collision: bool = False
+    clearance: NonNegMetres | None = None
+    source: Literal["twin", "robot", "shadow", "replay"] = "twin"
+
+
+class SafetyStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Live safety status (`safety/status`), 10 Hz and on every change.
+
+    theta_dot, a, margin = a − |θ̇|, peak = running max |θ̇| (rad/s).
+    """
+
+    theta_dot: Finite
+    a: Annotated[float, Meta(gt=0.0, le=10.0)]
+    margin: Finite
+    peak: Annotated[float, Meta(ge=0.0, le=1e6)]
+    violations: Count = 0
+    worst_stamp_ns: Stamp = 0
+    mode: Literal["observe", "enforce"] = "observe"
+    estop: bool = False
+    source: Name = "state/plant"
+    degraded: tuple[Name, ...] = ()
+    reason: Text = ""
+
+
+class EStop(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Emergency stop (`safety/estop`, latched): engaged or reset, with why and by whom."""
+
+    engaged: bool
+    reason: Text = ""
+    source: Name = "user"
+
+
+class ServiceStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Diagnostics of one service (`diag/<service>`, latched, and on change).
+
+    Counts per key expression (relative to the robot prefix); `events` is
+    the recent human-readable fault log (newest last).
+    """
+
+    service: Name
+    state: Literal["starting", "running", "stopping", "fault", "done"] = "running"
+    received: dict[str, Count] = {}
+    published: dict[str, Count] = {}
+    rejected: dict[str, Count] = {}
+    stale_events: Count = 0
+    events: tuple[Text, ...] = ()
+    extra: dict[str, Finite] = {}
+
+
+#: Every message type, by name (used for schema export and the recorder).
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    t.__name__: t
+    for t in (
+        Pose2D,
+        Ranges,
+        CameraFrame,
+        Goal,
+        Reference,
+        Load,
+        Gains,
+        WheelForces,
+        PlantState,
+        SafetyStatus,
+        EStop,
+        ServiceStatus,
+    )
+}
+
+__all__ = [
+    "CameraFrame",
+    "EStop",
+    "Gains",
+    "Goal",
+    "Load",
+    "MESSAGE_TYPES",
+    "Message",
+    "PlantState",
+    "Pose2D",
+    "Ranges",
+    "Reference",
+    "SafetyStatus",
+    "ServiceStatus",
+    "WheelForces",
+    "msgspec",
+]

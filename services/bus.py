@@ -1,0 +1,323 @@
+"""The bus layer: typed publish/subscribe on Eclipse Zenoh.
+
+One place builds a zenoh config (file from `deploy/`, then flags, then
+`--cfg KEY:VALUE` overrides, in that order, like zenoh-python's examples),
+and one `Node` class gives every service the same habits:
+
+- strict decoding at the boundary: a bad payload is rejected, counted per
+  key and logged (rate-limited), and the callback never sees it;
+- outgoing messages are validated before they leave (NaN never goes out as
+  `null`);
+- commands and lockstep traffic use reliable, non-express, BLOCK publishers
+  (TECH-NOTES §1.3: express + DROP lost a few percent at 200 Hz);
+- latched values (gains, e-stop, goal) are published and also served by a
+  queryable on the same key, so a late joiner gets them with `get`;
+- a liveliness token `alive/<service>` once the node is ready, and its
+  diagnostics (`diag/<service>`, a ServiceStatus) served the same way.
+
+A node holds no algorithm: it decodes, calls a core, publishes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import msgspec
+import zenoh
+
+from schemas import Keys, Message, SchemaError, ServiceStatus, codec, type_for
+
+from .errors import ConfigError
+
+T = TypeVar("T", bound=Message)
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+# Loopback only and no multicast scouting unless a deploy file says otherwise.
+_SAFE_DEFAULTS = {
+    "scouting/multicast/enabled": "false",
+    "scouting/gossip/enabled": "false",
+}
+
+
+def build_config(
+    config_file: str | Path | None = None,
+    *,
+    mode: str | None = None,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    overrides: Sequence[str] = (),
+) -> zenoh.Config:
+    """Build a zenoh Config: file, then mode/connect/listen flags, then KEY:VALUE overrides.
+
+    With no file and no endpoints a client connecting to the local router on
+    127.0.0.1:7447 is configured. Raises ConfigError with one line on any
+    unknown key or bad value.
+    """
+    try:
+        if config_file is not None:
+            path = Path(config_file)
+            if not path.is_file():
+                raise ConfigError(f"zenoh config file not found: {path}")
+            conf = zenoh.Config.from_file(str(path))
+        else:
+            conf = zenoh.Config()
+            for key, value in _SAFE_DEFAULTS.items():
+                conf.insert_json5(key, value)
+            if mode is None:
+                mode = "client"
+            if not connect and not listen and mode == "client":
+                connect = [DEFAULT_CONNECT]
+        if mode is not None:
+            conf.insert_json5("mode", json.dumps(mode))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        for item in overrides:
+            key, sep, value = item.partition(":")
+            if not sep or not key:
+                raise ConfigError(f"--cfg expects KEY:VALUE (JSON5 value), got {item!r}")
+            conf.insert_json5(key, value)
+    except zenoh.ZError as exc:
+        raise ConfigError(f"bad zenoh config: {exc}") from None
+    return conf
+
+
+class TypedPublisher:
+    """A publisher of one message type on one key; stamps `seq` itself."""
+
+    def __init__(self, node: Node, rel: str, tp: type[Message], pub: zenoh.Publisher):
+        self._node, self.rel, self.tp, self._pub = node, rel, tp, pub
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    def put(self, msg: Message) -> Message:
+        """Validate, number and send `msg`; return the message as sent."""
+        if type(msg) is not self.tp:
+            raise TypeError(f"{self.rel} carries {self.tp.__name__}, not {type(msg).__name__}")
+        with self._lock:
+            self._seq += 1
+            msg = codec.validate(msgspec.structs.replace(msg, seq=self._seq))
+            self._pub.put(codec.encode(msg, check=False))
+        self._node._count("published", self.rel)
+        return msg
+
+
+class Node:
+    """A service's presence on the bus (use as a context manager).
+
+    Parameters
+    ----------
+    name : service name, used for `alive/<name>` and `diag/<name>`.
+    robot : robot id, the `<robot>` of every key.
+    config : a zenoh.Config (see build_config); default: client to 127.0.0.1:7447.
+    """
+
+    MAX_EVENTS = 50
+    LOG_FIRST_REJECTS = 5
+
+    def __init__(self, name: str, robot: str = "r1", config: zenoh.Config | None = None,
+                 logger: logging.Logger | None = None):
+        self.name = name
+        self.keys = Keys(robot)
+        self._config = config if config is not None else build_config()
+        self.log = logger or logging.getLogger(f"cushion.{name}")
+        self.session: zenoh.Session | None = None
+        self._entities: list[Any] = []
+        self._latched: dict[str, bytes] = {}
+        self._lock = threading.Lock()
+        self.received: dict[str, int] = {}
+        self.published: dict[str, int] = {}
+        self.rejected: dict[str, int] = {}
+        self.stale_events = 0
+        self.events: deque[str] = deque(maxlen=self.MAX_EVENTS)
+        self.extra: dict[str, float] = {}
+        self.state = "starting"
+        self._token = None
+        self._diag_pub: zenoh.Publisher | None = None
+
+    # -- lifecycle -----------------------------------------------------------------
+    def __enter__(self) -> Node:
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def open(self) -> None:
+        try:
+            self.session = zenoh.open(self._config)
+        except zenoh.ZError as exc:
+            raise ConnectionError(f"{self.name}: cannot open zenoh session: {exc}") from None
+        diag_key = self.keys.diag(self.name)
+        self._diag_pub = self.session.declare_publisher(
+            diag_key, encoding=_encoding(ServiceStatus), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._entities.append(self.session.declare_queryable(diag_key, self._answer_diag))
+
+    def ready(self) -> None:
+        """Declare the liveliness token: call after every subscriber is declared."""
+        self.state = "running"
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+        self.publish_status()
+
+    def close(self) -> None:
+        if self.session is None:
+            return
+        try:
+            if self.state not in ("fault", "done"):
+                self.state = "stopping"
+            self.publish_status()
+        except Exception:  # noqa: BLE001 - closing must not fail on a dead router
+            pass
+        try:
+            self.session.close()
+        finally:
+            self.session = None
+
+    # -- counters and events ----------------------------------------------------------
+    def _count(self, table: str, rel: str) -> None:
+        d = getattr(self, table)
+        with self._lock:
+            d[rel] = d.get(rel, 0) + 1
+
+    def event(self, text: str, level: int = logging.WARNING) -> None:
+        """Record a fault or state change in the diagnostics and the log."""
+        self.events.append(text)
+        self.log.log(level, text)
+
+    def reject(self, rel: str, reason: str) -> None:
+        """Count a rejected message and log its reason (first few, then every 100th)."""
+        self._count("rejected", rel)
+        n = self.rejected[rel]
+        if n <= self.LOG_FIRST_REJECTS or n % 100 == 0:
+            self.event(f"rejected #{n} on {rel}: {reason}")
+
+    def status(self) -> ServiceStatus:
+        with self._lock:
+            return ServiceStatus(
+                stamp_ns=0, service=self.name, state=self.state, received=dict(self.received),
+                published=dict(self.published), rejected=dict(self.rejected),
+                stale_events=self.stale_events, events=tuple(self.events),
+                extra={k: float(v) for k, v in self.extra.items()})
+
+    def publish_status(self) -> None:
+        if self._diag_pub is not None:
+            self._diag_pub.put(codec.encode(self.status()))
+
+    def _answer_diag(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, codec.encode(self.status()), encoding=_encoding(ServiceStatus))
+
+    # -- typed pub/sub -----------------------------------------------------------------
+    def publisher(self, rel: str, tp: type[T] | None = None, *, reliable: bool = True,
+                  priority: zenoh.Priority | None = None) -> TypedPublisher:
+        """A publisher for `rel` (`cmd/wheels` ...). reliable=False gives DROP (telemetry only)."""
+        tp = tp or type_for(rel)
+        pub = self.session.declare_publisher(
+            self.keys[rel], encoding=_encoding(tp),
+            congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
+            priority=priority or (zenoh.Priority.REAL_TIME if reliable else zenoh.Priority.DATA),
+            express=False)
+        self._entities.append(pub)
+        return TypedPublisher(self, rel, tp, pub)
+
+    def subscribe(self, rel: str, callback: Callable[[Any], None], tp: type[T] | None = None) -> None:
+        """Subscribe to `rel`; `callback(msg)` gets only messages that decode strictly.
+
+        Runs on a zenoh thread: keep it short (hand over to the main loop).
+        """
+        tp = tp or type_for(rel)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            try:
+                msg = codec.decode(tp, sample.payload.to_bytes())
+            except SchemaError as exc:
+                self.reject(rel, str(exc))
+                return
+            self._count("received", rel)
+            try:
+                callback(msg)
+            except Exception as exc:  # noqa: BLE001 - a bad message must not kill the service
+                self.reject(rel, f"handler error: {exc!r}")
+                self.log.exception("handler for %s failed", rel)
+
+        self._entities.append(self.session.declare_subscriber(self.keys[rel], on_sample))
+
+    def latch(self, rel: str, msg: Message, publisher: TypedPublisher | None = None) -> Message:
+        """Publish `msg` and serve it to late joiners from a queryable on the same key."""
+        if rel not in self._latched:
+            def on_query(query: zenoh.Query, rel=rel) -> None:
+                data = self._latched.get(rel)
+                if data is not None:
+                    query.reply(query.key_expr, data, encoding=_encoding(type(msg)))
+            self._entities.append(self.session.declare_queryable(self.keys[rel], on_query, complete=True))
+        pub = publisher or self._latch_pub(rel, type(msg))
+        sent = pub.put(msg)
+        self._latched[rel] = codec.encode(sent, check=False)
+        return sent
+
+    def _latch_pub(self, rel: str, tp: type[Message]) -> TypedPublisher:
+        name = f"_latch_pub_{rel}"
+        pub = getattr(self, name, None)
+        if pub is None:
+            pub = self.publisher(rel, tp)
+            setattr(self, name, pub)
+        return pub
+
+    def get(self, rel: str, tp: type[T] | None = None, timeout: float = 1.0) -> list[T]:
+        """Fetch a latched value (or any queryable's answers), strictly decoded."""
+        tp = tp or type_for(rel)
+        out = []
+        for reply in self.session.get(self.keys[rel], timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                out.append(codec.decode(tp, reply.ok.payload.to_bytes()))
+            except SchemaError as exc:
+                self.reject(rel, str(exc))
+        return out
+
+    def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
+        """callback(service, alive) for every `alive/<service>` token appearing or vanishing."""
+        prefix = self.keys.alive_all[:-1]
+
+        def on_token(sample: zenoh.Sample) -> None:
+            service = str(sample.key_expr)[len(prefix):]
+            callback(service, sample.kind == zenoh.SampleKind.PUT)
+
+        self._entities.append(
+            self.session.liveliness().declare_subscriber(self.keys.alive_all, on_token, history=True))
+
+    def alive_services(self, timeout: float = 1.0) -> set[str]:
+        prefix = self.keys.alive_all[:-1]
+        return {str(r.ok.key_expr)[len(prefix):]
+                for r in self.session.liveliness().get(self.keys.alive_all, timeout=timeout) if r.ok}
+
+
+def _encoding(tp: type[Message]) -> zenoh.Encoding:
+    return zenoh.Encoding.APPLICATION_JSON.with_schema(f"cushion.{tp.__name__}")
+
+
+def wait_alive(node: Node, services: Iterable[str], timeout: float, stop: threading.Event | None = None) -> set[str]:
+    """Block until every service has its liveliness token; return the missing ones (empty = all up)."""
+    want = set(services)
+    seen: set[str] = set()
+    cond = threading.Condition()
+
+    def on_alive(service: str, alive: bool) -> None:
+        with cond:
+            (seen.add if alive else seen.discard)(service)
+            cond.notify_all()
+
+    node.watch_alive(on_alive)
+    with cond:
+        cond.wait_for(lambda: want <= seen or (stop is not None and stop.is_set()), timeout=timeout)
+        return want - seen

@@ -1,0 +1,47 @@
+"""`cushion <verb>`: one entry point for every service and tool.
+
+Each verb is a module with `main(argv) -> int`; bad arguments or config give
+one line on stderr and exit code 2, a failed run exit code 1.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+from .config import service_main
+
+#: verb -> (module, one-line help)
+VERBS: dict[str, tuple[str, str]] = {
+    "run": ("services.run", "run a scenario on the distributed stack (router + services as processes)"),
+    "router": ("services.router", "run a zenoh router (Python session in router mode)"),
+    "twin": ("twin.node", "the plant twin service"),
+    "controller": ("services.controller.node", "the computed-torque controller service"),
+    "reference": ("services.reference.node", "the fixed reference path source"),
+    "schemas": ("schemas.cli", "export or check the JSON Schemas of the messages"),
+    "fuzzy": ("services.planner.fuzzy_cli", "evaluate the fuzzy planner on one input"),
+}
+
+
+def usage() -> str:
+    width = max(map(len, VERBS))
+    rows = "\n".join(f"  {v:<{width}}  {h}" for v, (_, h) in VERBS.items())
+    return f"usage: cushion <verb> [--help] [args]\n\nverbs:\n{rows}\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        sys.stdout.write(usage())
+        sys.exit(0)
+    verb, rest = argv[0], argv[1:]
+    if verb not in VERBS:
+        print(f"error: unknown verb {verb!r} (known: {', '.join(VERBS)})", file=sys.stderr)
+        sys.exit(2)
+    module = importlib.import_module(VERBS[verb][0])
+    entry = getattr(module, "main", None) or module.run
+    service_main(entry, rest)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,476 @@
+"""Computed-torque controller of eq. (6) and the controller's pure state machine.
+
+u = B⁻¹(θ) M0 [Ẍd + Kp e1 + Kd e2], e1 = X − Xd (θ component wrapped), e2 = Ẋ − Ẋd.
+On the exact model this gives the error dynamics of eq. (7), ë1 = Kd ė1 + Kp e1, which
+are stable for negative diagonal Kp, Kd. The controller only knows a nominal M0 (load
+m_nom); with a true load m the loop becomes ë1 = b (Kd ė1 + Kp e1) + (b − 1) Ẍd per axis,
+b = M0,nom / M0,true > 0, still decoupled because B(θ) is inverted exactly.
+
+Units: positions m, angles rad, times s (stamps in integer ns), forces N.
+Pure numpy/math: no I/O, no bus; the controller node wraps `step`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from typing import Literal
+
+import numpy as np
+
+from twin.dynamics import WHEEL_OFFSETS, PlantParams
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+_ALPHA = np.array(WHEEL_OFFSETS)
+
+Mode = Literal["track", "stop_stale_ref", "stop_stale_state", "stop_estop", "idle"]
+MODES: tuple[str, ...] = ("track", "stop_stale_ref", "stop_stale_state", "stop_estop", "idle")
+RefMode = Literal["track", "arrived", "hold", "stop"]
+REF_MODES: tuple[str, ...] = ("track", "arrived", "hold", "stop")
+
+
+def wrap_angle(a):
+    """Wrap angle(s) a (rad) to (−π, π]; −π maps to +π. Scalars give float, arrays give arrays."""
+    if np.ndim(a) == 0:
+        # IEEE remainder is exact and lands in [−π, π]; only −π needs moving.
+        r = math.remainder(float(a), _TWO_PI)
+        return r + _TWO_PI if r <= -_PI else r
+    a = np.asarray(a, dtype=float)
+    w = _PI - np.mod(_PI - a, _TWO_PI)
+    # np.mod can round up to exactly 2π for tiny negative arguments, which would give −π.
+    return np.where(w <= -_PI, w + _TWO_PI, w)
+
+
+def _vec3(name: str, value) -> tuple[float, float, float]:
+    try:
+        t = tuple(float(v) for v in value)
+    except TypeError as exc:
+        raise ValueError(f"{name} must be 3 numbers, got {value!r}.") from exc
+    if len(t) != 3:
+        raise ValueError(f"{name} must have 3 entries (x, y, θ), got {len(t)}.")
+    return t  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Diagonal gains of eq. (6): kp (1/s²) and kd (1/s) per axis (x, y, θ), all < 0."""
+
+    kp: tuple[float, float, float]
+    kd: tuple[float, float, float]
+    source: str = ""
+
+    def validate(self) -> Gains:
+        """Raise ValueError unless kp, kd are 3 finite strictly negative numbers; return self."""
+        for name in ("kp", "kd"):
+            vals = _vec3(name, getattr(self, name))
+            if not all(math.isfinite(v) for v in vals):
+                raise ValueError(f"gain {name} must be finite, got {vals}.")
+            if not all(v < 0 for v in vals):
+                raise ValueError(f"gain {name} must be strictly negative on every axis (eq. 7), got {vals}.")
+        return self
+
+    @cached_property
+    def kp_vec(self) -> np.ndarray:
+        """kp as a read-only numpy 3-vector (the diagonal of Kp)."""
+        v = np.array(self.kp, dtype=float)
+        v.setflags(write=False)
+        return v
+
+    @cached_property
+    def kd_vec(self) -> np.ndarray:
+        """kd as a read-only numpy 3-vector (the diagonal of Kd)."""
+        v = np.array(self.kd, dtype=float)
+        v.setflags(write=False)
+        return v
+
+    @property
+    def Kp(self) -> np.ndarray:
+        """Kp = diag(kp) (1/s²)."""
+        return np.diag(self.kp_vec)
+
+    @property
+    def Kd(self) -> np.ndarray:
+        """Kd = diag(kd) (1/s)."""
+        return np.diag(self.kd_vec)
+
+
+PAPER_SAFE = Gains(
+    kp=(-20.59, -25.34, -4.59),
+    kd=(-5.18, -5.18, -10.02),
+    source="paper Sec. V: 'safe' gains, said to solve LMIs (14), (20) (they cannot, DESIGN 5a)",
+).validate()
+PAPER_UNCONSTRAINED = Gains(
+    kp=(-51.0, -55.0, -21.0),
+    kd=(-16.0, -28.0, -13.0),
+    source="paper Sec. V: 'unconstrained' gains, tuned by hand",
+).validate()
+GAIN_PRESETS: dict[str, Gains] = {"paper-safe": PAPER_SAFE, "paper-unconstrained": PAPER_UNCONSTRAINED}
+
+
+def _generalised_to_wheels(F: np.ndarray, theta: float, l: float) -> np.ndarray:
+    """u = B⁻¹(θ) F with B⁻¹ = Bᵀ diag(2/3, 2/3, 1/(3l²)) (see twin.dynamics.B_inv)."""
+    phi = theta + _ALPHA
+    return (2.0 / 3.0) * (-np.sin(phi) * F[0] + np.cos(phi) * F[1]) + F[2] / (3.0 * l)
+
+
+def computed_torque(
+    X: np.ndarray,
+    Xdot: np.ndarray,
+    Xd: np.ndarray,
+    Xd_dot: np.ndarray,
+    Xd_ddot: np.ndarray,
+    gains: Gains,
+    M0_nom: np.ndarray,
+    l: float,
+) -> np.ndarray:
+    """Wheel forces u (N) of eq. (6): B⁻¹(θ) M0 [Ẍd + Kp e1 + Kd e2].
+
+    e1 = X − Xd with the θ component wrapped to (−π, π] (so a reference at θd = π − ε
+    and a robot at −π + ε are 2ε apart, not 2π − 2ε); e2 = Ẋ − Ẋd. M0_nom is the
+    controller's nominal 3×3 inertia matrix, l the wheel distance (m).
+    """
+    X = np.asarray(X, dtype=float)
+    e1 = X - np.asarray(Xd, dtype=float)
+    e1[2] = wrap_angle(float(e1[2]))
+    e2 = np.asarray(Xdot, dtype=float) - np.asarray(Xd_dot, dtype=float)
+    acc = np.asarray(Xd_ddot, dtype=float) + gains.kp_vec * e1 + gains.kd_vec * e2
+    return _generalised_to_wheels(np.asarray(M0_nom, dtype=float) @ acc, float(X[2]), l)
+
+
+@dataclass(frozen=True)
+class StopParams:
+    """Controlled-stop law: per axis Ẍ = −Ẋ/τ, limited in size.
+
+    tau_s: time constant (s), must exceed the control period (and b·period for a load
+    mismatch b = M0,nom/M0,true; b < 1.9 over 0–75 kg); acc_lin_max: limit on the norm of
+    the linear deceleration (m/s²); acc_ang_max: limit on |θ̈| (rad/s²).
+    """
+
+    tau_s: float = 0.5
+    acc_lin_max: float = 1.0
+    acc_ang_max: float = 1.0
+
+    def validate(self) -> StopParams:
+        for name in ("tau_s", "acc_lin_max", "acc_ang_max"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"stop parameter {name} must be a finite number > 0, got {v!r}.")
+        return self
+
+
+def controlled_stop_accel(Xdot: np.ndarray, params: StopParams | ControllerParams) -> np.ndarray:
+    """Commanded deceleration (m/s², m/s², rad/s²) that brings the robot to rest.
+
+    Linear: a = −v/τ, its norm limited to acc_lin_max (scaling keeps it anti-parallel to
+    v, so the path does not curve while braking). Angular: θ̈ = −clip(θ̇/τ, ±acc_ang_max).
+
+    Why |θ̇| never increases: θ̈cmd has the sign opposite to θ̇ and size
+    min(|θ̇|/τ, acc_ang_max) ≤ |θ̇|/τ. The torque row of B is (l, l, l), independent of θ,
+    so under a zero-order hold over a period h the realised θ̈ = b θ̈cmd is constant
+    (b = M0,nom/M0,true > 0). Then θ̇(t) moves linearly towards 0 and
+    |θ̇(kh + s)| = |θ̇k| − s b min(|θ̇k|/τ, acc_ang_max) ≥ |θ̇k| (1 − b h/τ) ≥ 0 for s ≤ h,
+    i.e. |θ̇| is non-increasing and never changes sign while b h ≤ τ. (Independent wheel
+    clipping could alter the torque; the default limits keep wheel forces ~50 N.)
+    """
+    stop = params.stop if isinstance(params, ControllerParams) else params
+    v = np.asarray(Xdot, dtype=float)
+    tau = stop.tau_s
+    a_lin = -v[:2] / tau
+    n = math.hypot(float(a_lin[0]), float(a_lin[1]))
+    if n > stop.acc_lin_max:
+        a_lin = a_lin * (stop.acc_lin_max / n)
+    a_ang = -min(max(float(v[2]) / tau, -stop.acc_ang_max), stop.acc_ang_max)
+    return np.array([a_lin[0], a_lin[1], a_ang])
+
+
+def controlled_stop(
+    X: np.ndarray,
+    Xdot: np.ndarray,
+    M0_nom: np.ndarray,
+    l: float,
+    params: StopParams | ControllerParams,
+    f_max: float | None = None,
+) -> np.ndarray:
+    """Wheel forces u = B⁻¹(θ) M0 Ẍcmd (N) realising `controlled_stop_accel`.
+
+    If f_max (N) is given, u is scaled uniformly so max |fi| ≤ f_max: scaling (not
+    clipping) keeps the sign of the torque, hence the monotonicity argument above.
+    """
+    acc = controlled_stop_accel(Xdot, params)
+    u = _generalised_to_wheels(np.asarray(M0_nom, dtype=float) @ acc, float(np.asarray(X)[2]), l)
+    if f_max is not None:
+        peak = float(np.max(np.abs(u)))
+        if peak > f_max:
+            u = u * (f_max / peak)
+    return u
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Controller configuration.
+
+    gains: Kp, Kd; m_nom: load (kg) the controller assumes, its only model of M0;
+    ref_timeout_s: grace (s) after the reference's promised next sample (or its stamp
+    when no promise) before it counts stale; state_timeout_s: the node's deadline (s)
+    for a fresh plant state in wall-clock mode; stop: the controlled-stop law.
+    """
+
+    gains: Gains = PAPER_SAFE
+    m_nom: float = 60.0
+    ref_timeout_s: float = 0.1
+    state_timeout_s: float = 0.05
+    stop: StopParams = field(default_factory=StopParams)
+
+    def validate(self) -> ControllerParams:
+        self.gains.validate()
+        self.stop.validate()
+        self.nominal_plant  # noqa: B018 - builds and validates the nominal plant
+        for name in ("ref_timeout_s", "state_timeout_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"controller {name} must be a finite number of seconds > 0, got {v!r}.")
+        return self
+
+    @cached_property
+    def nominal_plant(self) -> PlantParams:
+        """PlantParams with the nominal load: what the controller believes it drives."""
+        return PlantParams(m=float(self.m_nom)).validate()
+
+    @cached_property
+    def M0_nom(self) -> np.ndarray:
+        """Nominal inertia matrix (kg, kg, kg·m²), read-only."""
+        M0 = self.nominal_plant.M0()
+        M0.setflags(write=False)
+        return M0
+
+    @property
+    def l(self) -> float:  # noqa: E743 - the paper's name for the wheel distance (m)
+        """Wheel distance l (m) of the nominal plant."""
+        return self.nominal_plant.l
+
+
+@dataclass(frozen=True, eq=False)
+class RefSample:
+    """One reference sample as the planner/reference source publishes it.
+
+    stamp_ns: time (run clock, ns) the sample is valid at; Xd (m, m, rad), Xd_dot,
+    Xd_ddot its derivatives; next_ns: stamp at which the source promises the next sample
+    (0 = no promise); mode: "track" | "arrived" | "hold" | "stop".
+    """
+
+    stamp_ns: int
+    Xd: np.ndarray
+    Xd_dot: np.ndarray
+    Xd_ddot: np.ndarray
+    next_ns: int = 0
+    mode: str = "track"
+
+    def __post_init__(self) -> None:
+        for name in ("Xd", "Xd_dot", "Xd_ddot"):
+            v = np.array(getattr(self, name), dtype=float).reshape(-1)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"reference {name} must be 3 finite numbers, got {getattr(self, name)!r}.")
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
+        if self.mode not in REF_MODES:
+            raise ValueError(f"reference mode must be one of {REF_MODES}, got {self.mode!r}.")
+        object.__setattr__(self, "stamp_ns", int(self.stamp_ns))
+        object.__setattr__(self, "next_ns", int(self.next_ns))
+
+
+def reference_at(ref: RefSample, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Evaluate the reference at t_ns by 2nd-order extrapolation from its stamp.
+
+    Δt = (t − stamp) in s; Xd + Ẋd Δt + ½ Ẍd Δt², Ẋd + Ẍd Δt, Ẍd. Exact for the piecewise
+    linear paths between corners; the θ component is not wrapped (e1 wraps it).
+    """
+    dt = (int(t_ns) - ref.stamp_ns) / 1e9
+    Xd = ref.Xd + ref.Xd_dot * dt + 0.5 * ref.Xd_ddot * (dt * dt)
+    return Xd, ref.Xd_dot + ref.Xd_ddot * dt, ref.Xd_ddot.copy()
+
+
+def ref_deadline_ns(ref: RefSample, ref_timeout_s: float) -> int:
+    """Last stamp (ns) at which `ref` still counts fresh."""
+    base = ref.next_ns if ref.next_ns else ref.stamp_ns
+    return base + int(round(ref_timeout_s * 1e9))
+
+
+@dataclass(frozen=True, eq=False)
+class ControllerState:
+    """Everything the controller remembers between ticks (immutable; `step` returns a new one).
+
+    mode: the mode of the last tick; last_ref: newest reference received;
+    estop_latched: e-stop seen and not yet reset; stale_ref_stamp_ns: stamp of the reference
+    that went stale (tracking resumes only with a newer one); last_state_ns: stamp of the
+    last measured state; est_*: last state (measured, or dead-reckoned while state is stale).
+    Counters: steps, track_steps, stop_steps, refs_received, refs_ignored (older than the
+    newest), stale_ref_events, estop_events, stale_state_steps.
+    """
+
+    mode: str = "idle"
+    last_ref: RefSample | None = None
+    estop_latched: bool = False
+    stale_ref_stamp_ns: int | None = None
+    last_state_ns: int | None = None
+    est_ns: int | None = None
+    est_X: np.ndarray | None = None
+    est_Xdot: np.ndarray | None = None
+    steps: int = 0
+    track_steps: int = 0
+    stop_steps: int = 0
+    refs_received: int = 0
+    refs_ignored: int = 0
+    stale_ref_events: int = 0
+    estop_events: int = 0
+    stale_state_steps: int = 0
+
+
+def reset_estop(state: ControllerState) -> ControllerState:
+    """Explicit operator reset: clear the latched e-stop (it re-latches if still engaged)."""
+    return replace(state, estop_latched=False)
+
+
+def state_is_stale(state: ControllerState, t_ns: int, params: ControllerParams) -> bool:
+    """True when no plant state arrived within state_timeout_s before t_ns (wall-clock mode)."""
+    if state.last_state_ns is None:
+        return True
+    return int(t_ns) > state.last_state_ns + int(round(params.state_timeout_s * 1e9))
+
+
+def _latch_estop(state: ControllerState, estop_engaged: bool) -> tuple[bool, int]:
+    if estop_engaged and not state.estop_latched:
+        return True, state.estop_events + 1
+    return state.estop_latched, state.estop_events
+
+
+def step(
+    state: ControllerState,
+    t_ns: int,
+    X: np.ndarray,
+    Xdot: np.ndarray,
+    ref: RefSample | None,
+    estop_engaged: bool,
+    params: ControllerParams,
+) -> tuple[ControllerState, np.ndarray, str]:
+    """One control tick at t_ns with a fresh measured state (X, Ẋ); returns (state, u, mode).
+
+    ref is the newest reference the node holds (None = none yet); an older stamp than one
+    already seen is ignored (counted). Mode, by priority:
+    - "stop_estop": an e-stop was seen; latched until `reset_estop`;
+    - "idle": no reference yet, or the source asks "stop": brake with the stop law
+      (a moving robot is braked; at rest that is zero force);
+    - "stop_stale_ref": t > (next_ns or stamp) + ref_timeout; latched until a reference
+      with a newer stamp arrives (and is itself fresh), then tracking resumes;
+    - "track": eq. (6) on the reference evaluated at t by `reference_at` ("arrived" and
+      "hold" are tracked too: they hold a pose with zero velocity).
+    """
+    t_ns = int(t_ns)
+    X = np.asarray(X, dtype=float)
+    Xdot = np.asarray(Xdot, dtype=float)
+    last_ref, received, ignored = state.last_ref, state.refs_received, state.refs_ignored
+    if ref is not None and ref is not last_ref:
+        if last_ref is None or ref.stamp_ns > last_ref.stamp_ns:
+            last_ref, received = ref, received + 1
+        elif ref.stamp_ns < last_ref.stamp_ns:
+            ignored += 1
+    estop_latched, estop_events = _latch_estop(state, estop_engaged)
+    stale_stamp, stale_events = state.stale_ref_stamp_ns, state.stale_ref_events
+
+    if estop_latched:
+        mode = "stop_estop"
+    elif last_ref is None:
+        mode = "idle"
+    elif t_ns > ref_deadline_ns(last_ref, params.ref_timeout_s):
+        if stale_stamp is None or last_ref.stamp_ns > stale_stamp:
+            stale_events += 1
+        stale_stamp, mode = last_ref.stamp_ns, "stop_stale_ref"
+    elif stale_stamp is not None and last_ref.stamp_ns <= stale_stamp:
+        mode = "stop_stale_ref"  # same reference that went stale (e.g. wall clock stepped back)
+    else:
+        stale_stamp = None
+        mode = "idle" if last_ref.mode == "stop" else "track"
+
+    if mode == "track":
+        Xd, Xd_dot, Xd_ddot = reference_at(last_ref, t_ns)
+        u = computed_torque(X, Xdot, Xd, Xd_dot, Xd_ddot, params.gains, params.M0_nom, params.l)
+    else:
+        u = controlled_stop(X, Xdot, params.M0_nom, params.l, params.stop)
+
+    new = replace(
+        state,
+        mode=mode,
+        last_ref=last_ref,
+        estop_latched=estop_latched,
+        stale_ref_stamp_ns=stale_stamp,
+        last_state_ns=t_ns,
+        est_ns=t_ns,
+        est_X=X.copy(),
+        est_Xdot=Xdot.copy(),
+        steps=state.steps + 1,
+        track_steps=state.track_steps + (mode == "track"),
+        stop_steps=state.stop_steps + (mode != "track"),
+        refs_received=received,
+        refs_ignored=ignored,
+        stale_ref_events=stale_events,
+        estop_events=estop_events,
+    )
+    return new, u, mode
+
+
+def _dead_reckon(
+    X: np.ndarray, Xdot: np.ndarray, dt_s: float, stop: StopParams, h_max: float = 0.005
+) -> tuple[np.ndarray, np.ndarray]:
+    """Propagate (X, Ẋ) for dt_s under the nominal model driven by the stop law.
+
+    Exact per sub-step (constant acceleration, sub-steps ≤ h_max s), matching a control
+    loop that holds each stop command for one period.
+    """
+    X, Xdot = X.copy(), Xdot.copy()
+    n = max(1, math.ceil(dt_s / h_max)) if dt_s > 0 else 0
+    for _ in range(n):
+        h = dt_s / n
+        a = controlled_stop_accel(Xdot, stop)
+        X = X + Xdot * h + 0.5 * a * h * h
+        Xdot = Xdot + a * h
+    return X, Xdot
+
+
+def stale_state_step(
+    state: ControllerState, t_ns: int, estop_engaged: bool, params: ControllerParams
+) -> tuple[ControllerState, np.ndarray, str]:
+    """Control tick when the node has no fresh plant state (wall-clock mode only).
+
+    The last state is dead-reckoned from its time to t_ns assuming the previous stop
+    commands were realised on the nominal model, and the stop law is applied to that
+    estimate: the command keeps braking in the right direction instead of freezing the
+    last (possibly tracking) force. On the true plant the realised θ̈ is b θ̈cmd with
+    b = M0,nom/M0,true ∈ (0, 2) over 0–75 kg, so |θ̇| cannot exceed its value when state
+    was lost (it may undershoot to at most −(b − 1)|θ̇0|). Mode "stop_stale_state", or
+    "stop_estop" if an e-stop is latched. With no state ever received the force is zero.
+    """
+    t_ns = int(t_ns)
+    estop_latched, estop_events = _latch_estop(state, estop_engaged)
+    mode = "stop_estop" if estop_latched else "stop_stale_state"
+    if state.est_X is None or state.est_Xdot is None or state.est_ns is None:
+        u = np.zeros(3)
+        est_X, est_Xdot, est_ns = None, None, state.est_ns
+    else:
+        dt_s = max(0, t_ns - state.est_ns) * 1e-9
+        est_X, est_Xdot = _dead_reckon(state.est_X, state.est_Xdot, dt_s, params.stop)
+        est_ns = max(t_ns, state.est_ns)
+        u = controlled_stop(est_X, est_Xdot, params.M0_nom, params.l, params.stop)
+    new = replace(
+        state,
+        mode=mode,
+        estop_latched=estop_latched,
+        estop_events=estop_events,
+        est_ns=est_ns,
+        est_X=est_X,
+        est_Xdot=est_Xdot,
+        steps=state.steps + 1,
+        stop_steps=state.stop_steps + 1,
+        stale_state_steps=state.stale_state_steps + 1,
+    )
+    return new, u, mode

@@ -1,0 +1,153 @@
+"""Controller node: `state/plant` + `plan/reference` (+ `safety/estop`) -> `cmd/wheels`.
+
+The algorithm is `services.controller.core`; this node only moves messages
+between the bus and the core. Callbacks run on zenoh threads and only hand
+over; the main loop answers every plant state with one command stamped
+for the same tick. In sim lockstep, before answering the tick at which the
+reference source promised its next sample, the node waits (bounded) for
+that sample, so no result depends on which process ran first. A wait that
+runs out is logged and counted, the reference is then treated as lost and
+the core's staleness deadline brings the robot to a controlled stop.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from schemas import EStop, PlantState, Reference, WheelForces
+
+from . import core
+
+SERVICE = "controller"
+
+
+def ref_sample(msg: Reference) -> core.RefSample:
+    return core.RefSample(msg.stamp_ns, msg.Xd, msg.Xd_dot, msg.Xd_ddot, msg.next_ns, msg.mode)
+
+
+class ControllerNode:
+    def __init__(self, node, params: core.ControllerParams, clock: str, lockstep_timeout_s: float):
+        self.node, self.params, self.clock = node, params, clock
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self.state = core.ControllerState()
+        self.states: queue.Queue[PlantState] = queue.Queue()
+        self.cond = threading.Condition()
+        self.ref: core.RefSample | None = None
+        self.ref_lost = False
+        self.estop = False
+        self.answered: dict[int, WheelForces] = {}
+        self.pub = node.publisher("cmd/wheels")
+        node.subscribe("state/plant", self.states.put)
+        node.subscribe("plan/reference", self.on_ref)
+        node.subscribe("safety/estop", self.on_estop)
+
+    def on_ref(self, msg: Reference) -> None:
+        sample = ref_sample(msg)
+        with self.cond:
+            if self.ref is None or sample.stamp_ns > self.ref.stamp_ns:
+                self.ref = sample
+            self.cond.notify_all()
+
+    def on_estop(self, msg: EStop) -> None:
+        with self.cond:
+            if msg.engaged:
+                self.estop = True
+            else:
+                self.estop = False
+                self.state = core.reset_estop(self.state)
+        self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
+
+    def reference_for(self, t_ns: int) -> core.RefSample | None:
+        """Sim lockstep: the reference valid at t_ns, waiting (bounded) for a promised sample."""
+        def due() -> bool:
+            r = self.ref
+            return r is None or (r.stamp_ns < t_ns and 0 < r.next_ns <= t_ns)
+
+        with self.cond:
+            if self.clock == "sim" and not self.ref_lost and due():
+                if not self.cond.wait_for(lambda: not due(), timeout=self.lockstep_timeout_s):
+                    self.ref_lost = True
+                    self.node.stale_events += 1
+                    self.node.event(f"no reference for t={t_ns / 1e9:.3f} s within {self.lockstep_timeout_s} s "
+                                    "(wall): reference source lost")
+            elif self.ref_lost and not due():
+                self.ref_lost = False
+                self.node.event(f"reference resumed at t={t_ns / 1e9:.3f} s")
+            return self.ref
+
+    def answer(self, st: PlantState) -> None:
+        t = st.stamp_ns
+        if t in self.answered:  # the twin re-sent a state it is still waiting on
+            self.pub.put(self.answered[t])
+            return
+        ref = self.reference_for(t)
+        with self.cond:
+            estop = self.estop
+        prev = self.state.mode
+        self.state, u, mode = core.step(self.state, t, np.array(st.X), np.array(st.Xdot), ref, estop, self.params)
+        self.publish(t, u, mode, prev)
+
+    def publish(self, t: int, u, mode: str, prev: str) -> None:
+        msg = self.pub.put(WheelForces(stamp_ns=t, f1=float(u[0]), f2=float(u[1]), f3=float(u[2]), mode=mode))
+        self.answered = {t: msg}
+        if mode != prev:
+            self.node.event(f"mode {prev} -> {mode} at t={t / 1e9:.3f} s", logging.INFO)
+            self.node.extra["mode_changes"] = self.node.extra.get("mode_changes", 0) + 1
+
+    def run(self, stop: threading.Event) -> None:
+        timeout = self.params.state_timeout_s if self.clock == "wall" else 0.2
+        while not stop.is_set():
+            try:
+                st = self.states.get(timeout=timeout)
+            except queue.Empty:
+                if self.clock == "wall" and self.state.last_state_ns is not None:
+                    # No fresh state: controlled stop on the dead-reckoned estimate.
+                    prev = self.state.mode
+                    with self.cond:
+                        estop = self.estop
+                    t = time.time_ns()
+                    self.state, u, mode = core.stale_state_step(self.state, t, estop, self.params)
+                    self.publish(t, u, mode, prev)
+                continue
+            self.answer(st)
+
+
+def main(argv: list[str]) -> int:
+    from services.bus import Node
+    from services.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.errors import ConfigError
+
+    p = service_parser("cushion controller", "Computed-torque controller, eq. (6) of Sun & Yu.")
+    p.add_argument("--gains", help="gain preset: " + ", ".join(core.GAIN_PRESETS))
+    p.add_argument("--m-nom", type=float, help="load the controller assumes (kg), default 60")
+    p.add_argument("--clock", choices=["sim", "wall"], default="sim")
+    p.add_argument("--lockstep-timeout", type=float, default=2.0, help="sim: wall bound on waiting for a reference (s)")
+    args = p.parse_args(argv)
+    params = load_params(core.ControllerParams, args.params, {"m_nom": args.m_nom})
+    if args.gains is not None:
+        if args.gains not in core.GAIN_PRESETS:
+            raise ConfigError(f"unknown gain preset {args.gains!r} (known: {', '.join(core.GAIN_PRESETS)})")
+        params = replace(params, gains=core.GAIN_PRESETS[args.gains])
+    if not (args.lockstep_timeout > 0):
+        raise ConfigError("--lockstep-timeout must be positive")
+    log = setup_logging(SERVICE, args.log_level)
+    stop = stop_event()
+    with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
+        ctl = ControllerNode(node, params, args.clock, args.lockstep_timeout)
+        node.ready()
+        log.info("gains %s: Kp=%s Kd=%s, m_nom=%.1f kg", args.gains or "config", params.gains.kp, params.gains.kd,
+                 params.m_nom)
+        ctl.run(stop)
+    return 0
+
+
+if __name__ == "__main__":
+    from services.config import service_main
+
+    service_main(main)

@@ -1,0 +1,41 @@
+"""`cushion router`: a zenoh session in router mode (the zenohd binary is not installable here).
+
+The config is zenoh's own JSON5 (`deploy/zenoh/router.json5` by default), so
+the same file works with a stock `zenohd -c FILE`. Runs until SIGTERM/SIGINT.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import zenoh
+
+from .config import DEPLOY_DIR, service_parser, setup_logging, stop_event, zenoh_config
+
+DEFAULT_ROUTER_CONFIG = DEPLOY_DIR / "zenoh" / "router.json5"
+
+
+def main(argv: list[str]) -> int:
+    p = service_parser("cushion router", "Run a zenoh router (a Python session in router mode).")
+    p.set_defaults(mode="router")
+    args = p.parse_args(argv)
+    log = setup_logging("router", args.log_level)
+    if args.config is None and not args.listen:
+        args.config = str(DEFAULT_ROUTER_CONFIG)
+    conf = zenoh_config(args)
+    stop = stop_event()
+    try:
+        with zenoh.open(conf) as session:
+            log.info("router %s listening on %s", session.zid(), conf.get_json("listen/endpoints"))
+            print(f"router ready {session.zid()}", flush=True)
+            stop.wait()
+    except zenoh.ZError as exc:
+        print(f"error: cannot start router: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    from .config import service_main
+
+    service_main(main)

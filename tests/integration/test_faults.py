@@ -1,0 +1,69 @@
+"""Faults on the distributed stack: a killed controller, and bad bytes on cmd/wheels."""
+
+import signal
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from schemas import Keys
+from services.run import run
+
+pytestmark = pytest.mark.integration
+
+
+def test_killed_controller_makes_the_twin_zero_the_force_within_100ms(run_args):
+    seen = {}
+
+    def kill_mid_run(stack, watch):
+        assert watch.wait_state(5_000_000_000, timeout=60), "the run did not reach t = 5 s"
+        stack.kill("controller", signal.SIGKILL)
+        seen["watch"] = watch
+
+    args = run_args("--scenario", "eq28", name="kill")
+    args.duration = 10.0
+    code, s = run(args, on_started=kill_mid_run)
+    assert code == 1, "a run whose controller died has failed"
+    assert any("controller died" in f for f in s["failures"])
+    # The summary says the command went stale, and when.
+    assert s["cmd_stale"]["stale_steps"] > 0
+    assert s["cmd_stale"]["first_stale_t_s"] >= 5.0
+    assert any("stale" in e for e in s["cmd_stale"]["events"]), s["cmd_stale"]["events"]
+    assert s["sim_time_s"] == pytest.approx(10.0), "the twin keeps running without its controller"
+    # From the recorded states: the last tick that obeyed a command, then zero force within 100 ms.
+    states = [seen["watch"].states[t] for t in sorted(seen["watch"].states)]
+    last_obeyed = max(st.stamp_ns for st in states if not st.cmd_stale and st.stamp_ns > 0)
+    first_zero = next(st for st in states if st.stamp_ns > last_obeyed and st.cmd_stale)
+    assert first_zero.u_applied == (0.0, 0.0, 0.0)
+    assert (first_zero.stamp_ns - last_obeyed) / 1e9 <= 0.100
+    assert all(st.u_applied == (0.0, 0.0, 0.0) for st in states if st.stamp_ns >= first_zero.stamp_ns)
+
+
+BAD_PAYLOADS = {
+    "garbage": b"\x00\x17\xffnot json at all",
+    "nan": b'{"stamp_ns": 0, "f1": NaN, "f2": 0.0, "f3": 0.0}',
+    "wrong_length": b'{"stamp_ns": 0, "f1": [1.0, 2.0], "f2": 0.0, "f3": 0.0}',
+    "wrong_type": b'{"stamp_ns": 0, "f1": "ten newtons", "f2": 0.0, "f3": 0.0}',
+}
+
+
+def test_bad_commands_are_rejected_counted_and_the_twin_keeps_running(run_args):
+    def inject(stack, watch):
+        assert watch.wait_state(2_000_000_000, timeout=60)
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["{stack.endpoint}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(conf) as s:
+            for payload in BAD_PAYLOADS.values():
+                s.put(Keys("r1")["cmd/wheels"], payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    args = run_args("--scenario", "eq13-step", name="bad")
+    args.duration = 6.0
+    code, s = run(args, on_started=inject)
+    assert code == 0, s["failures"]
+    assert s["rejected_by_service"]["twin"] == len(BAD_PAYLOADS)
+    assert s["sim_time_s"] == pytest.approx(6.0)
+    text = (Path(args.out) / "logs" / "twin.log").read_text()
+    for needle in ("malformed", "Expected `float`, got `array`", "Expected `float`, got `str`"):
+        assert needle in text, f"twin log lacks the reason {needle!r}"

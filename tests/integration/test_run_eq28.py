@@ -1,0 +1,74 @@
+"""The whole eq. (28) run on the sim clock, distributed, and its repeatability."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from services.run import run
+
+pytestmark = pytest.mark.integration
+
+
+def _comparable(summary: dict) -> dict:
+    s = dict(summary)
+    s.pop("wall_time_s")
+    return s
+
+
+def test_eq28_completes_and_repeats(run_args, tmp_path):
+    code1, s1 = run(run_args("--scenario", "eq28", name="a"))
+    assert code1 == 0, s1["failures"]
+    assert s1["reached_goal"] is True
+    assert s1["sim_time_s"] == pytest.approx(68.0)
+    # The paper's safe gains on its own experiment path stay well under a (DESIGN 5a: ≈ 0.09 rad/s).
+    assert s1["max_abs_theta_dot"] == pytest.approx(0.09, abs=0.01)
+    assert s1["theta_dot_violations"] == 0
+    assert s1["rejected_messages"] == 0
+    n_ticks = round(68.0 * 200) + 1
+    assert s1["messages"]["state/plant"] == n_ticks
+    assert s1["messages"]["cmd/wheels"] == n_ticks
+    assert s1["messages"]["plan/reference"] == round(68.0 * 20) + 1
+    assert json.loads((tmp_path / "a" / "summary.json").read_text()) == s1
+
+    code2, s2 = run(run_args("--scenario", "eq28", name="b"))
+    assert code2 == 0
+    assert _comparable(s1) == _comparable(s2), "two sim-clock runs must give identical summaries"
+
+
+def test_unconstrained_gains_exceed_a_on_the_heading_step(run_args):
+    code, s = run(run_args("--scenario", "eq13-step", "--gains", "paper-unconstrained", name="u"))
+    assert code == 0
+    assert 0.84 <= s["max_abs_theta_dot"] <= 0.91
+    assert s["theta_dot_violations"] > 0
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--load-kg", "-5"], "--load-kg"),
+        (["--scenario", "no-such-room"], "unknown scenario"),
+        (["--gains", "magic"], "unknown --gains"),
+        (["--clock", "lunar"], "invalid choice"),
+    ],
+)
+def test_bad_arguments_give_one_line_and_exit_2(argv, needle, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "run", *argv, "--out", str(tmp_path / "x")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
+    assert not (tmp_path / "x").exists(), "nothing may start on bad arguments"
+
+
+def test_wall_clock_run_tracks(run_args):
+    """The wall clock drives the same services in real time (a short slice of eq13-step)."""
+    args = run_args("--scenario", "eq13-step", "--clock", "wall", name="w")
+    args.duration = 3.0
+    code, s = run(args)
+    assert code == 0, s["failures"]
+    assert 2.5 <= s["sim_time_s"] <= 3.5
+    assert s["max_abs_theta_dot"] < math.pi / 6
+    assert s["rmse"]["x"] < 0.01

@@ -1,0 +1,121 @@
+"""Run metrics shared by the distributed run summary and the in-process batch sim.
+
+Pure accumulator (no I/O): feed it plant-state samples, and either the reference value
+at each sample (`add`) or the reference samples as they arrive (`add_reference` +
+`add_state`, evaluated with the controller's own `reference_at`, so the summary sees the
+reference the controller tracked). `result()` gives plain floats/ints/None (JSON-ready).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from services.controller.core import RefSample, reference_at, wrap_angle
+
+
+class RunMetrics:
+    """Accumulates |θ̇| peaks and violations of |θ̇| ≤ a (a in rad/s), tracking RMSE,
+    wheel-force peak, saturation and command-staleness counts."""
+
+    def __init__(self, a: float = math.pi / 6) -> None:
+        if not (math.isfinite(a) and a > 0):
+            raise ValueError(f"safe angular velocity a must be finite and > 0 rad/s, got {a!r}.")
+        self.a = float(a)
+        self.samples = 0
+        self.max_abs_theta_dot = 0.0
+        self.t_max_abs_theta_dot: float | None = None
+        self.theta_dot_violations = 0
+        self._sq = [0.0, 0.0, 0.0]
+        self._n_err = 0
+        self._final_error: float | None = None
+        self.max_abs_wheel_force = 0.0
+        self.saturated_steps = 0
+        self.stale_steps = 0
+        self.first_stale_t_s: float | None = None
+        self._ref: RefSample | None = None
+        self.t_first: float | None = None
+        self.t_last: float | None = None
+
+    def add_reference(self, ref: RefSample) -> None:
+        """Remember the newest reference sample (older stamps are ignored)."""
+        if self._ref is None or ref.stamp_ns >= self._ref.stamp_ns:
+            self._ref = ref
+
+    def add_state(
+        self,
+        t_s: float,
+        X,
+        Xdot,
+        saturated: bool = False,
+        cmd_stale: bool = False,
+        u=None,
+    ) -> None:
+        """A plant-state sample at t_s (s); errors use the newest reference, if any."""
+        Xd = None
+        if self._ref is not None:
+            Xd, _, _ = reference_at(self._ref, int(round(t_s * 1e9)))
+        self.add(t_s, X, Xdot, Xd, saturated=saturated, cmd_stale=cmd_stale, u=u)
+
+    def add(
+        self,
+        t_s: float,
+        X,
+        Xdot,
+        Xd=None,
+        saturated: bool = False,
+        cmd_stale: bool = False,
+        u=None,
+    ) -> None:
+        """A sample: state X, Ẋ, reference value Xd (None = no reference yet), the wheel
+        forces u (N) applied from this sample on (optional), flags."""
+        t_s = float(t_s)
+        self.samples += 1
+        if self.t_first is None:
+            self.t_first = t_s
+        self.t_last = t_s
+        w = abs(float(Xdot[2]))
+        if self.t_max_abs_theta_dot is None or w > self.max_abs_theta_dot:
+            self.max_abs_theta_dot, self.t_max_abs_theta_dot = w, t_s
+        if w > self.a:
+            self.theta_dot_violations += 1
+        if Xd is not None:
+            ex = float(X[0]) - float(Xd[0])
+            ey = float(X[1]) - float(Xd[1])
+            eth = wrap_angle(float(X[2]) - float(Xd[2]))
+            self._sq[0] += ex * ex
+            self._sq[1] += ey * ey
+            self._sq[2] += eth * eth
+            self._n_err += 1
+            self._final_error = math.hypot(ex, ey)
+        if u is not None:
+            self.max_abs_wheel_force = max(self.max_abs_wheel_force, float(np.max(np.abs(u))))
+        if saturated:
+            self.saturated_steps += 1
+        if cmd_stale:
+            self.stale_steps += 1
+            if self.first_stale_t_s is None:
+                self.first_stale_t_s = t_s
+
+    def result(self) -> dict:
+        """Plain, unrounded, JSON-serialisable summary."""
+        n = self._n_err
+        axes = ("x", "y", "theta")
+        rmse = {k: (math.sqrt(s / n) if n else None) for k, s in zip(axes, self._sq, strict=True)}
+        return {
+            "a": self.a,
+            "samples": self.samples,
+            "t_first_s": self.t_first,
+            "t_last_s": self.t_last,
+            "max_abs_theta_dot": self.max_abs_theta_dot,
+            "t_max_abs_theta_dot_s": self.t_max_abs_theta_dot,
+            "theta_dot_violations": self.theta_dot_violations,
+            "rmse": rmse,
+            "error_samples": n,
+            "final_error_m": self._final_error,
+            "max_abs_wheel_force": self.max_abs_wheel_force,
+            "saturated_steps": self.saturated_steps,
+            "stale_steps": self.stale_steps,
+            "first_stale_t_s": self.first_stale_t_s,
+        }

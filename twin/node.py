@@ -1,0 +1,192 @@
+"""The plant twin node: subscribes `cmd/wheels` and `safety/estop`, publishes `state/plant`.
+
+It presents the plant contract that the motor bridge presents too, so
+nothing upstream knows which one it drives. Clocks (DESIGN §4):
+
+- sim: the twin owns time. Each tick it publishes the state stamped t and
+  waits, bounded in wall time, for the command stamped t. A wait that runs
+  out is a fault, logged and counted: the command source is then treated as
+  lost (the watchdog zeroes the force once the last command is older than
+  its deadline) and the twin stops waiting until commands come back. The
+  loss of the commander's liveliness token ends the wait at once.
+- wall: ticks on real time; the latest command is used, subject to the
+  same watchdog.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from schemas import EStop, PlantState, WheelForces
+
+from .catalog import resolve
+from .plant import PlantCore, TwinParams
+
+SERVICE = "twin"
+
+
+class TwinNode:
+    def __init__(self, node, core: PlantCore, clock: str, t_end_ns: int, commander: str = "controller"):
+        self.node, self.core, self.clock, self.t_end_ns = node, core, clock, t_end_ns
+        self.commander = commander
+        self.cond = threading.Condition()
+        self.cmds: dict[int, WheelForces] = {}
+        self.latest: WheelForces | None = None
+        self.commander_alive = False
+        self.lost = False
+        self.lockstep_timeouts = 0
+        self.pub = node.publisher("state/plant")
+        node.subscribe("cmd/wheels", self.on_cmd)
+        node.subscribe("safety/estop", self.on_estop)
+        node.watch_alive(self.on_alive)
+        self.report = None
+
+    # -- callbacks (zenoh threads): hand over, nothing else ------------------------------
+    def on_cmd(self, msg: WheelForces) -> None:
+        with self.cond:
+            self.latest = msg
+            if self.clock == "sim":
+                self.cmds[msg.stamp_ns] = msg
+                if len(self.cmds) > 64:  # late or duplicate commands must not pile up
+                    for k in sorted(self.cmds)[:-32]:
+                        del self.cmds[k]
+            self.cond.notify_all()
+
+    def on_estop(self, msg: EStop) -> None:
+        with self.cond:
+            self.core.set_estop(msg.engaged)
+        self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
+
+    def on_alive(self, service: str, alive: bool) -> None:
+        if service != self.commander:
+            return
+        with self.cond:
+            self.commander_alive = alive
+            self.cond.notify_all()
+        if not alive:
+            self.node.event(f"commander {service!r} liveliness token vanished")
+
+    # -- main loop -----------------------------------------------------------------------
+    def publish_state(self) -> None:
+        c, rep = self.core, self.report
+        self.pub.put(PlantState(
+            stamp_ns=c.t_ns, X=tuple(map(float, c.X)), Xdot=tuple(map(float, c.Xdot)),
+            u_applied=tuple(map(float, rep.u_applied)) if rep else (0.0, 0.0, 0.0),
+            saturated=bool(rep.saturated) if rep else False,
+            cmd_stale=bool(rep.cmd_stale) if rep else False,
+            estop=c.estop_since_ns is not None, source="twin"))
+
+    def wait_command(self, stop: threading.Event) -> WheelForces | None:
+        """Sim clock: the command stamped for this tick, waiting (bounded) unless the source is lost."""
+        t = self.core.t_ns
+        p = self.core.params
+        deadline = time.monotonic() + p.lockstep_timeout_s
+        with self.cond:
+            while True:
+                msg = self.cmds.pop(t, None)
+                if msg is not None:
+                    if self.lost:
+                        self.lost = False
+                        self.node.event(f"commands resumed at t={t / 1e9:.3f} s")
+                    return msg
+                if self.lost or stop.is_set():
+                    return None
+                if not self.commander_alive and self.core.cmd is not None:
+                    self.lost = True
+                    self.node.event(f"command source lost at t={t / 1e9:.3f} s (commander not alive)")
+                    self.node.stale_events += 1
+                    return None
+                now = time.monotonic()
+                if now >= deadline:
+                    self.lost = True
+                    self.lockstep_timeouts += 1
+                    self.node.stale_events += 1
+                    self.node.event(f"no command for tick t={t / 1e9:.3f} s within {p.lockstep_timeout_s} s "
+                                    "(wall): command source lost")
+                    return None
+                self.cond.wait(min(p.resend_s, deadline - now))
+                if t not in self.cmds and not self.lost and time.monotonic() < deadline:
+                    self.cond.release()
+                    try:
+                        self.publish_state()  # idempotent: same stamp; a late joiner still answers
+                    finally:
+                        self.cond.acquire()
+
+    def run(self, stop: threading.Event) -> None:
+        c = self.core
+        period = 1.0 / c.params.control_hz
+        t0_wall = time.monotonic()
+        if self.clock == "wall":  # stamps are wall ns, on the tick schedule
+            c.t_ns = time.time_ns()
+            self.t_end_ns += c.t_ns
+        t_start = c.t_ns
+        while not stop.is_set():
+            self.publish_state()
+            if c.t_ns >= self.t_end_ns:
+                break
+            if self.clock == "sim":
+                msg = self.wait_command(stop)
+            else:
+                with self.cond:
+                    msg, self.latest = self.latest, None
+            if msg is not None:
+                with self.cond:
+                    c.command(msg.stamp_ns, (msg.f1, msg.f2, msg.f3), msg.mode)
+            was_stale = self.report.cmd_stale if self.report else False
+            self.report = c.step()
+            if self.report.cmd_stale and not was_stale and c.cmd is not None:
+                self.node.event(f"command stale at t={c.t_ns / 1e9:.3f} s: applying zero force")
+            self.node.extra.update(saturated_steps=c.saturated_steps, stale_steps=c.stale_steps,
+                                   lockstep_timeouts=self.lockstep_timeouts,
+                                   first_stale_t_s=-1.0 if c.first_stale_ns is None else (c.first_stale_ns - t_start) / 1e9)
+            if self.clock == "wall":
+                t0_wall += period
+                time.sleep(max(0.0, t0_wall - time.monotonic()))
+
+
+def main(argv: list[str]) -> int:
+    from services.bus import Node, wait_alive
+    from services.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.errors import ConfigError
+
+    p = service_parser("cushion twin", "The plant twin: eq. (1) with RK4, watchdog, e-stop, saturation.")
+    p.add_argument("--scenario", default="eq28", help="scenario name or file (start pose and duration)")
+    p.add_argument("--clock", choices=["sim", "wall"], default="sim")
+    p.add_argument("--load-kg", type=float, help="true user load m (kg), unknown to the controller")
+    p.add_argument("--duration", type=float, help="run length (s, run clock); default: the scenario's")
+    p.add_argument("--wait-for", default="controller", help="comma-separated services that must be alive first")
+    p.add_argument("--commander", default="controller", help="service whose commands the twin waits for (sim)")
+    p.add_argument("--start-timeout", type=float, default=30.0, help="bound on waiting for --wait-for (s)")
+    args = p.parse_args(argv)
+    params = load_params(TwinParams, args.params, {"load_kg": args.load_kg})
+    scenario = resolve(args.scenario)
+    X0, Xdot0 = scenario.X0, scenario.Xdot0
+    duration = args.duration if args.duration is not None else scenario.duration_s
+    if not (duration > 0):
+        raise ConfigError(f"--duration must be positive, got {duration}")
+    log = setup_logging(SERVICE, args.log_level)
+    stop = stop_event()
+    core = PlantCore(params, np.asarray(X0), np.asarray(Xdot0))
+    with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
+        twin = TwinNode(node, core, args.clock, round(duration * 1e9), args.commander)
+        node.ready()
+        want = [s for s in args.wait_for.split(",") if s]
+        missing = wait_alive(node, want, args.start_timeout, stop)
+        if missing and not stop.is_set():
+            node.state = "fault"
+            node.event(f"services not alive after {args.start_timeout} s: {', '.join(sorted(missing))}")
+            return 1
+        log.info("start: clock=%s load=%.1f kg duration=%.1f s", args.clock, params.load_kg, duration)
+        twin.run(stop)
+        node.state = "done"
+        node.publish_status()
+    return 0
+
+
+if __name__ == "__main__":
+    from services.config import service_main
+
+    service_main(main)

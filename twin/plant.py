@@ -1,0 +1,159 @@
+"""The plant twin's pure core: what force is applied, and the integration of eq. (1).
+
+The node only moves messages; everything a reviewer must check about the
+plant's safety behaviour is here, on the run's clock (sim or wall), with no
+I/O:
+
+- watchdog: a command older than `cmd_timeout_s` is stale, and the plant
+  applies zero force (and says so) until a fresh one arrives;
+- e-stop: once engaged (latched until an explicit reset) only the
+  controller's controlled-stop commands are obeyed, for at most
+  `estop_stop_s`; after that, zero force whatever arrives;
+- saturation: each wheel's force is clipped to ±f_max and reported.
+
+The same core runs in the distributed twin node and in the batch simulator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import dynamics
+from .dynamics import PlantParams
+
+
+@dataclass(frozen=True)
+class TwinParams:
+    """Parameters of the plant twin (defaults reproduce the paper, Table I).
+
+    control_hz: command / state rate (Hz); physics_hz: RK4 rate (Hz, ≥ 1 kHz,
+    a multiple of control_hz); load_kg: the TRUE user load m (kg), which the
+    controller does not know; r0: C–G distance (m); f_max: per-wheel force
+    limit (N); cmd_timeout_s: watchdog deadline on the command (s, run clock);
+    estop_stop_s: how long after an e-stop controlled-stop commands are still
+    obeyed (s); lockstep_timeout_s: sim clock only, wall-time bound on each
+    wait for the tick's command (s); resend_s: while waiting, the state is
+    re-sent this often (s, wall) so a late-joining controller still answers.
+    """
+
+    control_hz: float = float(dynamics.CONTROL_HZ)
+    physics_hz: float = float(dynamics.PHYSICS_HZ)
+    load_kg: float = 60.0
+    r0: float = 0.1
+    f_max: float = dynamics.PlantParams().f_max
+    cmd_timeout_s: float = 0.05
+    estop_stop_s: float = 3.0
+    lockstep_timeout_s: float = 2.0
+    resend_s: float = 0.25
+
+    def validate(self) -> None:
+        for name in ("control_hz", "physics_hz", "f_max", "cmd_timeout_s", "lockstep_timeout_s", "resend_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v}")
+        if not (math.isfinite(self.load_kg) and 0 <= self.load_kg <= 500):
+            raise ValueError(f"load_kg must be in [0, 500] kg, got {self.load_kg}")
+        if self.physics_hz < 1000:
+            raise ValueError(f"physics_hz must be at least 1000 (fixed-step RK4 at >= 1 kHz), got {self.physics_hz}")
+        ratio = self.physics_hz / self.control_hz
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(f"physics_hz ({self.physics_hz}) must be a whole multiple of control_hz "
+                             f"({self.control_hz})")
+        if self.estop_stop_s < 0:
+            raise ValueError(f"estop_stop_s must be >= 0, got {self.estop_stop_s}")
+
+    @property
+    def substeps(self) -> int:
+        return round(self.physics_hz / self.control_hz)
+
+    @property
+    def dt_ns(self) -> int:
+        return round(1e9 / self.control_hz)
+
+    def plant(self) -> PlantParams:
+        return dynamics.PlantParams(m=self.load_kg, r0=self.r0, f_max=self.f_max)
+
+
+@dataclass
+class Command:
+    """The latest wheel-force command the plant holds: stamp (ns), u (N), mode."""
+
+    stamp_ns: int
+    u: np.ndarray
+    mode: str = "track"
+
+
+@dataclass
+class StepReport:
+    """What the plant did over one control period."""
+
+    u_applied: np.ndarray
+    saturated: bool
+    cmd_stale: bool
+    estop: bool
+
+
+@dataclass
+class PlantCore:
+    """State X [m, m, rad], Xdot [m/s, m/s, rad/s] of the twin, and its command handling."""
+
+    params: TwinParams
+    X: np.ndarray
+    Xdot: np.ndarray
+    t_ns: int = 0
+    cmd: Command | None = None
+    estop_since_ns: int | None = None
+    saturated_steps: int = 0
+    stale_steps: int = 0
+    first_stale_ns: int | None = None
+    _plant: PlantParams = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.X = np.asarray(self.X, dtype=float).copy()
+        self.Xdot = np.asarray(self.Xdot, dtype=float).copy()
+        self._plant = self.params.plant()
+
+    def command(self, stamp_ns: int, u, mode: str = "track") -> None:
+        """Hold a new command (the caller has already checked it decodes and is finite)."""
+        self.cmd = Command(stamp_ns, np.asarray(u, dtype=float), mode)
+
+    def set_estop(self, engaged: bool) -> None:
+        if engaged and self.estop_since_ns is None:
+            self.estop_since_ns = self.t_ns
+        elif not engaged:
+            self.estop_since_ns = None
+
+    def cmd_is_fresh(self) -> bool:
+        return self.cmd is not None and 0 <= self.t_ns - self.cmd.stamp_ns <= self.params.cmd_timeout_s * 1e9
+
+    def force(self) -> StepReport:
+        """The force to apply from now for one period, and why (pure decision)."""
+        zero = np.zeros(3)
+        stale = not self.cmd_is_fresh()
+        estop = self.estop_since_ns is not None
+        if stale:
+            return StepReport(zero, False, True, estop)
+        u = self.cmd.u
+        if estop:
+            within = (self.t_ns - self.estop_since_ns) <= self.params.estop_stop_s * 1e9
+            if not (within and self.cmd.mode == "stop_estop"):
+                return StepReport(zero, False, False, True)
+        u_sat, saturated = dynamics.saturate(u, self.params.f_max)
+        return StepReport(np.asarray(u_sat, dtype=float), bool(saturated), False, estop)
+
+    def step(self) -> StepReport:
+        """Apply force() over one control period with RK4 at physics rate; advance time."""
+        rep = self.force()
+        if rep.saturated:
+            self.saturated_steps += 1
+        if rep.cmd_stale:
+            self.stale_steps += 1
+            if self.first_stale_ns is None:
+                self.first_stale_ns = self.t_ns
+        self.X, self.Xdot = dynamics.integrate(self.X, self.Xdot, rep.u_applied, 1.0 / self.params.control_hz,
+                                               self.params.substeps, self._plant)
+        self.t_ns += self.params.dt_ns
+        return rep
