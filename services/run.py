@@ -213,6 +213,7 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
         "messages": dict(sorted(watch.counts.items())),
         "rejected_messages": sum(rejected.values()) + sum(watch.bad.values()),
         "rejected_by_service": rejected,
+        "events": {svc: list(d.events) for svc, d in sorted(watch.diags.items()) if d.events},
         "exit_codes": codes,
         "failures": failures,
     }

@@ -1,5 +1,6 @@
 """Faults on the distributed stack: a killed controller, and bad bytes on cmd/wheels."""
 
+import math
 import signal
 from pathlib import Path
 
@@ -67,3 +68,24 @@ def test_bad_commands_are_rejected_counted_and_the_twin_keeps_running(run_args):
     text = (Path(args.out) / "logs" / "twin.log").read_text()
     for needle in ("malformed", "Expected `float`, got `array`", "Expected `float`, got `str`"):
         assert needle in text, f"twin log lacks the reason {needle!r}"
+
+
+def test_killed_reference_makes_the_controller_stop_the_robot_safely(run_args):
+    seen = {}
+
+    def kill_reference(stack, watch):
+        assert watch.wait_state(5_000_000_000, timeout=60)
+        stack.kill("reference", signal.SIGKILL)
+        seen["watch"] = watch
+
+    args = run_args("--scenario", "eq28", name="noref")
+    args.duration = 12.0
+    code, s = run(args, on_started=kill_reference)
+    assert code == 1 and any("reference died" in f for f in s["failures"])
+    events = " | ".join(s["events"]["controller"])
+    assert "reference source lost" in events and "track -> stop_stale_ref" in events
+    states = [seen["watch"].states[t] for t in sorted(seen["watch"].states)]
+    assert max(abs(st.Xdot[2]) for st in states) <= math.pi / 6
+    final = states[-1]
+    assert math.hypot(final.Xdot[0], final.Xdot[1]) < 0.01, "controlled stop: the robot is at rest"
+    assert not final.cmd_stale, "the controller keeps commanding (the stop), the twin's watchdog stays quiet"

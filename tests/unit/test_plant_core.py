@@ -1,0 +1,85 @@
+"""The twin's pure core: watchdog, e-stop, saturation, integration over a control period."""
+
+import numpy as np
+import pytest
+
+from services.config import ConfigError, from_mapping
+from twin.plant import PlantCore, TwinParams
+
+
+def core(**kw) -> PlantCore:
+    return PlantCore(TwinParams(**kw), np.zeros(3), np.array([0.5, 0.0, 0.0]))
+
+
+def test_fresh_command_is_applied_and_time_advances():
+    c = core()
+    c.command(0, [10.0, -5.0, 2.0])
+    rep = c.step()
+    np.testing.assert_allclose(rep.u_applied, [10.0, -5.0, 2.0])
+    assert not rep.cmd_stale and not rep.saturated
+    assert c.t_ns == 5_000_000
+
+
+def test_no_command_is_stale_and_zero_force_keeps_momentum():
+    c = core()
+    for _ in range(200):
+        rep = c.step()
+        assert rep.cmd_stale and not rep.u_applied.any()
+    np.testing.assert_allclose(c.Xdot, [0.5, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(c.X, [0.5, 0.0, 0.0], atol=1e-9)  # 1 s at 0.5 m/s
+    assert c.stale_steps == 200 and c.first_stale_ns == 0
+
+
+def test_watchdog_zeroes_force_once_the_command_is_older_than_the_deadline():
+    c = core(cmd_timeout_s=0.05)
+    c.command(0, [20.0, 20.0, 20.0])
+    applied = [c.step() for _ in range(20)]
+    fresh = [not r.cmd_stale for r in applied]
+    # ticks at 0, 5, ..., 50 ms obey (age <= 50 ms); from 55 ms the force is zero
+    assert fresh == [True] * 11 + [False] * 9
+    assert all(not r.u_applied.any() for r in applied[11:])
+    assert c.first_stale_ns == 55_000_000
+
+
+def test_saturation_is_per_wheel_and_reported():
+    c = core(f_max=100.0)
+    c.command(0, [250.0, -30.0, -400.0])
+    rep = c.step()
+    assert rep.saturated
+    np.testing.assert_allclose(rep.u_applied, [100.0, -30.0, -100.0])
+    assert c.saturated_steps == 1
+
+
+def test_estop_obeys_only_stop_commands_for_a_bounded_time_then_zero():
+    c = core(estop_stop_s=0.02)
+    c.set_estop(True)
+    c.command(0, [5.0, 5.0, 5.0], mode="track")
+    assert not c.step().u_applied.any(), "a tracking command is not obeyed under e-stop"
+    for _ in range(4):
+        c.command(c.t_ns, [5.0, 5.0, 5.0], mode="stop_estop")
+        assert c.step().u_applied.any(), "the controlled stop is obeyed at first"
+    c.command(c.t_ns, [5.0, 5.0, 5.0], mode="stop_estop")
+    rep = c.step()
+    assert rep.estop and not rep.u_applied.any(), "after estop_stop_s: zero force whatever arrives"
+    c.set_estop(True)  # latched: engaging again does not restart the grace period
+    c.command(c.t_ns, [5.0, 5.0, 5.0], mode="stop_estop")
+    assert not c.step().u_applied.any()
+    c.set_estop(False)
+    c.command(c.t_ns, [5.0, 5.0, 5.0])
+    assert c.step().u_applied.any()
+
+
+@pytest.mark.parametrize(
+    ("data", "needle"),
+    [
+        ({"load_kg": -5.0}, "load_kg"),
+        ({"physics_hz": 500.0}, "at least 1000"),
+        ({"physics_hz": 1100.0}, "whole multiple"),
+        ({"f_max": 0.0}, "f_max"),
+        ({"cmd_timeout": 0.1}, "unknown parameter cmd_timeout"),
+        ({"control_hz": "fast"}, "must be a number"),
+    ],
+)
+def test_bad_twin_params_are_config_errors(data, needle):
+    with pytest.raises(ConfigError, match=needle):
+        from_mapping(TwinParams, data)
