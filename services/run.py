@@ -174,12 +174,12 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
             time.sleep(0.05)  # let the twin's final diag sample arrive
         codes = stack.stop_all()
     wall = time.monotonic() - t_wall0
-    summary = summarize(args, spec, gains, watch, wall, codes, failures)
+    summary = summarize(args, spec, gains, watch, wall, codes, failures, out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     return (1 if failures else 0), summary
 
 
-def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures) -> dict:
+def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures, out_dir: Path) -> dict:
     met = metrics_from(watch, A_DEFAULT)
     twin_diag = watch.diags.get("twin")
     rejected = {svc: sum(d.rejected.values()) for svc, d in sorted(watch.diags.items())}
@@ -191,10 +191,11 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
         final_err = float(math.hypot(final[0] - path_end[0], final[1] - path_end[1]))
     return {
         "scenario": args.scenario,
+        "run_dir": str(out_dir),
         "clock": args.clock,
         "load_kg": args.load_kg,
         "a": A_DEFAULT,
-        "gains": {"kp": list(gains.kp), "kd": list(gains.kd), "source": gains.source},
+        "gains": {"kp": list(gains.kp), "kd": list(gains.kd), "source": args.gains, "note": gains.source},
         "reached_goal": bool(final_err is not None and final_err <= 0.3 and not failures),
         "sim_time_s": last / 1e9 if args.clock == "sim" else (last - min(watch.states)) / 1e9 if watch.states else 0.0,
         "wall_time_s": round(wall_s, 3),
@@ -249,7 +250,7 @@ def main(argv: list[str]) -> int:
     code, summary = run(args)
     print(json.dumps(summary, indent=2, sort_keys=True) if args.json else format_summary(summary))
     if not args.json:
-        print(f"  summary written to {Path(args.out or '') / 'summary.json' if args.out else 'runs/.../summary.json'}")
+        print(f"  summary written to {summary['run_dir']}/summary.json")
     return code
 
 

@@ -8,6 +8,7 @@ import sys
 import pytest
 
 from services.run import run
+from twin.batch import simulate
 
 pytestmark = pytest.mark.integration
 
@@ -15,6 +16,7 @@ pytestmark = pytest.mark.integration
 def _comparable(summary: dict) -> dict:
     s = dict(summary)
     s.pop("wall_time_s")
+    s.pop("run_dir")  # two runs, two directories
     return s
 
 
@@ -32,6 +34,12 @@ def test_eq28_completes_and_repeats(run_args, tmp_path):
     assert s1["messages"]["cmd/wheels"] == n_ticks
     assert s1["messages"]["plan/reference"] == round(68.0 * 20) + 1
     assert json.loads((tmp_path / "a" / "summary.json").read_text()) == s1
+
+    # The same cores in-process (no bus) give the same run, to rounding.
+    batch = simulate("eq28", t_end=68.0).metrics
+    assert s1["max_abs_theta_dot"] == pytest.approx(batch["max_abs_theta_dot"], rel=1e-9, abs=1e-12)
+    for axis in ("x", "y", "theta"):
+        assert s1["rmse"][axis] == pytest.approx(batch["rmse"][axis], rel=1e-6, abs=1e-12)
 
     code2, s2 = run(run_args("--scenario", "eq28", name="b"))
     assert code2 == 0
