@@ -13,6 +13,7 @@ does not depend on θ at all.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -25,6 +26,7 @@ PHYSICS_HZ = 1000
 #: Wheel angular offsets (rad) relative to θ: wheels at θ, θ + 2π/3, θ + 4π/3.
 WHEEL_OFFSETS = (0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0)
 _ALPHA = np.array(WHEEL_OFFSETS)
+_SQRT3_2 = math.sqrt(3.0) / 2.0
 
 #: Default per-wheel force limit (N). Above the peak wheel force measured with the
 #: paper's gains on eq. (28) and the eq. (13) heading step at true loads 0–75 kg
@@ -32,6 +34,10 @@ _ALPHA = np.array(WHEEL_OFFSETS)
 #: reference's instant stop at the end of eq. (28) 557 N; 750 N leaves ≈ 35 % margin so
 #: those runs never saturate. The paper gives no motor data. See twin/figures.py.
 DEFAULT_F_MAX = 750.0
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -54,9 +60,9 @@ class PlantParams:
         """Raise ValueError (one sentence) for non-physical values; return self."""
         for name in ("M", "m", "l", "I0", "r0"):
             value = getattr(self, name)
-            if not isinstance(value, int | float) or not math.isfinite(value):
+            if not _is_real(value) or not math.isfinite(value):
                 raise ValueError(f"plant parameter {name} must be a finite number, got {value!r}.")
-        if isinstance(self.f_max, bool) or not isinstance(self.f_max, int | float) or math.isnan(self.f_max):
+        if not _is_real(self.f_max) or math.isnan(self.f_max):
             raise ValueError(f"plant parameter f_max must be a number, got {self.f_max!r}.")
         if self.M <= 0:
             raise ValueError(f"robot mass M must be > 0 kg, got {self.M}.")
@@ -119,11 +125,11 @@ def saturate(u: np.ndarray, f_max: float) -> tuple[np.ndarray, bool]:
     not just its size; a controller that needs the direction preserved must scale its
     command itself before sending it.
     """
-    u = np.asarray(u, dtype=float)
-    if math.isinf(f_max):
-        return u.copy(), False
-    u_sat = np.clip(u, -f_max, f_max)
-    return u_sat, bool(np.any(np.abs(u) > f_max))
+    u = np.array(u, dtype=float)
+    f1, f2, f3 = abs(float(u[0])), abs(float(u[1])), abs(float(u[2]))
+    if max(f1, f2, f3) <= f_max:  # the common case, kept cheap for the 200 Hz loop
+        return u, False
+    return np.clip(u, -f_max, f_max), True
 
 
 def accel(X: np.ndarray, u: np.ndarray, params: PlantParams) -> np.ndarray:
@@ -134,10 +140,11 @@ def accel(X: np.ndarray, u: np.ndarray, params: PlantParams) -> np.ndarray:
 
 def _body_force(u: np.ndarray, params: PlantParams) -> tuple[float, float, float, float, float]:
     """(Fbx, Fby, torque, 1/(M+m), 1/(I0+m r0²)): B(0) u split for the fast kernel."""
-    f = [float(v) for v in u]
-    fbx = -sum(fi * math.sin(a) for fi, a in zip(f, WHEEL_OFFSETS, strict=True))
-    fby = sum(fi * math.cos(a) for fi, a in zip(f, WHEEL_OFFSETS, strict=True))
-    torque = params.l * (f[0] + f[1] + f[2])
+    f1, f2, f3 = float(u[0]), float(u[1]), float(u[2])
+    # Columns of B(0): (0, 1, l), (−√3/2, −½, l), (√3/2, −½, l).
+    fbx = _SQRT3_2 * (f3 - f2)
+    fby = f1 - 0.5 * (f2 + f3)
+    torque = params.l * (f1 + f2 + f3)
     return fbx, fby, torque, 1.0 / (params.M + params.m), 1.0 / (params.I0 + params.m * params.r0**2)
 
 

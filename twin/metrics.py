@@ -31,6 +31,7 @@ class RunMetrics:
         self._n_err = 0
         self._final_error: float | None = None
         self.max_abs_wheel_force = 0.0
+        self.t_max_abs_wheel_force: float | None = None
         self.saturated_steps = 0
         self.stale_steps = 0
         self.first_stale_t_s: float | None = None
@@ -90,7 +91,9 @@ class RunMetrics:
             self._n_err += 1
             self._final_error = math.hypot(ex, ey)
         if u is not None:
-            self.max_abs_wheel_force = max(self.max_abs_wheel_force, float(np.max(np.abs(u))))
+            f = float(np.max(np.abs(u)))
+            if self.t_max_abs_wheel_force is None or f > self.max_abs_wheel_force:
+                self.max_abs_wheel_force, self.t_max_abs_wheel_force = f, t_s
         if saturated:
             self.saturated_steps += 1
         if cmd_stale:
@@ -115,6 +118,7 @@ class RunMetrics:
             "error_samples": n,
             "final_error_m": self._final_error,
             "max_abs_wheel_force": self.max_abs_wheel_force,
+            "t_max_abs_wheel_force_s": self.t_max_abs_wheel_force,
             "saturated_steps": self.saturated_steps,
             "stale_steps": self.stale_steps,
             "first_stale_t_s": self.first_stale_t_s,

@@ -13,6 +13,7 @@ Pure numpy/math: no I/O, no bus; the controller node wraps `step`.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Literal
@@ -41,6 +42,10 @@ def wrap_angle(a):
     w = _PI - np.mod(_PI - a, _TWO_PI)
     # np.mod can round up to exactly 2π for tiny negative arguments, which would give −π.
     return np.where(w <= -_PI, w + _TWO_PI, w)
+
+
+def _is_positive_real(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) and v > 0
 
 
 def _vec3(name: str, value) -> tuple[float, float, float]:
@@ -155,7 +160,7 @@ class StopParams:
     def validate(self) -> StopParams:
         for name in ("tau_s", "acc_lin_max", "acc_ang_max"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            if not _is_positive_real(v):
                 raise ValueError(f"stop parameter {name} must be a finite number > 0, got {v!r}.")
         return self
 
@@ -229,7 +234,7 @@ class ControllerParams:
         self.nominal_plant  # noqa: B018 - builds and validates the nominal plant
         for name in ("ref_timeout_s", "state_timeout_s"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            if not _is_positive_real(v):
                 raise ValueError(f"controller {name} must be a finite number of seconds > 0, got {v!r}.")
         return self
 
@@ -398,8 +403,7 @@ def step(
     else:
         u = controlled_stop(X, Xdot, params.M0_nom, params.l, params.stop)
 
-    new = replace(
-        state,
+    new = ControllerState(  # every field changes or is carried: built directly (cheaper than replace)
         mode=mode,
         last_ref=last_ref,
         estop_latched=estop_latched,
@@ -415,6 +419,7 @@ def step(
         refs_ignored=ignored,
         stale_ref_events=stale_events,
         estop_events=estop_events,
+        stale_state_steps=state.stale_state_steps,
     )
     return new, u, mode
 
