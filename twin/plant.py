@@ -35,7 +35,10 @@ class TwinParams:
     limit (N); cmd_timeout_s: watchdog deadline on the command (s, run clock);
     estop_stop_s: how long after an e-stop controlled-stop commands are still
     obeyed (s); lockstep_timeout_s: sim clock only, wall-time bound on each
-    wait for the tick's command (s); resend_s: while waiting, the state is
+    wait for the tick's command (s): longer than the controller's own wait for
+    its reference (2 s) and the planner's for its ranges (1 s), so a fault
+    upstream is reported by the service that sees it, not mistaken for a lost
+    controller; resend_s: while waiting, the state is
     re-sent this often (s, wall) so a late-joining controller still answers.
     """
 
@@ -46,7 +49,7 @@ class TwinParams:
     f_max: float = dynamics.PlantParams().f_max
     cmd_timeout_s: float = 0.05
     estop_stop_s: float = 3.0
-    lockstep_timeout_s: float = 2.0
+    lockstep_timeout_s: float = 4.0
     resend_s: float = 0.25
 
     def validate(self) -> None:

@@ -79,13 +79,18 @@ def test_killed_reference_makes_the_controller_stop_the_robot_safely(run_args):
         seen["watch"] = watch
 
     args = run_args("--scenario", "eq28", name="noref")
-    args.duration = 12.0
+    args.duration = 30.0
     code, s = run(args, on_started=kill_reference)
     assert code == 1 and any("reference died" in f for f in s["failures"])
     events = " | ".join(s["events"]["controller"])
     assert "reference source lost" in events and "track -> stop_stale_ref" in events
-    states = [seen["watch"].states[t] for t in sorted(seen["watch"].states)]
+    watch = seen["watch"]
+    states = [watch.states[t] for t in sorted(watch.states)]
     assert max(abs(st.Xdot[2]) for st in states) <= math.pi / 6
-    final = states[-1]
-    assert math.hypot(final.Xdot[0], final.Xdot[1]) < 0.01, "controlled stop: the robot is at rest"
-    assert not final.cmd_stale, "the controller keeps commanding (the stop), the twin's watchdog stays quiet"
+    # The sim runs several times faster than real time, so the kill lands some way after 5 s:
+    # judge from the last reference that was published, not from the wall clock.
+    last_ref_s = max(watch.refs) / 1e9
+    settled = [st for st in states if st.stamp_ns / 1e9 >= last_ref_s + 0.15 + 3.0]
+    assert settled, f"the kill landed too late (last reference at {last_ref_s:.1f} s of 30 s)"
+    assert all(math.hypot(st.Xdot[0], st.Xdot[1]) < 0.01 for st in settled), "controlled stop: the robot is at rest"
+    assert not any(st.cmd_stale for st in settled), "the controller keeps commanding the stop; no watchdog trip"
