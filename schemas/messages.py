@@ -165,7 +165,9 @@ class PlantState(Message, frozen=True, kw_only=True, forbid_unknown_fields=True)
     X [m, m, rad], Xdot [m/s, m/s, rad/s]; u_applied [N] is the force
     actually applied over the step that ended at this stamp (after
     saturation, watchdog and e-stop); saturated and cmd_stale say why it
-    differs from the command.
+    differs from the command. In a world scenario, clearance [m] is the
+    distance from the footprint to the nearest obstacle or wall (negative:
+    penetration) and collision says they meet.
     """
 
     X: Vec3
@@ -175,7 +177,7 @@ class PlantState(Message, frozen=True, kw_only=True, forbid_unknown_fields=True)
     cmd_stale: bool = False
     estop: bool = False
     collision: bool = False
-    clearance: NonNegMetres | None = None
+    clearance: Metres | None = None
     source: Literal["twin", "robot", "shadow", "replay"] = "twin"
 
 

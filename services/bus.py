@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -272,18 +273,26 @@ class Node:
             setattr(self, name, pub)
         return pub
 
-    def get(self, rel: str, tp: type[T] | None = None, timeout: float = 1.0) -> list[T]:
-        """Fetch a latched value (or any queryable's answers), strictly decoded."""
+    def get(self, rel: str, tp: type[T] | None = None, timeout: float = 1.0, wait: bool = False) -> list[T]:
+        """Fetch a latched value (or any queryable's answers), strictly decoded.
+
+        wait=True retries until some answer arrives or `timeout` passes: a queryable
+        declared just before may not have reached the router yet.
+        """
         tp = tp or type_for(rel)
-        out = []
-        for reply in self.session.get(self.keys[rel], timeout=timeout):
-            if reply.ok is None:
-                continue
-            try:
-                out.append(codec.decode(tp, reply.ok.payload.to_bytes()))
-            except SchemaError as exc:
-                self.reject(rel, str(exc))
-        return out
+        deadline = time.monotonic() + timeout
+        while True:
+            out = []
+            for reply in self.session.get(self.keys[rel], timeout=max(0.01, deadline - time.monotonic())):
+                if reply.ok is None:
+                    continue
+                try:
+                    out.append(codec.decode(tp, reply.ok.payload.to_bytes()))
+                except SchemaError as exc:
+                    self.reject(rel, str(exc))
+            if out or not wait or time.monotonic() >= deadline:
+                return out
+            time.sleep(0.02)
 
     def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
         """callback(service, alive) for every `alive/<service>` token appearing or vanishing."""

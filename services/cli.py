@@ -18,6 +18,10 @@ VERBS: dict[str, tuple[str, str]] = {
     "twin": ("twin.node", "the plant twin service"),
     "controller": ("services.controller.node", "the computed-torque controller service"),
     "reference": ("services.reference.node", "the fixed reference path source"),
+    "planner": ("services.planner.node", "the obstacle-avoiding planner service (fuzzy or APF)"),
+    "ultrasonics": ("services.ultrasonics.node", "the ultrasonic rangers service (twin ray casts or serial board)"),
+    "sweep": ("services.sweep", "run many scenarios in-process (no zenoh) and tabulate the outcomes"),
+    "gains": ("services.gains.cli", "synthesise LMI gains with a checked certificate, or analyse a preset"),
     "schemas": ("schemas.cli", "export or check the JSON Schemas of the messages"),
     "fuzzy": ("services.planner.fuzzy_cli", "evaluate the fuzzy planner on one input"),
 }

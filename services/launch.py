@@ -23,6 +23,8 @@ MODULES = {
     "twin": "twin.node",
     "controller": "services.controller.node",
     "reference": "services.reference.node",
+    "planner": "services.planner.node",
+    "ultrasonics": "services.ultrasonics.node",
 }
 
 

@@ -33,6 +33,7 @@ from .errors import ConfigError
 from .launch import Stack
 
 A_DEFAULT = math.pi / 6
+REST_SPEED = 0.05  # m/s: "at rest" for arrival (twin.metrics.WorldMetrics uses the same default)
 
 
 @dataclass
@@ -48,6 +49,9 @@ class BusWatch:
     last_state_ns: int = -1
     lock: threading.Lock = field(default_factory=threading.Lock)
     cond: threading.Condition = field(default_factory=threading.Condition)
+    goal: tuple[float, float, float] | None = None  # world runs: (x, y, tolerance) to detect arrival
+    arrived: threading.Event = field(default_factory=threading.Event)
+    _ref_mode: str = "hold"
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
@@ -64,46 +68,75 @@ class BusWatch:
             return
         if isinstance(msg, PlantState):
             self.states[msg.stamp_ns] = msg  # a re-sent state has the same stamp: keep one
+            if self.goal is not None and self._ref_mode == "arrived":
+                gx, gy, tol = self.goal
+                if (math.hypot(msg.X[0] - gx, msg.X[1] - gy) <= tol
+                        and math.hypot(msg.Xdot[0], msg.Xdot[1]) < REST_SPEED):
+                    self.arrived.set()
             with self.cond:
                 self.last_state_ns = max(self.last_state_ns, msg.stamp_ns)
                 self.cond.notify_all()
         elif isinstance(msg, Reference):
             self.refs[msg.stamp_ns] = msg
+            self._ref_mode = msg.mode
         elif isinstance(msg, ServiceStatus):
-            self.diags[msg.service] = msg
+            with self.cond:
+                self.diags[msg.service] = msg
+                self.cond.notify_all()
+
+    def wait_diag(self, service: str, timeout: float) -> bool:
+        """Wait for a final ("done" or "fault") status of `service`."""
+        with self.cond:
+            return self.cond.wait_for(
+                lambda: service in self.diags and self.diags[service].state in ("done", "fault"), timeout)
 
     def wait_state(self, stamp_ns: int, timeout: float) -> bool:
         with self.cond:
             return self.cond.wait_for(lambda: self.last_state_ns >= stamp_ns, timeout)
 
 
-def metrics_from(watch: BusWatch, a: float) -> dict:
-    """Tracking metrics of a run from the recorded states and references (order-independent)."""
+def metrics_from(watch: BusWatch, a: float, scenario=None) -> tuple[dict, dict | None]:
+    """Tracking (and, for a world, navigation) metrics from the recorded states and references.
+
+    Order-independent: each state is paired with the newest reference stamped at or before
+    it, as the controller paired them. A world run is cut at the first arrival, so how long
+    the twin ran on before the supervisor stopped it does not change the result.
+    """
     from services.controller.core import RefSample, reference_at
-    from twin.metrics import RunMetrics
+    from twin.metrics import RunMetrics, WorldMetrics
 
     m = RunMetrics(a)
-    ref_stamps = np.array(sorted(watch.refs), dtype=np.int64)
+    w = WorldMetrics(scenario.goal, scenario.goal_tolerance, REST_SPEED) if scenario is not None else None
+    ref_stamps = sorted(watch.refs)
     t0 = min(watch.states) if watch.states else 0  # wall-clock stamps are epoch ns
+    j, r = 0, None
     for t in sorted(watch.states):
         s = watch.states[t]
+        while j < len(ref_stamps) and ref_stamps[j] <= t:
+            r = watch.refs[ref_stamps[j]]
+            if w is not None:
+                w.add_reference(r.Xd_dot[2], r.mode)
+            j += 1
         Xd = None
-        if len(ref_stamps):
-            i = int(np.searchsorted(ref_stamps, t, side="right")) - 1
-            if i >= 0:
-                r = watch.refs[int(ref_stamps[i])]
-                Xd, _, _ = reference_at(RefSample(r.stamp_ns, np.array(r.Xd), np.array(r.Xd_dot),
-                                                  np.array(r.Xd_ddot), r.next_ns, r.mode), t)
+        if r is not None:
+            Xd, _, _ = reference_at(RefSample(r.stamp_ns, np.array(r.Xd), np.array(r.Xd_dot),
+                                              np.array(r.Xd_ddot), r.next_ns, r.mode), t)
         m.add((t - t0) / 1e9, np.array(s.X), np.array(s.Xdot), Xd, saturated=s.saturated, cmd_stale=s.cmd_stale,
               u=np.array(s.u_applied))
-    return m.result()
+        if w is not None and w.add_state((t - t0) / 1e9, s.X, s.Xdot, s.clearance, s.collision):
+            break
+    return m.result(), (w.result() if w is not None else None)
 
 
 def parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cushion run", description="Run a scenario on the distributed stack (every service a process).")
-    p.add_argument("--scenario", default="eq28", help="eq28 | eq13-step (fixed paths of the paper)")
+    p.add_argument("--scenario", default="eq28",
+                   help="eq28 | eq13-step (fixed paths of the paper), a world (paper-sim, paper-experiment, corridor, "
+                        "doorway, clutter) or a scenario file")
+    p.add_argument("--planner", default="fuzzy", choices=["fuzzy", "apf"], help="planner for world scenarios")
     p.add_argument("--clock", choices=["sim", "wall"], default="sim", help="sim: lockstep, repeatable (default)")
-    p.add_argument("--load-kg", type=float, default=60.0, help="true user load m in kg (the controller assumes 60)")
+    p.add_argument("--load-kg", type=float,
+                   help="true user load m in kg (default: 60, or the world scenario's); the controller assumes 60")
     p.add_argument("--gains", default="paper-safe", help="paper-safe | paper-unconstrained")
     p.add_argument("--out", help="run directory (default runs/<scenario>-<gains>-<load>kg-<clock>)")
     p.add_argument("--connect", help="use this router endpoint instead of starting an embedded one")
@@ -119,7 +152,7 @@ def check_args(args: argparse.Namespace):
     from services.controller.core import GAIN_PRESETS
     from twin.catalog import UnknownScenario, resolve
 
-    if not (math.isfinite(args.load_kg) and 0 <= args.load_kg <= 200):
+    if args.load_kg is not None and not (math.isfinite(args.load_kg) and 0 <= args.load_kg <= 200):
         raise ConfigError(f"--load-kg must be between 0 and 200 kg, got {args.load_kg:g}")
     if args.gains not in GAIN_PRESETS:
         raise ConfigError(f"unknown --gains {args.gains!r} (known: {', '.join(sorted(GAIN_PRESETS))})")
@@ -131,47 +164,59 @@ def check_args(args: argparse.Namespace):
         spec = resolve(args.scenario)
     except UnknownScenario as exc:
         raise ConfigError(str(exc)) from None
-    if spec.kind != "path":
-        raise ConfigError(f"scenario {args.scenario!r} needs the planner, which this build does not run yet")
     return spec, GAIN_PRESETS[args.gains]
+
+
+def services_for(args, spec) -> list[tuple[str, list[str]]]:
+    """The services of a run (besides the twin), with their arguments, for the scenario's kind."""
+    common = ["--scenario", args.scenario, "--clock", args.clock]
+    ctl = ("controller", ["--gains", args.gains, "--clock", args.clock])
+    if spec.kind == "path":
+        return [ctl, ("reference", common)]
+    return [ctl, ("ultrasonics", common), ("planner", [*common, "--planner", args.planner])]
 
 
 def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     """Run the stack; return (exit code, summary). `on_started(stack, watch)` is a test hook."""
     spec, gains = check_args(args)
-    name = args.out or f"runs/{args.scenario}-{args.gains}-{args.load_kg:g}kg-{args.clock}"
-    out = Path(name)
+    if args.load_kg is None:
+        args.load_kg = spec.source.load_kg if spec.kind == "world" else 60.0
+    label = f"{args.scenario}-{args.planner}" if spec.kind == "world" else args.scenario
+    out = Path(args.out or f"runs/{Path(label).stem}-{args.gains}-{args.load_kg:g}kg-{args.clock}")
     out.mkdir(parents=True, exist_ok=True)
     t_wall0 = time.monotonic()
     failures: list[str] = []
     watch = BusWatch(args.robot)
+    if spec.kind == "world":
+        watch.goal = (*spec.source.goal, spec.source.goal_tolerance)
+    services = services_for(args, spec)
     with Stack(out / "logs", robot=args.robot, endpoint=args.connect) as stack:
         if args.connect is None:
             stack.start_router()
         with Node("run", args.robot, build_config(connect=[stack.endpoint])) as sup:
             sup.session.declare_subscriber(sup.keys.all, watch.on_sample)
-            common = ["--scenario", args.scenario, "--clock", args.clock]
-            stack.start("controller", ["--gains", args.gains, "--clock", args.clock])
-            stack.start("reference", common)
-            twin_args = [*common, "--load-kg", str(args.load_kg), "--wait-for", "controller,reference"]
+            for name, svc_args in services:
+                stack.start(name, svc_args)
+            twin_args = ["--scenario", args.scenario, "--clock", args.clock, "--load-kg", str(args.load_kg),
+                         "--wait-for", ",".join(n for n, _ in services)]
             if args.duration is not None:
                 twin_args += ["--duration", str(args.duration)]
             stack.start("twin", twin_args)
             if on_started is not None:
                 on_started(stack, watch)
-            code = stack.wait("twin", args.timeout)
+            code = wait_twin(stack, watch, args.timeout)
             if code is None:
                 failures.append(f"twin did not finish within {args.timeout} s")
             elif code != 0:
                 failures.append(f"twin exited with code {code}: {stack.procs['twin'].tail(3)}")
             for svc, proc in stack.procs.items():
-                if svc not in ("twin",) and not proc.alive():
+                if svc != "twin" and not proc.alive():
                     failures.append(f"{svc} died (exit {proc.popen.returncode}): {proc.tail(3)}")
-            for svc in ("controller", "reference"):
+            for svc, _ in services:
                 if stack.procs[svc].alive():
                     for st in sup.get(f"diag/{svc}", ServiceStatus, timeout=2.0):
                         watch.diags[svc] = st
-            time.sleep(0.05)  # let the twin's final diag sample arrive
+            watch.wait_diag("twin", timeout=2.0)  # the twin's last word, published as it finished
         codes = stack.stop_all()
     wall = time.monotonic() - t_wall0
     summary = summarize(args, spec, gains, watch, wall, codes, failures, out)
@@ -179,25 +224,44 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     return (1 if failures else 0), summary
 
 
+def wait_twin(stack: Stack, watch: BusWatch, timeout: float) -> int | None:
+    """Wait for the twin to finish the scenario; a world run ends when the robot has arrived."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        code = stack.wait("twin", 0.05)
+        if code is not None:
+            return code
+        if watch.arrived.is_set():
+            return stack.stop("twin")
+    return None
+
+
 def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures, out_dir: Path) -> dict:
-    met = metrics_from(watch, A_DEFAULT)
+    met, nav = metrics_from(watch, A_DEFAULT, spec.source if spec.kind == "world" else None)
     twin_diag = watch.diags.get("twin")
     rejected = {svc: sum(d.rejected.values()) for svc, d in sorted(watch.diags.items())}
-    last = max(watch.states) if watch.states else 0
-    path_end = spec.source.sample(spec.source.duration)[0]
-    final_err = None
-    if watch.states:
-        final = watch.states[last].X
-        final_err = float(math.hypot(final[0] - path_end[0], final[1] - path_end[1]))
-    return {
+    if spec.kind == "path":
+        final_err = None
+        if watch.states:
+            path_end = spec.source.sample(spec.source.duration)[0]
+            final = watch.states[max(watch.states)].X
+            final_err = float(math.hypot(final[0] - path_end[0], final[1] - path_end[1]))
+        reached = final_err is not None and final_err <= 0.3
+        sim_time = met["t_last_s"] or 0.0
+    else:
+        final_err = nav["final_goal_distance_m"]
+        reached = nav["reached_goal"]
+        sim_time = nav["arrival_t_s"] if nav["arrival_t_s"] is not None else (met["t_last_s"] or 0.0)
+    summary = {
         "scenario": args.scenario,
+        "kind": spec.kind,
         "run_dir": str(out_dir),
         "clock": args.clock,
         "load_kg": args.load_kg,
         "a": A_DEFAULT,
         "gains": {"kp": list(gains.kp), "kd": list(gains.kd), "source": args.gains, "note": gains.source},
-        "reached_goal": bool(final_err is not None and final_err <= 0.3 and not failures),
-        "sim_time_s": last / 1e9 if args.clock == "sim" else (last - min(watch.states)) / 1e9 if watch.states else 0.0,
+        "reached_goal": bool(reached and not failures),
+        "sim_time_s": sim_time,
         "wall_time_s": round(wall_s, 3),
         "max_abs_theta_dot": met["max_abs_theta_dot"],
         "theta_dot_violations": met["theta_dot_violations"],
@@ -218,6 +282,10 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
         "exit_codes": codes,
         "failures": failures,
     }
+    if nav is not None:
+        summary["planner"] = args.planner
+        summary["navigation"] = nav
+    return summary
 
 
 def _f(v, fmt: str = ".4f") -> str:
@@ -226,20 +294,27 @@ def _f(v, fmt: str = ".4f") -> str:
 
 def format_summary(s: dict) -> str:
     g = s["gains"]
+    planner = f"  planner {s['planner']}" if "planner" in s else ""
     lines = [
-        f"scenario {s['scenario']}  clock {s['clock']}  true load {s['load_kg']:g} kg  gains {g['source']}",
+        f"scenario {s['scenario']}{planner}  clock {s['clock']}  true load {s['load_kg']:g} kg  gains {g['source']}",
         f"  Kp = diag{tuple(g['kp'])}  Kd = diag{tuple(g['kd'])}",
         f"  reached goal      {'yes' if s['reached_goal'] else 'NO'}  (final error {_f(s['final_error_m'], '.3f')} m)",
         f"  sim time          {s['sim_time_s']:.2f} s in {s['wall_time_s']:.2f} s wall",
         f"  max |θ̇|           {s['max_abs_theta_dot']:.4f} rad/s  (a = {s['a']:.4f}; "
         f"{s['theta_dot_violations']} samples over a)",
         f"  RMSE              x {_f(s['rmse']['x'])} m  y {_f(s['rmse']['y'])} m  θ {_f(s['rmse']['theta'])} rad",
-        f"  saturated steps   {s['saturated_steps']}",
+        f"  saturated steps   {s['saturated_steps']}  (peak wheel force {s['max_abs_wheel_force']:.1f} N)",
         f"  command stale     {s['cmd_stale']['stale_steps']} steps"
         + (f" (first at t = {s['cmd_stale']['first_stale_t_s']:.3f} s)" if s["cmd_stale"]["stale_steps"] else ""),
         f"  rejected messages {s['rejected_messages']}",
         "  messages          " + ", ".join(f"{k} {v}" for k, v in s["messages"].items()),
     ]
+    nav = s.get("navigation")
+    if nav:
+        lines[3:3] = [
+            f"  navigation        path {nav['path_length_m']:.2f} m, {nav['collisions']} collisions, "
+            f"min clearance {_f(nav['min_clearance_m'], '.3f')} m, max |θ̇_d| {nav['max_abs_theta_d_dot']:.4f} rad/s",
+        ]
     for f in s["failures"]:
         lines.append(f"  FAILURE: {f}")
     return "\n".join(lines)

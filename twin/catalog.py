@@ -72,3 +72,14 @@ def resolve(name: str) -> ScenarioSpec:
 def _t3(v) -> tuple[float, float, float]:
     a, b, c = (float(x) for x in v)
     return (a, b, c)
+
+
+def rangers_for(scenario):
+    """The ranger array a world scenario is sensed with (the twin's sonars and the batch sim alike).
+
+    The paper's three sonars (left +45°, front 0°, right −45°, 30° cones, 4 m),
+    with the scenario's range noise (m, 1σ).
+    """
+    from .ultrasonic import RangerArray
+
+    return RangerArray.default(noise_std=float(scenario.sensor_noise))

@@ -123,3 +123,66 @@ class RunMetrics:
             "stale_steps": self.stale_steps,
             "first_stale_t_s": self.first_stale_t_s,
         }
+
+
+class WorldMetrics:
+    """Navigation metrics of a world run, on top of RunMetrics: arrival, path, collisions, clearance, θ̇_d.
+
+    Feed `add_state(t_s, X, Xdot, clearance, collision)` per plant state and
+    `add_reference(theta_d_dot, mode)` per reference; `result()` merges with
+    the RunMetrics result given. A collision event is a maximal run of ticks
+    in collision. Arrival: the first state within `goal_tolerance` of the goal,
+    moving slower than `rest_speed`, after the planner said "arrived".
+    """
+
+    def __init__(self, goal: tuple[float, float], goal_tolerance: float, rest_speed: float = 0.05):
+        self.goal, self.tol, self.rest = (float(goal[0]), float(goal[1])), float(goal_tolerance), float(rest_speed)
+        self.path_length_m = 0.0
+        self.collision_ticks = 0
+        self.collision_events = 0
+        self.min_clearance_m: float | None = None
+        self.max_abs_theta_d_dot = 0.0
+        self.planner_arrived = False
+        self.arrival_t_s: float | None = None
+        self._last_xy: tuple[float, float] | None = None
+        self._in_collision = False
+        self.final_goal_distance_m: float | None = None
+
+    def add_reference(self, theta_d_dot: float, mode: str) -> None:
+        self.max_abs_theta_d_dot = max(self.max_abs_theta_d_dot, abs(float(theta_d_dot)))
+        if mode == "arrived":
+            self.planner_arrived = True
+
+    def add_state(self, t_s: float, X, Xdot, clearance: float | None, collision: bool) -> bool:
+        """Add one state; True once the robot has arrived (the run may end here)."""
+        x, y = float(X[0]), float(X[1])
+        if self._last_xy is not None:
+            self.path_length_m += math.hypot(x - self._last_xy[0], y - self._last_xy[1])
+        self._last_xy = (x, y)
+        if clearance is not None:
+            c = float(clearance)
+            self.min_clearance_m = c if self.min_clearance_m is None else min(self.min_clearance_m, c)
+        if collision:
+            self.collision_ticks += 1
+            if not self._in_collision:
+                self.collision_events += 1
+        self._in_collision = bool(collision)
+        d = math.hypot(x - self.goal[0], y - self.goal[1])
+        self.final_goal_distance_m = d
+        if (self.arrival_t_s is None and self.planner_arrived and d <= self.tol
+                and math.hypot(float(Xdot[0]), float(Xdot[1])) < self.rest):
+            self.arrival_t_s = float(t_s)
+        return self.arrival_t_s is not None
+
+    def result(self) -> dict:
+        return {
+            "reached_goal": self.arrival_t_s is not None and self.collision_ticks == 0,
+            "arrived": self.arrival_t_s is not None,
+            "arrival_t_s": self.arrival_t_s,
+            "final_goal_distance_m": self.final_goal_distance_m,
+            "path_length_m": self.path_length_m,
+            "collision_ticks": self.collision_ticks,
+            "collisions": self.collision_events,
+            "min_clearance_m": self.min_clearance_m,
+            "max_abs_theta_d_dot": self.max_abs_theta_d_dot,
+        }

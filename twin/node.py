@@ -22,15 +22,16 @@ import numpy as np
 
 from schemas import EStop, PlantState, WheelForces
 
-from .catalog import resolve
+from .catalog import UnknownScenario, resolve
 from .plant import PlantCore, TwinParams
 
 SERVICE = "twin"
 
 
 class TwinNode:
-    def __init__(self, node, core: PlantCore, clock: str, t_end_ns: int, commander: str = "controller"):
+    def __init__(self, node, core: PlantCore, clock: str, t_end_ns: int, commander: str = "controller", world=None):
         self.node, self.core, self.clock, self.t_end_ns = node, core, clock, t_end_ns
+        self.world = world
         self.commander = commander
         self.cond = threading.Condition()
         self.cmds: dict[int, WheelForces] = {}
@@ -72,12 +73,16 @@ class TwinNode:
     # -- main loop -----------------------------------------------------------------------
     def publish_state(self) -> None:
         c, rep = self.core, self.report
+        clearance, collision = None, False
+        if self.world is not None:
+            clearance = float(self.world.clearance(float(c.X[0]), float(c.X[1])))
+            collision = clearance <= 0.0
         self.pub.put(PlantState(
             stamp_ns=c.t_ns, X=tuple(map(float, c.X)), Xdot=tuple(map(float, c.Xdot)),
             u_applied=tuple(map(float, rep.u_applied)) if rep else (0.0, 0.0, 0.0),
             saturated=bool(rep.saturated) if rep else False,
             cmd_stale=bool(rep.cmd_stale) if rep else False,
-            estop=c.estop_since_ns is not None, source="twin"))
+            estop=c.estop_since_ns is not None, collision=collision, clearance=clearance, source="twin"))
 
     def wait_command(self, stop: threading.Event) -> WheelForces | None:
         """Sim clock: the command stamped for this tick, waiting (bounded) unless the source is lost."""
@@ -161,8 +166,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--commander", default="controller", help="service whose commands the twin waits for (sim)")
     p.add_argument("--start-timeout", type=float, default=30.0, help="bound on waiting for --wait-for (s)")
     args = p.parse_args(argv)
-    params = load_params(TwinParams, args.params, {"load_kg": args.load_kg})
-    scenario = resolve(args.scenario)
+    try:
+        scenario = resolve(args.scenario)
+    except UnknownScenario as exc:
+        raise ConfigError(str(exc)) from None
+    load = args.load_kg if args.load_kg is not None else (scenario.source.load_kg if scenario.kind == "world" else None)
+    params = load_params(TwinParams, args.params, {"load_kg": load})
     X0, Xdot0 = scenario.X0, scenario.Xdot0
     duration = args.duration if args.duration is not None else scenario.duration_s
     if not (duration > 0):
@@ -171,7 +180,8 @@ def main(argv: list[str]) -> int:
     stop = stop_event()
     core = PlantCore(params, np.asarray(X0), np.asarray(Xdot0))
     with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
-        twin = TwinNode(node, core, args.clock, round(duration * 1e9), args.commander)
+        world = scenario.source.world() if scenario.kind == "world" else None
+        twin = TwinNode(node, core, args.clock, round(duration * 1e9), args.commander, world)
         node.ready()
         want = [s for s in args.wait_for.split(",") if s]
         missing = wait_alive(node, want, args.start_timeout, stop)

@@ -28,9 +28,10 @@ def test_latched_value_reaches_a_late_joiner(router):
         sent = a.latch("control/gains", Gains(stamp_ns=1, kp=(-1.0, -2.0, -3.0), kd=(-1.0, -1.0, -1.0), a=0.5))
         a.latch("safety/estop", EStop(stamp_ns=2, engaged=True, reason="test", source="user"))
         with node("late", router) as b:
-            got = b.get("control/gains", timeout=2.0)
+            got = b.get("control/gains", timeout=5.0, wait=True)
             assert got == [sent]
-            assert b.get("safety/estop", timeout=2.0)[0].engaged is True
+            assert b.get("safety/estop", timeout=5.0, wait=True)[0].engaged is True
+            assert b.get("plan/goal", timeout=0.3, wait=True) == [], "nothing latched there: no answer"
 
 
 def test_liveliness_tokens_appear_and_vanish(router):

@@ -1,0 +1,167 @@
+"""Planner node: `sense/ranges` + pose (`state/plant`) + `plan/goal` -> `plan/reference` at 20 Hz.
+
+The algorithm is the planner core (fuzzy or APF, services/planner/select.py).
+The node runs on the plant's clock: at every tick on its 50 ms grid it takes
+the ranges stamped for that tick (in sim lockstep it waits for them,
+bounded), calls the core and publishes the reference promising the next grid
+tick. Ranges older than `--ranges-timeout` are stale: the core is given no
+ranges and brings the reference to rest (mode "stop"), so the controller
+stops the robot. The goal comes from the scenario unless a `plan/goal`
+message (latched) replaces it.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+
+from schemas import Goal, PlantState, Ranges, Reference
+
+from .select import PLANNERS, Planner
+
+SERVICE = "planner"
+
+
+class PlannerNode:
+    def __init__(self, node, planner: Planner, goal, clock: str, period_s: float, ranges_timeout_s: float,
+                 lockstep_timeout_s: float):
+        self.node, self.planner, self.goal, self.clock = node, planner, goal, clock
+        self.period_ns = round(period_s * 1e9)
+        self.ranges_timeout_ns = round(ranges_timeout_s * 1e9)
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self.cond = threading.Condition()
+        self.ranges: Ranges | None = None
+        self.ranges_lost = False
+        self.stale = False
+        self.t0: int | None = None
+        self.last: int | None = None
+        self.states: queue.Queue[PlantState] = queue.Queue()
+        self.pub = node.publisher("plan/reference")
+        node.subscribe("state/plant", self.states.put)
+        node.subscribe("sense/ranges", self.on_ranges)
+        node.subscribe("plan/goal", self.on_goal)
+
+    def on_ranges(self, msg: Ranges) -> None:
+        with self.cond:
+            if self.ranges is None or msg.stamp_ns > self.ranges.stamp_ns:
+                self.ranges = msg
+            self.cond.notify_all()
+
+    def on_goal(self, msg: Goal) -> None:
+        with self.cond:
+            self.goal = (msg.x, msg.y, msg.tolerance)
+        self.node.event(f"goal ({msg.x:.2f}, {msg.y:.2f}) ± {msg.tolerance:.2f} m", 20)
+
+    def ranges_for(self, t: int) -> Ranges | None:
+        """The newest ranges; in sim lockstep first wait (bounded) for those stamped t."""
+        with self.cond:
+            if self.clock == "sim" and not self.ranges_lost:
+                ok = self.cond.wait_for(lambda: self.ranges is not None and self.ranges.stamp_ns >= t,
+                                        timeout=self.lockstep_timeout_s)
+                if not ok:
+                    self.ranges_lost = True
+                    self.node.stale_events += 1
+                    self.node.event(f"no ranges for t={t / 1e9:.3f} s within {self.lockstep_timeout_s} s (wall): "
+                                    "ultrasonics lost")
+            elif self.ranges_lost and self.ranges is not None and self.ranges.stamp_ns >= t:
+                self.ranges_lost = False
+                self.node.event(f"ranges resumed at t={t / 1e9:.3f} s")
+            return self.ranges
+
+    def answer(self, st: PlantState) -> None:
+        t = st.stamp_ns
+        if self.t0 is None:
+            self.t0 = t
+        if (t - self.t0) % self.period_ns or t == self.last:
+            return
+        self.last = t
+        r = self.ranges_for(t)
+        fresh = r is not None and 0 <= t - r.stamp_ns <= self.ranges_timeout_ns
+        if fresh == self.stale:
+            self.stale = not fresh
+            self.node.event(f"ranges {'stale' if self.stale else 'fresh again'} at t={t / 1e9:.3f} s"
+                            + (": stopping the robot" if self.stale else ""))
+            self.node.stale_events += self.stale
+        with self.cond:
+            goal = self.goal
+        out = self.planner.step((t - self.t0) / 1e9, st.X, (r.d_left, r.d_front, r.d_right) if fresh else None, goal)
+        self.pub.put(Reference(stamp_ns=t, Xd=tuple(map(float, out.Xd)), Xd_dot=tuple(map(float, out.Xd_dot)),
+                               Xd_ddot=tuple(map(float, out.Xd_ddot)), mode=out.mode, next_ns=t + self.period_ns,
+                               source=f"planner:{self.planner.name}"))
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                st = self.states.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self.answer(st)
+
+
+def main(argv: list[str]) -> int:
+    from services.bus import Node
+    from services.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.errors import ConfigError
+    from twin.catalog import UnknownScenario, resolve
+
+    p = service_parser("cushion planner", "Obstacle-avoiding planner (fuzzy, Sec. III; or the APF baseline).")
+    p.add_argument("--planner", choices=PLANNERS, default="fuzzy")
+    p.add_argument("--scenario", help="take the goal (and speed) from this world scenario")
+    p.add_argument("--goal", help="x,y[,tolerance] in m (overrides the scenario's)")
+    p.add_argument("--clock", choices=["sim", "wall"], default="sim")
+    p.add_argument("--period", type=float, default=0.05, help="reference period (s), default 0.05 (20 Hz)")
+    p.add_argument("--ranges-timeout", type=float, default=0.25, help="ranges older than this are stale (s)")
+    p.add_argument("--lockstep-timeout", type=float, default=1.0,
+                   help="sim: wall bound on waiting for ranges (s); shorter than the controller's wait")
+    args = p.parse_args(argv)
+    goal = None
+    overrides = {}
+    if args.scenario:
+        try:
+            spec = resolve(args.scenario)
+        except UnknownScenario as exc:
+            raise ConfigError(str(exc)) from None
+        if spec.kind != "world":
+            raise ConfigError(f"scenario {args.scenario!r} is a fixed path; the planner needs a world")
+        sc = spec.source
+        goal = (sc.goal[0], sc.goal[1], sc.goal_tolerance)
+        overrides["speed"] = sc.speed
+    if args.goal:
+        try:
+            vals = [float(v) for v in args.goal.split(",")]
+        except ValueError:
+            raise ConfigError(f"--goal expects x,y[,tolerance], got {args.goal!r}") from None
+        if len(vals) not in (2, 3) or (len(vals) == 3 and not vals[2] > 0):
+            raise ConfigError(f"--goal expects x,y[,tolerance>0], got {args.goal!r}")
+        goal = (vals[0], vals[1], vals[2] if len(vals) == 3 else 0.3)
+    for name, v in (("--period", args.period), ("--ranges-timeout", args.ranges_timeout),
+                    ("--lockstep-timeout", args.lockstep_timeout)):
+        if not (v > 0):
+            raise ConfigError(f"{name} must be positive, got {v:g}")
+    if args.planner == "fuzzy":
+        from .core import PlannerParams
+
+        params = load_params(PlannerParams, args.params, overrides)
+    else:
+        from .apf import ApfParams
+
+        params = load_params(ApfParams, args.params, {})
+    try:
+        planner = Planner(args.planner, params)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    log = setup_logging(SERVICE, args.log_level)
+    stop = stop_event()
+    with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
+        pn = PlannerNode(node, planner, goal, args.clock, args.period, args.ranges_timeout, args.lockstep_timeout)
+        for g in node.get("plan/goal", timeout=0.5):  # a latched goal outranks the scenario's
+            pn.on_goal(g)
+        node.ready()
+        pn.run(stop)
+    return 0
+
+
+if __name__ == "__main__":
+    from services.config import service_main
+
+    service_main(main)

@@ -1,0 +1,129 @@
+"""Ultrasonics node: publishes `sense/ranges` (d_left, d_front, d_right) at 20 Hz.
+
+Two sources behind the same output, chosen by `--source`:
+
+- `twin`: ray casts against the scenario's world (twin/ultrasonic.py) at the
+  pose of `state/plant`, on the plant's clock: a reading at every tick on
+  the 50 ms grid, so in sim lockstep it is repeatable. Noise is drawn from
+  one generator seeded by the scenario, in reading order.
+- `serial`: the robot's sensor board over a serial line (CRNG protocol,
+  services/ultrasonics/serial_protocol.py), stamped on the wall clock; bad
+  lines are counted as rejected, a lost port is a fault in the diagnostics.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from schemas import PlantState, Ranges
+
+SERVICE = "ultrasonics"
+
+
+class TwinRangers:
+    """Sim/wall twin source: one reading per tick on the ranger grid, at the plant's pose."""
+
+    def __init__(self, node, world, rangers, seed: int, period_s: float):
+        self.node, self.world, self.rangers = node, world, rangers
+        self.rng = np.random.default_rng(seed)
+        self.period_ns = round(period_s * 1e9)
+        self.t0: int | None = None
+        self.last: int | None = None
+        self.lock = threading.Lock()
+        self.pub = node.publisher("sense/ranges")
+        node.subscribe("state/plant", self.on_state)
+
+    def on_state(self, st: PlantState) -> None:
+        with self.lock:
+            if self.t0 is None:
+                self.t0 = st.stamp_ns
+            t = st.stamp_ns
+            if (t - self.t0) % self.period_ns or t == self.last:
+                return  # off the grid, or a re-sent state already answered
+            self.last = t
+            x, y, th = st.X
+            r = self.rangers.measure(self.world, x, y, th, self.rng)
+            self.pub.put(Ranges(stamp_ns=t, d_left=r.d_left, d_front=r.d_front, d_right=r.d_right,
+                                max_range=r.max_range, dropouts=r.dropouts))
+
+
+def serial_loop(node, port: str, baud: int, stop: threading.Event) -> int:
+    """Read the sensor board until stopped; a lost port is reported and ends the service with 1."""
+    import serial
+
+    from .serial_protocol import SerialRangerSource
+
+    pub = node.publisher("sense/ranges")
+    try:
+        src = SerialRangerSource(port, baud, timeout=0.1)
+    except (serial.SerialException, OSError) as exc:
+        node.state = "fault"
+        node.event(f"cannot open serial port {port}: {exc}")
+        return 1
+    with src:
+        rejected = 0
+        while not stop.is_set():
+            try:
+                r = src.read()
+            except (serial.SerialException, OSError) as exc:
+                node.state = "fault"
+                node.event(f"serial port {port} lost: {exc}")
+                return 1
+            if src.rejected > rejected:
+                node.reject("serial", src.last_error)
+                rejected = src.rejected
+            if r is None:
+                continue
+            pub.put(Ranges(stamp_ns=time.time_ns(), d_left=r.d_left, d_front=r.d_front, d_right=r.d_right,
+                           max_range=r.max_range, dropouts=r.dropouts))
+            node.extra.update(missed_frames=src.missed, resyncs=src.resyncs)
+    return 0
+
+
+def main(argv: list[str]) -> int:
+    from services.bus import Node
+    from services.config import service_parser, setup_logging, stop_event, zenoh_config
+    from services.errors import ConfigError
+    from twin.catalog import UnknownScenario, rangers_for, resolve
+
+    p = service_parser("cushion ultrasonics", "Ultrasonic rangers: twin ray casts or the robot's serial board.")
+    p.add_argument("--source", choices=["twin", "serial"], default="twin")
+    p.add_argument("--scenario", default="paper-sim", help="twin source: the world to sense")
+    p.add_argument("--clock", choices=["sim", "wall"], default="sim", help="(the twin source follows the plant)")
+    p.add_argument("--rate", type=float, default=20.0, help="readings per second (Hz), default 20")
+    p.add_argument("--port", help="serial source: device or pyserial URL, e.g. /dev/ttyUSB0")
+    p.add_argument("--baud", type=int, default=115200)
+    args = p.parse_args(argv)
+    if not (0 < args.rate <= 200):
+        raise ConfigError(f"--rate must be in (0, 200] Hz, got {args.rate:g}")
+    world = rangers = None
+    seed = 0
+    if args.source == "twin":
+        try:
+            spec = resolve(args.scenario)
+        except UnknownScenario as exc:
+            raise ConfigError(str(exc)) from None
+        if spec.kind != "world":
+            raise ConfigError(f"scenario {args.scenario!r} has no world to sense")
+        world, rangers, seed = spec.source.world(), rangers_for(spec.source), spec.source.seed
+    elif not args.port:
+        raise ConfigError("--source serial needs --port")
+    log = setup_logging(SERVICE, args.log_level)
+    stop = stop_event()
+    with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
+        if args.source == "twin":
+            TwinRangers(node, world, rangers, seed, 1.0 / args.rate)
+            node.ready()
+            stop.wait()
+            return 0
+        node.ready()
+        return serial_loop(node, args.port, args.baud, stop)
+
+
+if __name__ == "__main__":
+    from services.config import service_main
+
+    service_main(main)
