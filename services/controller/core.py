@@ -330,6 +330,58 @@ class ControllerState:
     stale_ref_events: int = 0
     estop_events: int = 0
     stale_state_steps: int = 0
+    gains: Gains | None = None
+    gains_from: Gains | None = None
+    blend_t0_ns: int = 0
+    blend_ns: int = 0
+    gain_switches: int = 0
+
+
+def effective_gains(state: ControllerState, t_ns: int, params: ControllerParams) -> Gains:
+    """The gains in force at t_ns: during a switch, a linear blend from the old to the new set.
+
+    Why a blend: switching Kp, Kd at once steps the force by B⁻¹M0 (ΔKp e1 + ΔKd e2), a bump
+    the user feels whenever the tracking error is not zero. Blending over T makes that a ramp:
+    between two ticks dt apart the gain term moves by at most
+    ‖B⁻¹M0‖∞ (|ΔKp|·|e1| + |ΔKd|·|e2|) dt/T (per wheel, N), on top of the ordinary change of
+    the tracking force (`gain_bump_bound` gives that figure).
+    """
+    new = state.gains or params.gains
+    if state.gains_from is None or state.blend_ns <= 0 or t_ns >= state.blend_t0_ns + state.blend_ns:
+        return new
+    w = min(1.0, max(0.0, (int(t_ns) - state.blend_t0_ns) / state.blend_ns))
+    old = state.gains_from
+    kp = tuple(float(o + w * (n - o)) for o, n in zip(old.kp, new.kp, strict=True))
+    kd = tuple(float(o + w * (n - o)) for o, n in zip(old.kd, new.kd, strict=True))
+    return Gains(kp=kp, kd=kd, source=f"blend {w:.2f} of {new.source}")
+
+
+def switch_gains(state: ControllerState, new: Gains, t_ns: int, params: ControllerParams,
+                 blend_s: float = 0.5) -> ControllerState:
+    """Adopt `new` gains from t_ns, blended from the gains in force over `blend_s` seconds."""
+    new.validate()
+    if not (math.isfinite(blend_s) and blend_s >= 0):
+        raise ValueError(f"gain blend time must be a finite number of seconds >= 0, got {blend_s!r}.")
+    current = effective_gains(state, t_ns, params)
+    return replace(state, gains=new, gains_from=current, blend_t0_ns=int(t_ns), blend_ns=int(round(blend_s * 1e9)),
+                   gain_switches=state.gain_switches + 1)
+
+
+def gain_bump_bound(old: Gains, new: Gains, e1, e2, M0_nom, l: float, dt_s: float, blend_s: float) -> float:
+    """Bound (N, per wheel) on the per-tick force change a blended switch adds, for errors e1, e2.
+
+    The gain term's generalised force moves by F = M0 (ΔKp e1 + ΔKd e2)·dt/T per tick; wheel i
+    gets u_i = (2/3)(−sin φ_i F_x + cos φ_i F_y) + F_θ/(3l) (B⁻¹ = Bᵀ diag(2/3, 2/3, 1/(3l²))),
+    so |u_i| ≤ (2/3)·hypot(F_x, F_y) + |F_θ|/(3l) for every θ.
+    """
+    m = np.diag(np.asarray(M0_nom, dtype=float))
+    dkp = np.abs(np.asarray(new.kp) - np.asarray(old.kp))
+    dkd = np.abs(np.asarray(new.kd) - np.asarray(old.kd))
+    e1 = np.abs(np.asarray(e1, dtype=float))
+    e2 = np.abs(np.asarray(e2, dtype=float))
+    dacc = dkp * e1 + dkd * e2
+    frac = dt_s / blend_s if blend_s > 0 else 1.0
+    return float((2.0 / 3.0) * math.hypot(m[0] * dacc[0], m[1] * dacc[1]) + m[2] * dacc[2] / (3.0 * l)) * frac
 
 
 def reset_estop(state: ControllerState) -> ControllerState:
@@ -399,7 +451,8 @@ def step(
 
     if mode == "track":
         Xd, Xd_dot, Xd_ddot = reference_at(last_ref, t_ns)
-        u = computed_torque(X, Xdot, Xd, Xd_dot, Xd_ddot, params.gains, params.M0_nom, params.l)
+        u = computed_torque(X, Xdot, Xd, Xd_dot, Xd_ddot, effective_gains(state, t_ns, params), params.M0_nom,
+                            params.l)
     else:
         u = controlled_stop(X, Xdot, params.M0_nom, params.l, params.stop)
 
@@ -420,6 +473,11 @@ def step(
         stale_ref_events=stale_events,
         estop_events=estop_events,
         stale_state_steps=state.stale_state_steps,
+        gains=state.gains,
+        gains_from=state.gains_from,
+        blend_t0_ns=state.blend_t0_ns,
+        blend_ns=state.blend_ns,
+        gain_switches=state.gain_switches,
     )
     return new, u, mode
 

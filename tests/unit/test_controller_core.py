@@ -318,3 +318,34 @@ def test_wheel_forces_direction_uses_corrected_B():
     u = controlled_stop(X, V, p.M0(), p.l, StopParams())
     np.testing.assert_allclose(B(X[2], p.l) @ u / np.diag(p.M0()), controlled_stop_accel(V, StopParams()),
                                rtol=1e-12, atol=1e-12)
+
+
+def test_gain_switch_is_bumpless_within_the_stated_bound():
+    """Switching paper-safe -> paper-unconstrained mid-tracking ramps the force; no step beyond the bound."""
+    from services.controller import core as c
+
+    params = c.ControllerParams()
+    new = c.PAPER_UNCONSTRAINED
+    ref = c.RefSample(0, np.zeros(3), np.array([0.5, 0.0, 0.0]), np.zeros(3), next_ns=10**12)
+    X, Xdot = np.array([0.05, -0.03, 0.02]), np.array([0.45, 0.02, -0.01])  # a tracking error
+    dt_ns, blend_s = 5_000_000, 0.5
+    st = c.ControllerState()
+    st, u_prev, _ = c.step(st, 0, X, Xdot, ref, False, params)
+    st = c.switch_gains(st, new, 0, params, blend_s=blend_s)
+    Xd, Xd_dot, _ = c.reference_at(ref, 0)
+    e1, e2 = X - Xd, Xdot - Xd_dot
+    bound = c.gain_bump_bound(params.gains, new, e1, e2, params.M0_nom, params.l, dt_ns / 1e9, blend_s)
+    steps = []
+    for k in range(1, 150):
+        # Hold the state fixed so only the gains change: every force change is the blend's.
+        ref_k = c.RefSample(k * dt_ns, Xd + Xd_dot * k * dt_ns / 1e9, Xd_dot, np.zeros(3), next_ns=10**12)
+        X_k = X + Xd_dot * k * dt_ns / 1e9
+        st, u, _ = c.step(st, k * dt_ns, X_k, Xdot, ref_k, False, params)
+        steps.append(float(np.max(np.abs(u - u_prev))))
+        u_prev = u
+    assert max(steps) <= bound * (1 + 1e-9)
+    assert steps[-1] == pytest.approx(0.0, abs=1e-9), "after the blend the new gains hold"
+    np.testing.assert_allclose(c.effective_gains(st, 149 * dt_ns, params).kp, new.kp)
+    # Without the blend the same switch is one step of blend_s/dt times the bound.
+    hard = c.gain_bump_bound(params.gains, new, e1, e2, params.M0_nom, params.l, 1.0, 1.0)
+    assert hard > 50 * bound
