@@ -20,7 +20,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from schemas import EStop, PlantState, Reference, WheelForces
+from schemas import EStop, Gains, PlantState, Reference, WheelForces
 
 from . import core
 
@@ -32,8 +32,11 @@ def ref_sample(msg: Reference) -> core.RefSample:
 
 
 class ControllerNode:
-    def __init__(self, node, params: core.ControllerParams, clock: str, lockstep_timeout_s: float):
+    def __init__(self, node, params: core.ControllerParams, clock: str, lockstep_timeout_s: float,
+                 blend_s: float = 0.5, follow_gains: bool = True):
         self.node, self.params, self.clock = node, params, clock
+        self.blend_s = blend_s
+        self.pending_gains: Gains | None = None
         self.lockstep_timeout_s = lockstep_timeout_s
         self.state = core.ControllerState()
         self.states: queue.Queue[PlantState] = queue.Queue()
@@ -46,6 +49,25 @@ class ControllerNode:
         node.subscribe("state/plant", self.states.put)
         node.subscribe("plan/reference", self.on_ref)
         node.subscribe("safety/estop", self.on_estop)
+        if follow_gains:
+            node.subscribe("control/gains", self.on_gains)
+
+    def on_gains(self, msg: Gains) -> None:
+        with self.cond:
+            self.pending_gains = msg
+
+    def adopt(self, msg: Gains, t_ns: int) -> None:
+        """Switch to published gains, blended over blend_s (bumpless); refuse gains that do not validate."""
+        try:
+            g = core.Gains(kp=msg.kp, kd=msg.kd, source=msg.source)
+            self.state = core.switch_gains(self.state, g, t_ns, self.params, self.blend_s)
+        except ValueError as exc:
+            self.node.reject("control/gains", f"gains refused: {exc}")
+            return
+        bound = "none" if msg.certified_bound is None else f"{msg.certified_bound:.3f} rad/s"
+        self.node.event(f"gains from {msg.source} at t={t_ns / 1e9:.3f} s: Kp={msg.kp} Kd={msg.kd} "
+                        f"(certified |θ̇| ≤ {bound}, {msg.status})", logging.INFO)
+        self.node.extra["gain_switches"] = self.state.gain_switches
 
     def on_ref(self, msg: Reference) -> None:
         sample = ref_sample(msg)
@@ -89,6 +111,9 @@ class ControllerNode:
         ref = self.reference_for(t)
         with self.cond:
             estop = self.estop
+            pending, self.pending_gains = self.pending_gains, None
+        if pending is not None:
+            self.adopt(pending, t)
         prev = self.state.mode
         self.state, u, mode = core.step(self.state, t, np.array(st.X), np.array(st.Xdot), ref, estop, self.params)
         self.publish(t, u, mode, prev)
@@ -124,22 +149,42 @@ def main(argv: list[str]) -> int:
     from services.errors import ConfigError
 
     p = service_parser("cushion controller", "Computed-torque controller, eq. (6) of Sun & Yu.")
-    p.add_argument("--gains", help="gain preset: " + ", ".join(core.GAIN_PRESETS))
+    p.add_argument("--gains", help="gain preset (" + ", ".join(core.GAIN_PRESETS) + ") or `lmi`: wait for the "
+                   "gain manager's latched control/gains and follow its updates")
+    p.add_argument("--gains-timeout", type=float, default=60.0, help="lmi: bound on waiting for the first gains (s)")
+    p.add_argument("--blend", type=float, default=0.5, help="gain switch blend time (s), bumpless transfer")
     p.add_argument("--m-nom", type=float, help="load the controller assumes (kg), default 60")
     p.add_argument("--clock", choices=["sim", "wall"], default="sim")
     p.add_argument("--lockstep-timeout", type=float, default=2.0, help="sim: wall bound on waiting for a reference (s)")
     args = p.parse_args(argv)
     params = load_params(core.ControllerParams, args.params, {"m_nom": args.m_nom})
-    if args.gains is not None:
+    if args.gains is not None and args.gains != "lmi":
         if args.gains not in core.GAIN_PRESETS:
-            raise ConfigError(f"unknown gain preset {args.gains!r} (known: {', '.join(core.GAIN_PRESETS)})")
+            raise ConfigError(f"unknown gain preset {args.gains!r} (known: {', '.join(core.GAIN_PRESETS)}, lmi)")
         params = replace(params, gains=core.GAIN_PRESETS[args.gains])
+    if not (0 <= args.blend <= 10):
+        raise ConfigError(f"--blend must be in [0, 10] s, got {args.blend:g}")
     if not (args.lockstep_timeout > 0):
         raise ConfigError("--lockstep-timeout must be positive")
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
     with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
-        ctl = ControllerNode(node, params, args.clock, args.lockstep_timeout)
+        lmi = args.gains == "lmi"
+        ctl = ControllerNode(node, params, args.clock, args.lockstep_timeout, args.blend, follow_gains=lmi)
+        if lmi:
+            first = node.get("control/gains", timeout=args.gains_timeout, wait=True)
+            if not first:
+                node.state = "fault"
+                node.event(f"no gains on control/gains within {args.gains_timeout} s: not starting")
+                return 1
+            g = first[-1]
+            try:
+                params = replace(params, gains=core.Gains(kp=g.kp, kd=g.kd, source=g.source).validate())
+            except ValueError as exc:
+                raise ConfigError(f"latched gains refused: {exc}") from None
+            ctl.params = params
+            ctl.pending_gains = None  # the latched value is the starting set, not a switch
+            node.event(f"starting with gains from {g.source}: certified |θ̇| ≤ {g.certified_bound}", logging.INFO)
         node.ready()
         log.info("gains %s: Kp=%s Kd=%s, m_nom=%.1f kg", args.gains or "config", params.gains.kp, params.gains.kd,
                  params.m_nom)
