@@ -25,6 +25,7 @@ MODULES = {
     "reference": "services.reference.node",
     "planner": "services.planner.node",
     "ultrasonics": "services.ultrasonics.node",
+    "gains": "services.gains.node",
 }
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from schemas import PlantState, Reference, SchemaError, ServiceStatus, codec, relative, type_for
+from schemas import Gains, Load, PlantState, Reference, SchemaError, ServiceStatus, codec, relative, type_for
 
 from .bus import Node, build_config
 from .config import _Parser
@@ -46,6 +46,7 @@ class BusWatch:
     states: dict[int, PlantState] = field(default_factory=dict)
     refs: dict[int, Reference] = field(default_factory=dict)
     diags: dict[str, ServiceStatus] = field(default_factory=dict)
+    gains: list[tuple[int, Gains]] = field(default_factory=list)
     last_state_ns: int = -1
     lock: threading.Lock = field(default_factory=threading.Lock)
     cond: threading.Condition = field(default_factory=threading.Condition)
@@ -79,6 +80,9 @@ class BusWatch:
         elif isinstance(msg, Reference):
             self.refs[msg.stamp_ns] = msg
             self._ref_mode = msg.mode
+        elif isinstance(msg, Gains):
+            with self.lock:
+                self.gains.append((len(self.gains), msg))
         elif isinstance(msg, ServiceStatus):
             with self.cond:
                 self.diags[msg.service] = msg
@@ -137,7 +141,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=["sim", "wall"], default="sim", help="sim: lockstep, repeatable (default)")
     p.add_argument("--load-kg", type=float,
                    help="true user load m in kg (default: 60, or the world scenario's); the controller assumes 60")
-    p.add_argument("--gains", default="paper-safe", help="paper-safe | paper-unconstrained")
+    p.add_argument("--gains", default="lmi",
+                   help="lmi (default: the gain manager's certified gains) | paper-safe | paper-unconstrained")
+    p.add_argument("--load-change", metavar="T:KG",
+                   help="at run time T (s) the true load becomes KG; control/load reports it to the gain manager")
     p.add_argument("--out", help="run directory (default runs/<scenario>-<gains>-<load>kg-<clock>)")
     p.add_argument("--connect", help="use this router endpoint instead of starting an embedded one")
     p.add_argument("--robot", default="r1")
@@ -147,6 +154,17 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def parse_load_change(text: str) -> tuple[float, float]:
+    """`T:KG` -> (t_s, kg); ConfigError on anything else."""
+    try:
+        t, kg = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ConfigError(f"--load-change expects T:KG (seconds:kilograms), got {text!r}") from None
+    if not (t > 0 and math.isfinite(t) and 0 <= kg <= 200):
+        raise ConfigError(f"--load-change needs T > 0 s and 0 <= KG <= 200, got {text!r}")
+    return t, kg
+
+
 def check_args(args: argparse.Namespace):
     """Validate arguments before anything starts (ConfigError = one line, exit 2)."""
     from services.controller.core import GAIN_PRESETS
@@ -154,8 +172,10 @@ def check_args(args: argparse.Namespace):
 
     if args.load_kg is not None and not (math.isfinite(args.load_kg) and 0 <= args.load_kg <= 200):
         raise ConfigError(f"--load-kg must be between 0 and 200 kg, got {args.load_kg:g}")
-    if args.gains not in GAIN_PRESETS:
-        raise ConfigError(f"unknown --gains {args.gains!r} (known: {', '.join(sorted(GAIN_PRESETS))})")
+    if args.gains not in GAIN_PRESETS and args.gains != "lmi":
+        raise ConfigError(f"unknown --gains {args.gains!r} (known: lmi, {', '.join(sorted(GAIN_PRESETS))})")
+    if args.load_change is not None:
+        args.load_change_at = parse_load_change(args.load_change)
     if not (args.timeout > 0):
         raise ConfigError("--timeout must be positive")
     if args.duration is not None and not (0 < args.duration <= 3600):
@@ -164,16 +184,18 @@ def check_args(args: argparse.Namespace):
         spec = resolve(args.scenario)
     except UnknownScenario as exc:
         raise ConfigError(str(exc)) from None
-    return spec, GAIN_PRESETS[args.gains]
+    return spec, GAIN_PRESETS.get(args.gains)
 
 
 def services_for(args, spec) -> list[tuple[str, list[str]]]:
     """The services of a run (besides the twin), with their arguments, for the scenario's kind."""
     common = ["--scenario", args.scenario, "--clock", args.clock]
     ctl = ("controller", ["--gains", args.gains, "--clock", args.clock])
+    lmi = [("gains", [])] if args.gains == "lmi" else []
     if spec.kind == "path":
-        return [ctl, ("reference", common)]
-    return [ctl, ("ultrasonics", common), ("planner", [*common, "--planner", args.planner])]
+        return [*lmi, ctl, ("reference", common)]
+    planner = [*common, "--planner", args.planner] + (["--gains-wait", "60"] if lmi else [])
+    return [*lmi, ctl, ("ultrasonics", common), ("planner", planner)]
 
 
 def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
@@ -201,6 +223,9 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
                          "--wait-for", ",".join(n for n, _ in services)]
             if args.duration is not None:
                 twin_args += ["--duration", str(args.duration)]
+            if args.load_change is not None:
+                twin_args += ["--load-at", args.load_change]
+                threading.Thread(target=report_load, args=(sup, watch, *args.load_change_at), daemon=True).start()
             stack.start("twin", twin_args)
             if on_started is not None:
                 on_started(stack, watch)
@@ -224,6 +249,12 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     return (1 if failures else 0), summary
 
 
+def report_load(sup: Node, watch: BusWatch, t_s: float, kg: float) -> None:
+    """Publish control/load when the run's clock reaches t_s (the user's report of the new load)."""
+    if watch.wait_state(round(t_s * 1e9), timeout=3600):
+        sup.latch("control/load", Load(stamp_ns=watch.last_state_ns, m=kg))
+
+
 def wait_twin(stack: Stack, watch: BusWatch, timeout: float) -> int | None:
     """Wait for the twin to finish the scenario; a world run ends when the robot has arrived."""
     deadline = time.monotonic() + timeout
@@ -234,6 +265,21 @@ def wait_twin(stack: Stack, watch: BusWatch, timeout: float) -> int | None:
         if watch.arrived.is_set():
             return stack.stop("twin")
     return None
+
+
+def gains_summary(args, preset, watch: BusWatch) -> dict:
+    """The gains a run used: the preset, or (lmi) every set the gain manager published, in order."""
+    if preset is not None:
+        return {"kp": list(preset.kp), "kd": list(preset.kd), "source": args.gains, "note": preset.source,
+                "certified_bound": None}
+    sets = [g for _, g in sorted(watch.gains)]
+    if not sets:
+        return {"kp": None, "kd": None, "source": "lmi", "certified_bound": None, "published": []}
+    first = sets[0]
+    return {"kp": list(first.kp), "kd": list(first.kd), "source": "lmi", "note": first.source,
+            "certified_bound": first.certified_bound, "a_plan": first.a_plan, "alpha_plan": first.alpha_plan,
+            "published": [{"kp": list(g.kp), "kd": list(g.kd), "source": g.source, "status": g.status,
+                           "certified_bound": g.certified_bound} for g in sets]}
 
 
 def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures, out_dir: Path) -> dict:
@@ -258,8 +304,9 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
         "run_dir": str(out_dir),
         "clock": args.clock,
         "load_kg": args.load_kg,
+        "load_change": args.load_change,
         "a": A_DEFAULT,
-        "gains": {"kp": list(gains.kp), "kd": list(gains.kd), "source": args.gains, "note": gains.source},
+        "gains": gains_summary(args, gains, watch),
         "reached_goal": bool(reached and not failures),
         "sim_time_s": sim_time,
         "wall_time_s": round(wall_s, 3),
@@ -292,12 +339,19 @@ def _f(v, fmt: str = ".4f") -> str:
     return "n/a" if v is None else format(v, fmt)
 
 
+def _v(values) -> str:
+    return ", ".join(f"{v:.4g}" for v in values or ())
+
+
 def format_summary(s: dict) -> str:
     g = s["gains"]
     planner = f"  planner {s['planner']}" if "planner" in s else ""
+    change = f" -> {s['load_change']}" if s.get("load_change") else ""
     lines = [
-        f"scenario {s['scenario']}{planner}  clock {s['clock']}  true load {s['load_kg']:g} kg  gains {g['source']}",
-        f"  Kp = diag{tuple(g['kp'])}  Kd = diag{tuple(g['kd'])}",
+        f"scenario {s['scenario']}{planner}  clock {s['clock']}  true load {s['load_kg']:g} kg{change}  "
+        f"gains {g['source']}",
+        f"  Kp = diag({_v(g['kp'])})  Kd = diag({_v(g['kd'])})"
+        + (f"  (certified |θ̇| ≤ {g['certified_bound']:.4f} rad/s)" if g.get("certified_bound") else ""),
         f"  reached goal      {'yes' if s['reached_goal'] else 'NO'}  (final error {_f(s['final_error_m'], '.3f')} m)",
         f"  sim time          {s['sim_time_s']:.2f} s in {s['wall_time_s']:.2f} s wall",
         f"  max |θ̇|           {s['max_abs_theta_dot']:.4f} rad/s  (a = {s['a']:.4f}; "

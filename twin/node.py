@@ -29,8 +29,10 @@ SERVICE = "twin"
 
 
 class TwinNode:
-    def __init__(self, node, core: PlantCore, clock: str, t_end_ns: int, commander: str = "controller", world=None):
+    def __init__(self, node, core: PlantCore, clock: str, t_end_ns: int, commander: str = "controller", world=None,
+                 load_at: tuple[int, float] | None = None):
         self.node, self.core, self.clock, self.t_end_ns = node, core, clock, t_end_ns
+        self.load_at = load_at
         self.world = world
         self.commander = commander
         self.cond = threading.Condition()
@@ -140,6 +142,10 @@ class TwinNode:
             if msg is not None:
                 with self.cond:
                     c.command(msg.stamp_ns, (msg.f1, msg.f2, msg.f3), msg.mode)
+            if self.load_at is not None and c.t_ns - t_start >= self.load_at[0]:
+                c.set_load(self.load_at[1])
+                self.node.event(f"true load {self.load_at[1]:g} kg from t={(c.t_ns - t_start) / 1e9:.3f} s", 20)
+                self.load_at = None
             was_stale = self.report.cmd_stale if self.report else False
             self.report = c.step()
             if self.report.cmd_stale and not was_stale and c.cmd is not None:
@@ -164,7 +170,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--duration", type=float, help="run length (s, run clock); default: the scenario's")
     p.add_argument("--wait-for", default="controller", help="comma-separated services that must be alive first")
     p.add_argument("--commander", default="controller", help="service whose commands the twin waits for (sim)")
-    p.add_argument("--start-timeout", type=float, default=30.0, help="bound on waiting for --wait-for (s)")
+    p.add_argument("--start-timeout", type=float, default=60.0, help="bound on waiting for --wait-for (s)")
+    p.add_argument("--load-at", metavar="T:KG", help="the true load becomes KG at run time T (s)")
     args = p.parse_args(argv)
     try:
         scenario = resolve(args.scenario)
@@ -176,12 +183,21 @@ def main(argv: list[str]) -> int:
     duration = args.duration if args.duration is not None else scenario.duration_s
     if not (duration > 0):
         raise ConfigError(f"--duration must be positive, got {duration}")
+    load_at = None
+    if args.load_at:
+        try:
+            t_s, kg = (float(v) for v in args.load_at.split(":"))
+        except ValueError:
+            raise ConfigError(f"--load-at expects T:KG, got {args.load_at!r}") from None
+        if not (t_s >= 0 and 0 <= kg <= 500):
+            raise ConfigError(f"--load-at needs T >= 0 s and 0 <= KG <= 500 kg, got {args.load_at!r}")
+        load_at = (round(t_s * 1e9), kg)
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
     core = PlantCore(params, np.asarray(X0), np.asarray(Xdot0))
     with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
         world = scenario.source.world() if scenario.kind == "world" else None
-        twin = TwinNode(node, core, args.clock, round(duration * 1e9), args.commander, world)
+        twin = TwinNode(node, core, args.clock, round(duration * 1e9), args.commander, world, load_at)
         node.ready()
         want = [s for s in args.wait_for.split(",") if s]
         missing = wait_alive(node, want, args.start_timeout, stop)

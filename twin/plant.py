@@ -119,6 +119,14 @@ class PlantCore:
         self.Xdot = np.asarray(self.Xdot, dtype=float).copy()
         self._plant = self.params.plant()
 
+    def set_load(self, m: float) -> None:
+        """The user's load changes to m (kg): the plant's true M0 from the next step on."""
+        self._plant = self._plant.with_load(float(m))
+
+    @property
+    def load_kg(self) -> float:
+        return self._plant.m
+
     def command(self, stamp_ns: int, u, mode: str = "track") -> None:
         """Hold a new command (the caller has already checked it decodes and is finite)."""
         self.cmd = Command(stamp_ns, np.asarray(u, dtype=float), mode)

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import queue
 import threading
+from dataclasses import replace
 
-from schemas import Goal, PlantState, Ranges, Reference
+from schemas import Gains, Goal, PlantState, Ranges, Reference
 
 from .select import PLANNERS, Planner
 
@@ -40,6 +41,15 @@ class PlannerNode:
         node.subscribe("state/plant", self.states.put)
         node.subscribe("sense/ranges", self.on_ranges)
         node.subscribe("plan/goal", self.on_goal)
+        node.subscribe("control/gains", self.on_gains)
+
+    def on_gains(self, msg: Gains) -> None:
+        """Plan within the reference class the gains' certificate covers, so the two never disagree."""
+        if msg.a_plan is None or msg.alpha_plan is None:
+            return
+        with self.cond:
+            self.planner.params = replace(self.planner.params, a_plan=msg.a_plan, alpha_plan=msg.alpha_plan)
+        self.node.event(f"a_plan {msg.a_plan:.4f} rad/s, alpha_plan {msg.alpha_plan:.3f} rad/s² from {msg.source}", 20)
 
     def on_ranges(self, msg: Ranges) -> None:
         with self.cond:
@@ -111,6 +121,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--clock", choices=["sim", "wall"], default="sim")
     p.add_argument("--period", type=float, default=0.05, help="reference period (s), default 0.05 (20 Hz)")
     p.add_argument("--ranges-timeout", type=float, default=0.25, help="ranges older than this are stale (s)")
+    p.add_argument("--gains-wait", type=float, default=0.0,
+                   help="wait this long (s) for latched control/gains and plan within its class (0 = don't)")
     p.add_argument("--lockstep-timeout", type=float, default=1.0,
                    help="sim: wall bound on waiting for ranges (s); shorter than the controller's wait")
     args = p.parse_args(argv)
@@ -156,6 +168,13 @@ def main(argv: list[str]) -> int:
         pn = PlannerNode(node, planner, goal, args.clock, args.period, args.ranges_timeout, args.lockstep_timeout)
         for g in node.get("plan/goal", timeout=0.5):  # a latched goal outranks the scenario's
             pn.on_goal(g)
+        if args.gains_wait > 0:  # the certificate's reference class, before the first reference
+            got = node.get("control/gains", timeout=args.gains_wait, wait=True)
+            if not got:
+                node.state = "fault"
+                node.event(f"no control/gains within {args.gains_wait} s: not starting")
+                return 1
+            pn.on_gains(got[-1])
         node.ready()
         pn.run(stop)
     return 0

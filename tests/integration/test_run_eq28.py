@@ -21,7 +21,7 @@ def _comparable(summary: dict) -> dict:
 
 
 def test_eq28_completes_and_repeats(run_args, tmp_path):
-    code1, s1 = run(run_args("--scenario", "eq28", name="a"))
+    code1, s1 = run(run_args("--scenario", "eq28", "--gains", "paper-safe", name="a"))
     assert code1 == 0, s1["failures"]
     assert s1["reached_goal"] is True
     assert s1["sim_time_s"] == pytest.approx(68.0)
@@ -41,7 +41,7 @@ def test_eq28_completes_and_repeats(run_args, tmp_path):
     for axis in ("x", "y", "theta"):
         assert s1["rmse"][axis] == pytest.approx(batch["rmse"][axis], rel=1e-6, abs=1e-12)
 
-    code2, s2 = run(run_args("--scenario", "eq28", name="b"))
+    code2, s2 = run(run_args("--scenario", "eq28", "--gains", "paper-safe", name="b"))
     assert code2 == 0
     assert _comparable(s1) == _comparable(s2), "two sim-clock runs must give identical summaries"
 
