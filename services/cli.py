@@ -22,6 +22,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "ultrasonics": ("services.ultrasonics.node", "the ultrasonic rangers service (twin ray casts or serial board)"),
     "sweep": ("services.sweep", "run many scenarios in-process (no zenoh) and tabulate the outcomes"),
     "gains": ("services.gains.cli", "synthesise LMI gains with a checked certificate, or analyse a preset"),
+    "gains-node": ("services.gains.node", "the gain manager service (latched gains, re-solved on control/load)"),
     "schemas": ("schemas.cli", "export or check the JSON Schemas of the messages"),
     "fuzzy": ("services.planner.fuzzy_cli", "evaluate the fuzzy planner on one input"),
 }
