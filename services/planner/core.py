@@ -39,6 +39,17 @@ What it does, and why:
   front is clear: the fuzzy one when decisive, else toward the farther side by the crisp
   distances, left on a tie (the paper's tie rule).
 
+- What the rules see (`perceived_ranges`). The rules know distances, not geometry, so two
+  facts are put into the distances before they reach them (measured in the closed loop,
+  twin/worldsim.py, 300 random 8 × 6 m rooms: 195 → 299 goals, 21 → 0 rooms with a collision):
+  an echo BEYOND the goal does not block it (in the sector the goal lies in, ±22.5°, a
+  reading ≥ ρ + goal_gate_margin_m reads max_range_m; without this a goal near a wall is
+  orbited forever, since the wall behind it is always "N"), and a SIDE echo inside the
+  corridor the footprint sweeps going straight is an obstacle AHEAD (its lateral offset
+  (r + D) sin 45° < r + corridor_margin_m: D_F becomes at most its distance along the path;
+  without this the paper's rules 1-3 keep straight, TZ, with a side obstacle however near,
+  and the footprint clips it).
+
 - Arrival. v ≤ sqrt(2·b·ρ), ρ the distance from the robot to the goal, so the approach
   decelerates at most at b; within the goal's tolerance the reference brakes to rest, stops
   turning and holds (mode "arrived"), until a different goal arrives.
@@ -96,6 +107,13 @@ class PlannerParams:
     mirror_ties        resolve the rule table's left-on-a-tie rules by the crisp distances
                        (False: use the rules as they are)
     dt_guess_s [s]     call interval assumed before two calls have been seen
+    robot_radius_m [m] footprint radius r (the sonars measure from its surface)
+    side_angle_deg [deg] mounting angle of the side sonars (left +, right −)
+    max_range_m [m]    the sonars' "no echo" reading
+    goal_gate_margin_m [m] an echo this much beyond the goal (in the goal's sector) is ignored;
+                       negative disables the gate
+    corridor_margin_m [m] a side echo within r + this of the straight path counts as ahead;
+                       negative disables the projection
     """
 
     speed: float = 0.5
@@ -112,12 +130,17 @@ class PlannerParams:
     tie_near_m: float = 0.6
     mirror_ties: bool = True
     dt_guess_s: float = 0.05
+    robot_radius_m: float = 0.35
+    side_angle_deg: float = 45.0
+    max_range_m: float = 4.0
+    goal_gate_margin_m: float = 0.1
+    corridor_margin_m: float = 0.1
 
     def validate(self) -> None:
         """Raise ValueError (one sentence) if a parameter is out of range."""
         for name in ("speed", "v_max", "a_plan", "alpha_plan", "accel_max", "brake", "period_s",
                      "front_stop_m", "escape_turn_deg", "clear_margin_m", "tie_hysteresis_m", "tie_near_m",
-                     "dt_guess_s"):
+                     "dt_guess_s", "robot_radius_m", "side_angle_deg", "max_range_m"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)):
                 raise ValueError(f"planner parameter {name} must be a finite number, got {v!r}.")
@@ -129,6 +152,12 @@ class PlannerParams:
             raise ValueError(f"planner brake {self.brake} m/s² exceeds accel_max {self.accel_max} m/s².")
         if not isinstance(self.mirror_ties, bool):
             raise ValueError(f"planner mirror_ties must be true or false, got {self.mirror_ties!r}.")
+        for name in ("goal_gate_margin_m", "corridor_margin_m"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)):
+                raise ValueError(f"planner parameter {name} must be a finite number, got {v!r}.")
+        if not self.side_angle_deg < 90.0:
+            raise ValueError(f"planner side_angle_deg must be below 90, got {self.side_angle_deg!r}.")
         if self.escape_turn_deg > 45.0:
             raise ValueError(f"planner escape_turn_deg must be at most 45, got {self.escape_turn_deg!r}.")
 
@@ -192,6 +221,49 @@ def goal_angle_deg(pose: tuple[float, float, float], goal_xy: tuple[float, float
     rel = math.atan2(goal_xy[1] - y, goal_xy[0] - x) - th
     rel = math.atan2(math.sin(rel), math.cos(rel))  # wrap to (-π, π]
     return -math.degrees(rel)
+
+
+def perceived_ranges(
+    pose: tuple[float, float, float],
+    ranges: tuple[float, float, float],
+    goal_xy: tuple[float, float] | None,
+    params: PlannerParams,
+) -> tuple[float, float, float]:
+    """(D_L, D_F, D_R) [m] as the rules and the braking curve see them (module docstring).
+
+    1. Goal gate: in each sector whose axis (left +side_angle, front 0, right −side_angle)
+       is within half the angle between sectors of the goal's bearing, a reading ≥ ρ +
+       goal_gate_margin_m (ρ = robot-centre-to-goal distance) lies beyond the goal and reads
+       max_range_m.
+    2. Corridor: a side reading D (after the gate, below max_range_m) puts an echo at
+       lateral offset (r + D) sin(side) and along-track (r + D) cos(side) from the centre;
+       if the lateral offset is below r + corridor_margin_m the echo is in the straight
+       path, and D_F ≤ along − sqrt((r + m)² − lateral²) (≥ 0), the along-track gap from
+       the swept disc to it.
+    """
+    p = params
+    d = [float(v) for v in ranges]
+    side = math.radians(p.side_angle_deg)
+    axes = (side, 0.0, -side)
+    if goal_xy is not None and p.goal_gate_margin_m >= 0:
+        x, y, th = pose
+        rho = math.hypot(goal_xy[0] - x, goal_xy[1] - y)
+        rel = math.atan2(goal_xy[1] - y, goal_xy[0] - x) - th
+        rel = math.atan2(math.sin(rel), math.cos(rel))
+        half = 0.5 * side
+        for i, axis in enumerate(axes):
+            if abs(rel - axis) <= half and d[i] >= rho + p.goal_gate_margin_m:
+                d[i] = max(d[i], p.max_range_m)
+    if p.corridor_margin_m >= 0:
+        r, reach = p.robot_radius_m, p.robot_radius_m + p.corridor_margin_m
+        for i in (0, 2):
+            if d[i] >= p.max_range_m:
+                continue
+            lat = (r + d[i]) * math.sin(side)
+            if lat < reach:
+                ahead = (r + d[i]) * math.cos(side) - math.sqrt(reach * reach - lat * lat)
+                d[1] = min(d[1], max(0.0, ahead))
+    return d[0], d[1], d[2]
 
 
 def _ramp(v0: float, a: float, dt: float, lo: float, hi: float) -> tuple[float, float]:
@@ -287,7 +359,7 @@ def step(
             arrived = True
             mode, v_des, steer = "arrived", 0.0, False
         else:
-            d_l, d_f, d_r = rng
+            d_l, d_f, d_r = perceived_ranges(pose, rng, (g[0], g[1]), p)
             blocked = d_f <= p.front_stop_m
             # The farther side by the crisp distances, left when equal (the paper's tie rule),
             # with hysteresis so that a corridor does not flip it every period.
@@ -361,4 +433,4 @@ def step(
     return new, out
 
 
-__all__ = ["MODES", "PlannerParams", "PlannerState", "RefOut", "goal_angle_deg", "step"]
+__all__ = ["MODES", "PlannerParams", "PlannerState", "RefOut", "goal_angle_deg", "perceived_ranges", "step"]
