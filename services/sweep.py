@@ -46,11 +46,13 @@ def parser() -> _Parser:
     src.add_argument("--generate", type=int, metavar="N", help="also run N generated rooms (twin.rooms.generate_rooms)")
     src.add_argument("--seed", type=int, default=0, help="seed for --generate (default 0)")
     p.add_argument("--planner", choices=PLANNER_CHOICES, default="fuzzy", help="planner(s) to run (default fuzzy)")
-    p.add_argument("--gains", default="paper-safe", help="controller gain preset (default paper-safe)")
+    p.add_argument("--gains", default="lmi",
+                   help="lmi (default: the gain manager's certified gains for 0-75 kg, as `cushion run` uses), "
+                        "paper-safe or paper-unconstrained")
     p.add_argument("--nominal-load", type=float, default=60.0, metavar="KG",
                    help="load the controller assumes (kg, default 60); the plant carries the scenario's load_kg")
-    p.add_argument("--planner-period", type=float, default=0.2, metavar="S",
-                   help="planner call / reference period (s, a multiple of 0.05; default 0.2; the node uses 0.05)")
+    p.add_argument("--planner-period", type=float, default=0.05, metavar="S",
+                   help="planner call / reference period (s, a multiple of 0.05; default 0.05, as the planner node)")
     p.add_argument("--decision-period", type=float, default=0.2, metavar="S",
                    help="fuzzy decision period T of eq. 10 (s, default 0.2)")
     p.add_argument("--time-limit", type=float, metavar="S", help="override every scenario's time_limit (s)")
@@ -279,13 +281,18 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
     from services.controller.core import GAIN_PRESETS
 
-    if args.gains not in GAIN_PRESETS:
-        raise ConfigError(f"unknown gain preset {args.gains!r} (known: {', '.join(sorted(GAIN_PRESETS))})")
+    if args.gains not in GAIN_PRESETS and args.gains != "lmi":
+        raise ConfigError(f"unknown gain preset {args.gains!r} (known: lmi, {', '.join(sorted(GAIN_PRESETS))})")
     if args.out and not Path(args.out).resolve().parent.is_dir():
         raise ConfigError(f"--out {args.out}: no such directory {Path(args.out).resolve().parent}")
     planners = ["fuzzy", "apf"] if args.planner == "both" else [args.planner]
     scenarios = load(args.scenarios, args.generate, args.seed)
-    options: dict[str, Any] = {"gains": args.gains, "nominal_load_kg": args.nominal_load,
+    gains: Any = args.gains
+    if args.gains == "lmi":  # solved once here, the same problem the gain manager solves at start
+        from services.gains.core import GainSynthesizer
+
+        gains = GainSynthesizer(m_nom=args.nominal_load).solve(load_range=(0.0, 75.0)).gains
+    options: dict[str, Any] = {"gains": gains, "nominal_load_kg": args.nominal_load,
                                "planner_period_s": args.planner_period, "decision_period_s": args.decision_period}
     if args.time_limit is not None:
         options["time_limit"] = args.time_limit

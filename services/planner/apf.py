@@ -235,6 +235,17 @@ def _advance(s: ApfState, dt: float, v_target: float, omega_target: float, p: Ap
     )
 
 
+def _plan_ahead(s: ApfState, dt: float, v_target: float, omega_target: float, p: ApfParams) -> ApfState:
+    """Report the accelerations planned for the NEXT interval, not those of the one just taken.
+
+    The controller extrapolates Ẍ_d forward until the next sample; the last interval's θ̈_d,
+    extrapolated past a turn rate already at its limit, would overshoot |θ̇_d| ≤ a_plan by
+    α_plan·dt (it did: 0.42 became 0.58–0.61 rad/s at a 0.2 s period).
+    """
+    ahead = _advance(s, dt if dt > 0 else 0.05, v_target, omega_target, p)
+    return replace(s, v_dot=ahead.v_dot, omega_dot=ahead.omega_dot)
+
+
 def _omega_toward(err: float, p: ApfParams) -> float:
     """Wanted θ̇_d (rad/s) for a heading error (rad): proportional, capped, slow enough to stop on target."""
     mag = min(p.a_plan, p.k_heading * abs(err), math.sqrt(2.0 * p.alpha_plan * abs(err)))
@@ -278,6 +289,7 @@ def step(
         mode = "hold" if goal is None else "stop"
         if dt > 0:
             state = replace(_advance(state, dt, 0.0, 0.0, params), t=float(t_s))
+        state = _plan_ahead(state, dt, 0.0, 0.0, params)
         return state, _ref(state, mode)
 
     goal_xy = (float(goal.x), float(goal.y))
@@ -290,6 +302,7 @@ def step(
         # Latched: hold the reference at rest where it stopped.
         if dt > 0:
             state = replace(_advance(state, dt, 0.0, 0.0, params), t=float(t_s))
+        state = _plan_ahead(state, dt, 0.0, 0.0, params)
         return state, _ref(state, "arrived")
 
     fx, fy = force(pose, ranges, goal, params)
@@ -309,7 +322,7 @@ def step(
 
     if dt > 0:
         state = replace(_advance(state, dt, v_target, omega_target, params), t=float(t_s))
-    state = replace(state, force_heading=th_f, force_norm=f_norm)
+    state = replace(_plan_ahead(state, dt, v_target, omega_target, params), force_heading=th_f, force_norm=f_norm)
     if at_goal and state.v == 0.0 and abs(state.omega) < 1e-9:
         state = replace(state, arrived=True)
         return state, _ref(state, "arrived")
