@@ -35,3 +35,46 @@ def test_killed_ultrasonics_make_the_planner_stop_the_robot(run_args):
     assert all(math.hypot(st.Xdot[0], st.Xdot[1]) < 0.02 for st in settled), "the robot is at rest"
     assert max(abs(st.Xdot[2]) for st in watch.states.values()) <= math.pi / 6
     assert s["navigation"]["collisions"] == 0
+
+
+@pytest.mark.parametrize("planner", ["fuzzy", "apf"])
+def test_distributed_and_in_process_runs_agree(run_args, planner):
+    """The same scenario on the bus (5 processes) and in-process on the same cores: same outcome, same path."""
+    import numpy as np
+
+    from services.controller.core import Gains
+    from twin.scenario import get_scenario
+    from twin.worldsim import simulate_world
+
+    seen = {}
+    code, s = run(run_args("--scenario", "doorway", "--planner", planner, name=f"dist-{planner}"),
+                  on_started=lambda stack, watch: seen.setdefault("watch", watch))
+    assert code == 0, s["failures"]
+    g = s["gains"]
+    gains = Gains(tuple(g["kp"]), tuple(g["kd"]), "lmi")  # the gain manager's, as the controller used them
+    res = simulate_world(get_scenario("doorway")[0], planner=planner, gains=gains, planner_period_s=0.05)
+    nav, m = s["navigation"], res.metrics
+    assert nav["reached_goal"] == m["reached_goal"] is True
+    assert nav["collisions"] == m["collisions"] == 0
+    # Paths within 1 mm at every tick up to arrival (they are the same computation, to rounding).
+    watch = seen["watch"]
+    stamps = sorted(watch.states)
+    X = np.array([watch.states[t].X for t in stamps])
+    n = min(len(X), len(res.X))
+    assert np.max(np.hypot(*(X[:n, :2] - res.X[:n, :2]).T)) < 1e-3
+    assert nav["arrival_t_s"] == pytest.approx(m["time_s"], abs=0.0051)
+    assert nav["path_length_m"] == pytest.approx(m["path_length_m"], abs=1e-3)
+    assert s["max_abs_theta_dot"] == pytest.approx(m["max_abs_theta_dot"], abs=1e-6)
+    assert s["max_abs_theta_dot"] <= math.pi / 6
+
+
+def test_bad_scenario_file_is_one_line_and_exit_2(tmp_path):
+    import subprocess
+    import sys
+
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"name": "b", "room": [8, 6], "start": [0.1, 0.1, 0], "goal": [7, 5], "obstacles": []}')
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "run", "--scenario", str(bad), "--out",
+                           str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and "start" in proc.stderr, proc.stderr
