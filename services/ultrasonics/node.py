@@ -51,7 +51,11 @@ class TwinRangers:
 
 
 def serial_loop(node, port: str, baud: int, stop: threading.Event) -> int:
-    """Read the sensor board until stopped; a lost port is reported and ends the service with 1."""
+    """Read the sensor board until stopped; a lost port is reported and ends the service with 1.
+
+    The port is opened before the liveliness token is declared: opening flushes the input
+    buffer, and a token must mean the service is reading.
+    """
     import serial
 
     from .serial_protocol import SerialRangerSource
@@ -63,6 +67,7 @@ def serial_loop(node, port: str, baud: int, stop: threading.Event) -> int:
         node.state = "fault"
         node.event(f"cannot open serial port {port}: {exc}")
         return 1
+    node.ready()
     with src:
         rejected = 0
         while not stop.is_set():
@@ -119,7 +124,6 @@ def main(argv: list[str]) -> int:
             node.ready()
             stop.wait()
             return 0
-        node.ready()
         return serial_loop(node, args.port, args.baud, stop)
 
 

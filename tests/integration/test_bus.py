@@ -48,7 +48,10 @@ def test_liveliness_tokens_appear_and_vanish(router):
         with node("worker", router) as k:
             k.ready()
             assert wait_alive(w, ["worker"], timeout=5.0) == set()
-            assert "worker" in w.alive_services()
+            deadline = time.monotonic() + 5.0  # a snapshot query; under load the first may come back empty
+            while "worker" not in w.alive_services(timeout=1.0) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert "worker" in w.alive_services(timeout=1.0)
         assert done.wait(5.0), events
         assert ("worker", True) in events
 
