@@ -23,6 +23,11 @@ VERBS: dict[str, tuple[str, str]] = {
     "sweep": ("services.sweep", "run many scenarios in-process (no zenoh) and tabulate the outcomes"),
     "gains": ("services.gains.cli", "synthesise LMI gains with a checked certificate, or analyse a preset"),
     "gains-node": ("services.gains.node", "the gain manager service (latched gains, re-solved on control/load)"),
+    "recorder": ("services.recorder.node", "the recorder service: every message to MCAP (and rerun)"),
+    "report": ("services.recorder.report", "paper-style PNG figures and index.md from a run's MCAP file"),
+    "replay": ("services.recorder.replay", "republish a recorded MCAP file on the bus (and to rerun)"),
+    "monitor": ("services.monitor.node", "the safety monitor service: watches |θ̇| ≤ a, latches the e-stop"),
+    "estop": ("services.monitor.estop_cli", "engage (or --reset) the latched e-stop"),
     "schemas": ("schemas.cli", "export or check the JSON Schemas of the messages"),
     "fuzzy": ("services.planner.fuzzy_cli", "evaluate the fuzzy planner on one input"),
 }

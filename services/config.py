@@ -183,7 +183,7 @@ def service_main(body: Callable[[list[str]], int], argv: list[str] | None = None
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = 2
-    except ConnectionError as exc:
+    except (ConnectionError, RuntimeError) as exc:  # RunError, a router that is not there
         print(f"error: {exc}", file=sys.stderr)
         code = 1
     sys.exit(code)

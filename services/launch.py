@@ -26,6 +26,8 @@ MODULES = {
     "planner": "services.planner.node",
     "ultrasonics": "services.ultrasonics.node",
     "gains": "services.gains.node",
+    "recorder": "services.recorder.node",
+    "monitor": "services.monitor.node",
 }
 
 
@@ -135,19 +137,21 @@ class Stack:
         return p.returncode
 
     def stop_all(self, timeout: float = 5.0) -> dict[str, int | None]:
-        """SIGTERM every service (router last), SIGKILL what does not stop within `timeout`."""
-        order = [n for n in self.procs if n != "router"] + (["router"] if "router" in self.procs else [])
-        for n in order[:-1] if order and order[-1] == "router" else order:
-            if self.procs[n].alive():
-                self.procs[n].popen.send_signal(signal.SIGTERM)
-        codes = {}
-        for n in order:
-            if n == "router":
-                codes[n] = self.stop(n, timeout)
-                continue
-            try:
-                codes[n] = self.procs[n].popen.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.procs[n].popen.kill()
-                codes[n] = self.procs[n].popen.wait(5)
+        """SIGTERM every service, then the recorder (so it records their last words), then the router.
+
+        What does not stop within `timeout` gets SIGKILL.
+        """
+        codes: dict[str, int | None] = {}
+        waves = [[n for n in self.procs if n not in ("recorder", "router")],
+                 [n for n in ("recorder",) if n in self.procs], [n for n in ("router",) if n in self.procs]]
+        for wave in waves:
+            for n in wave:
+                if self.procs[n].alive():
+                    self.procs[n].popen.send_signal(signal.SIGTERM)
+            for n in wave:
+                try:
+                    codes[n] = self.procs[n].popen.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    self.procs[n].popen.kill()
+                    codes[n] = self.procs[n].popen.wait(5)
         return codes

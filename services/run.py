@@ -27,9 +27,9 @@ import zenoh
 
 from schemas import Gains, Load, PlantState, Reference, SchemaError, ServiceStatus, codec, relative, type_for
 
-from .bus import Node, build_config
+from .bus import Node, build_config, wait_alive
 from .config import _Parser
-from .errors import ConfigError
+from .errors import ConfigError, RunError
 from .launch import Stack
 
 A_DEFAULT = math.pi / 6
@@ -149,6 +149,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", help="use this router endpoint instead of starting an embedded one")
     p.add_argument("--robot", default="r1")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--view", action="store_true", help="spawn a rerun viewer and stream the run to it live")
+    p.add_argument("--no-record", dest="record", action="store_false",
+                   help="do not start the recorder (no run.mcap / run.rrd)")
     p.add_argument("--duration", type=float, help="run length on the run's clock (s); default: the scenario's")
     p.add_argument("--timeout", type=float, default=600.0, help="wall-time bound on the whole run (s)")
     return p
@@ -187,15 +190,25 @@ def check_args(args: argparse.Namespace):
     return spec, GAIN_PRESETS.get(args.gains)
 
 
-def services_for(args, spec) -> list[tuple[str, list[str]]]:
-    """The services of a run (besides the twin), with their arguments, for the scenario's kind."""
+def services_for(args, spec, out: Path) -> list[tuple[str, list[str]]]:
+    """The services of a run (besides the twin), with their arguments, for the scenario's kind.
+
+    The recorder comes first, so the twin (started last, once every token is up) cannot
+    publish anything it misses.
+    """
     common = ["--scenario", args.scenario, "--clock", args.clock]
+    rec = ["--mcap", str(out / "run.mcap"), "--rrd", str(out / "run.rrd"), "--scenario", args.scenario,
+           "--recording-id", out.name, "--meta", f"gains={args.gains}", "--meta", f"load_kg={args.load_kg:g}",
+           "--meta", f"clock={args.clock}"]
+    if args.view:
+        rec.append("--view")
+    recorder = [("recorder", rec)] if args.record else []
     ctl = ("controller", ["--gains", args.gains, "--clock", args.clock])
     lmi = [("gains", [])] if args.gains == "lmi" else []
     if spec.kind == "path":
-        return [*lmi, ctl, ("reference", common)]
+        return [*recorder, *lmi, ctl, ("reference", common)]
     planner = [*common, "--planner", args.planner] + (["--gains-wait", "60"] if lmi else [])
-    return [*lmi, ctl, ("ultrasonics", common), ("planner", planner)]
+    return [*recorder, *lmi, ctl, ("ultrasonics", common), ("planner", planner)]
 
 
 def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
@@ -211,7 +224,7 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     watch = BusWatch(args.robot)
     if spec.kind == "world":
         watch.goal = (*spec.source.goal, spec.source.goal_tolerance)
-    services = services_for(args, spec)
+    services = services_for(args, spec, out)
     with Stack(out / "logs", robot=args.robot, endpoint=args.connect) as stack:
         if args.connect is None:
             stack.start_router()
@@ -219,6 +232,10 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
             sup.session.declare_subscriber(sup.keys.all, watch.on_sample)
             for name, svc_args in services:
                 stack.start(name, svc_args)
+                if name == "recorder":  # it must be listening before anything else speaks
+                    missing = wait_alive(sup, ["recorder"], 60.0)
+                    if missing:
+                        raise RunError(f"recorder did not start: {stack.procs['recorder'].tail(3)}")
             twin_args = ["--scenario", args.scenario, "--clock", args.clock, "--load-kg", str(args.load_kg),
                          "--wait-for", ",".join(n for n, _ in services)]
             if args.duration is not None:
@@ -243,10 +260,28 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
                         watch.diags[svc] = st
             watch.wait_diag("twin", timeout=2.0)  # the twin's last word, published as it finished
         codes = stack.stop_all()
+    if args.record and codes.get("recorder") not in (0, None):
+        failures.append(f"recorder exited with code {codes['recorder']} (lost messages?): "
+                        f"{stack.procs['recorder'].tail(3)}")
     wall = time.monotonic() - t_wall0
     summary = summarize(args, spec, gains, watch, wall, codes, failures, out)
+    if args.record:
+        summary["recording"] = recording_summary(out, args.robot)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     return (1 if failures else 0), summary
+
+
+def recording_summary(out: Path, robot: str) -> dict:
+    """Per-channel counts of the run's MCAP file (read back after the recorder finished it)."""
+    from services.recorder.mcap_writer import is_finished, mcap_counts
+
+    mcap = out / "run.mcap"
+    if not mcap.exists():
+        return {"mcap": None, "rrd": None, "messages": {}}
+    counts = {relative(robot, k) if k.startswith(f"cushion/{robot}/") else k: v
+              for k, v in sorted(mcap_counts(mcap).items())}
+    return {"mcap": str(mcap), "finished": is_finished(mcap), "rrd": str(out / "run.rrd") if (out / "run.rrd").exists()
+            else None, "messages": counts}
 
 
 def report_load(sup: Node, watch: BusWatch, t_s: float, kg: float) -> None:
@@ -369,6 +404,10 @@ def format_summary(s: dict) -> str:
             f"  navigation        path {nav['path_length_m']:.2f} m, {nav['collisions']} collisions, "
             f"min clearance {_f(nav['min_clearance_m'], '.3f')} m, max |θ̇_d| {nav['max_abs_theta_d_dot']:.4f} rad/s",
         ]
+    rec = s.get("recording")
+    if rec and rec.get("mcap"):
+        lines.append(f"  recorded          {sum(rec['messages'].values())} messages to {rec['mcap']}"
+                     + (f" and {rec['rrd']}" if rec.get("rrd") else ""))
     for f in s["failures"]:
         lines.append(f"  FAILURE: {f}")
     return "\n".join(lines)

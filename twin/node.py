@@ -114,11 +114,10 @@ class TwinNode:
                     self.node.event(f"no command for tick t={t / 1e9:.3f} s within {p.lockstep_timeout_s} s "
                                     "(wall): command source lost")
                     return None
-                self.cond.wait(min(p.resend_s, deadline - now))
-                if t not in self.cmds and not self.lost and time.monotonic() < deadline:
-                    self.cond.release()
+                if not self.cond.wait(min(p.heartbeat_s, deadline - now)):
+                    self.cond.release()  # still waiting: say so (a heartbeat, not a re-sent state)
                     try:
-                        self.publish_state()  # idempotent: same stamp; a late joiner still answers
+                        self.node.publish_status()
                     finally:
                         self.cond.acquire()
 

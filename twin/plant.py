@@ -38,8 +38,8 @@ class TwinParams:
     wait for the tick's command (s): longer than the controller's own wait for
     its reference (2 s) and the planner's for its ranges (1 s), so a fault
     upstream is reported by the service that sees it, not mistaken for a lost
-    controller; resend_s: while waiting, the state is
-    re-sent this often (s, wall) so a late-joining controller still answers.
+    controller; heartbeat_s: while waiting, the twin publishes its diagnostics
+    this often (s, wall), so a monitor can tell a waiting plant from a dead one.
     """
 
     control_hz: float = float(dynamics.CONTROL_HZ)
@@ -50,10 +50,10 @@ class TwinParams:
     cmd_timeout_s: float = 0.05
     estop_stop_s: float = 3.0
     lockstep_timeout_s: float = 4.0
-    resend_s: float = 0.25
+    heartbeat_s: float = 0.5
 
     def validate(self) -> None:
-        for name in ("control_hz", "physics_hz", "f_max", "cmd_timeout_s", "lockstep_timeout_s", "resend_s"):
+        for name in ("control_hz", "physics_hz", "f_max", "cmd_timeout_s", "lockstep_timeout_s", "heartbeat_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v}")

@@ -14,10 +14,21 @@ pytestmark = pytest.mark.integration
 
 
 def _comparable(summary: dict) -> dict:
-    s = dict(summary)
+    """A summary less what depends on wall time or on the run directory.
+
+    Diagnostics (`diag/*`) are published on wall-clock schedules (the recorder's every
+    second, the twin's heartbeat while it waits), so their counts, and nothing else, vary
+    with the machine's speed.
+    """
+    s = json.loads(json.dumps(summary))
     s.pop("wall_time_s")
     s.pop("run_dir")  # two runs, two directories
-    return s
+    s["events"].pop("recorder", None)
+    rec = s.pop("recording")
+    data = {k: v for k, v in s.pop("messages").items() if not k.startswith("diag/")}
+    recorded = {k: v for k, v in rec["messages"].items() if not k.startswith("diag/")}
+    assert data == recorded, "the recorder has every message the supervisor saw"
+    return {**s, "messages": data, "recording_finished": rec["finished"]}
 
 
 def test_eq28_completes_and_repeats(run_args, tmp_path):
