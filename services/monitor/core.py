@@ -1,0 +1,720 @@
+"""Safety monitor core: sources, rules and the latched e-stop, with no I/O (DESIGN §6).
+
+Modelled on nav2's collision monitor: the monitor holds *sources* (the
+newest plant state, the newest stamp of every watched key, the liveliness
+of the critical services) and evaluates small *rules* over them after every
+input; each rule yields findings with an action, and the most severe action
+wins:
+
+- ThetaRateRule: |θ̇| of the best source (today `state/plant` Ẋ[2], the
+  only one; an estimator's would be a second source, named in the status)
+  against a + tolerance. A violation is
+  flagged on the very sample whose |θ̇| exceeds a + tol. Running peak,
+  violation count (samples over a + tol), worst event (stamp of the peak)
+  and the stamp of the crossing that started each episode.
+- CollisionRule: `PlantState.collision`.
+- StalenessRule: a run-clock deadline per input key, judged against the
+  newest plant-state stamp (in sim lockstep wall time says nothing about the
+  data), e.g. `cmd/wheels` 0.1 s, `plan/reference` 0.3 s, and confirmed by a
+  short wall-clock slack (samples of different publishers can arrive
+  reordered in bursts; see MonitorParams.stale_wall_slack_s); and for the plant
+  state itself a wall-clock deadline: no plant state (re-sends included) for
+  longer than `state_wall_timeout_s` of wall time means the plant is gone
+  and the monitor is blind, which is "invalid source" and a stop. A key
+  whose producer is critical must flow once the plant runs (judged from
+  the first plant state, after `missing_grace_s` of wall time for a key
+  never seen, so a monitor joining a running bus is not fooled by its own
+  subscriptions arriving one after the other); an optional key is watched
+  once it has appeared.
+- LivelinessRule: a critical service whose liveliness token vanishes is
+  lost at once (a plant after `finish_grace_s`, see MonitorParams). A
+  token proves the zenoh runtime, not the Python loop: the data deadlines
+  above are the real heartbeat, tokens give fast notice of a crash
+  (TECH-NOTES §1.5). A critical service never seen alive within
+  `missing_grace_s` of wall time after the plant started is missing. A
+  service that declared itself "done" (its diagnostics) before its token
+  went has finished, not been lost; once the plant has finished nothing can
+  move, and losses are reported but no longer stop.
+
+Actions: OK < DEGRADED < STOP. In `enforce` mode a STOP latches the e-stop
+with the reason of the first STOP finding (rules in the order above); only
+an explicit reset from an allowed source (`reset_sources`, default
+["user"]) clears it, and if the cause persists it latches again at once.
+A reset from any other source is refused, counted, and (enforce) answered
+by re-publishing the engaged e-stop, because the plant and the controller
+obey any reset message they see. In `observe` mode the monitor reports the
+same findings and never publishes an e-stop; its `estop` field then shows
+the bus e-stop as the monitor accepts it (engaged by anyone, reset only by
+an allowed source).
+
+Status (`SafetyStatus`) is emitted on every change of (latched, latch
+reason, set of finding tags) and whenever the run's clock crosses a multiple
+of `status_period_s` (10 Hz), plus a wall-clock heartbeat while the run's
+clock stands still (sim paused).
+
+Clocks: stamps are ns on the run's clock; `wall_s` arguments are monotonic
+wall seconds, supplied by the node (the wall time the sample was received).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field, fields, replace
+from enum import IntEnum
+from functools import cached_property
+from typing import Literal
+
+from schemas import EStop, Message, PlantState, SafetyStatus
+
+SAFE_RATE = math.pi / 6  # a, rad/s (paper)
+
+#: Which services produce which input key (a key is critical if any producer is).
+PRODUCERS: dict[str, tuple[str, ...]] = {
+    "state/plant": ("twin", "bridge"),
+    "cmd/wheels": ("controller",),
+    "plan/reference": ("reference", "planner"),
+    "sense/ranges": ("ultrasonics",),
+}
+PLANT_PRODUCERS = PRODUCERS["state/plant"]
+
+_SERVICE_RE = re.compile(r"^[a-z0-9_]+$")
+_NAME_RE = re.compile(r"^[A-Za-z0-9_.:/-]{1,64}$")
+TEXT_MAX = 512
+
+
+class Action(IntEnum):
+    """What a finding asks for; the most severe wins."""
+
+    OK = 0
+    DEGRADED = 1
+    STOP = 2
+
+
+# -- parameters ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Deadlines:
+    """Run-clock staleness deadlines (s) per input key, against the newest plant-state stamp.
+
+    0 disables a key. `state_plant` counts only where the run's clock moves
+    without plant states (wall clock); in sim the wall deadline
+    `MonitorParams.state_wall_timeout_s` covers the plant.
+    """
+
+    state_plant: float = 0.1
+    cmd_wheels: float = 0.1
+    plan_reference: float = 0.3
+    sense_ranges: float = 0.3
+
+    def validate(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (math.isfinite(v) and 0 <= v <= 60):
+                raise ValueError(f"deadlines.{f.name} must be in [0, 60] s (0 = off), got {v}")
+
+    def items(self) -> Iterator[tuple[str, float]]:
+        """(relative key, deadline s) for every watched key."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v > 0:
+                yield f.name.replace("_", "/", 1), v
+
+
+@dataclass(frozen=True)
+class MonitorParams:
+    """Safety monitor parameters (defaults: the paper's a, fail-safe enforce).
+
+    a: safe angular velocity (rad/s); tolerance: a sample violates when
+    |θ̇| > a + tolerance (rad/s); mode: observe (report only) or enforce
+    (latch the e-stop); critical: services whose loss (token gone, data
+    stale) stops the robot; reset_sources: EStop sources allowed to reset;
+    status_period_s: status period on the run's clock (s); heartbeat_wall_s:
+    status at least this often in wall time while the run's clock stands
+    still (s); state_wall_timeout_s: no plant state for this long in wall
+    time = the plant is gone (s): above the twin's 0.25 s re-send period
+    plus the VM stalls of TECH-NOTES §1.9 (up to ~0.2 s); stale_wall_slack_s:
+    an input is stale only when it is past its run-clock deadline *and*
+    nothing newer has arrived for this long in wall time (s): under
+    backpressure the router delivers one publisher's samples in a burst
+    ahead of another's (seen here: 20 plant states, 0.1 s of run clock,
+    ahead of the commands that came before them), so the run-clock age alone
+    would trip on a healthy loop; missing_grace_s:
+    wall time after the first plant state within which every critical
+    service must have shown its token (s); estop_confirm_s: the plant must
+    report the e-stop (`PlantState.estop`) within this much time of the
+    latch, on the run's clock and in wall time (a sim plant without a
+    commander runs far faster than real time), else the monitor publishes
+    it again (s, 0 = off);
+    clock_restart_s: a plant stamp this far behind the newest one starts a
+    new run clock instead of being dropped as a duplicate (s);
+    finish_grace_s: how long a *plant's* vanished token waits for its "done"
+    diagnostics (wall s): a service's final status travels at data priority
+    and can be overtaken by its token's undeclaration (seen here at the end
+    of a run); losing any other critical service stops at once; name: the
+    monitor's EStop source (its own messages are ignored on receipt).
+    """
+
+    a: float = SAFE_RATE
+    tolerance: float = 0.0
+    mode: Literal["observe", "enforce"] = "enforce"
+    critical: tuple[str, ...] = ("twin", "controller")
+    reset_sources: tuple[str, ...] = ("user",)
+    status_period_s: float = 0.1
+    heartbeat_wall_s: float = 1.0
+    state_wall_timeout_s: float = 1.0
+    stale_wall_slack_s: float = 0.25
+    missing_grace_s: float = 1.0
+    estop_confirm_s: float = 0.5
+    clock_restart_s: float = 1.0
+    finish_grace_s: float = 0.1
+    name: str = "monitor"
+    deadlines: Deadlines = field(default_factory=Deadlines)
+
+    def validate(self) -> MonitorParams:
+        if not (math.isfinite(self.a) and 0 < self.a <= 10):
+            raise ValueError(f"a must be in (0, 10] rad/s, got {self.a}")
+        if not (math.isfinite(self.tolerance) and 0 <= self.tolerance <= 10):
+            raise ValueError(f"tolerance must be in [0, 10] rad/s, got {self.tolerance}")
+        if self.mode not in ("observe", "enforce"):
+            raise ValueError(f"mode must be observe or enforce, got {self.mode!r}")
+        for svc in self.critical:
+            if not _SERVICE_RE.match(svc):
+                raise ValueError(f"critical service name {svc!r} is not a service name ([a-z0-9_]+)")
+        if not self.reset_sources:
+            raise ValueError("reset_sources must name at least one source (else nothing can clear the e-stop)")
+        for src in (*self.reset_sources, self.name):
+            if not _NAME_RE.match(src):
+                raise ValueError(f"source name {src!r} must be 1-64 of [A-Za-z0-9_.:/-]")
+        if self.name in self.reset_sources:
+            raise ValueError(f"the monitor ({self.name!r}) cannot be one of its own reset_sources")
+        for name in ("status_period_s", "heartbeat_wall_s", "state_wall_timeout_s", "stale_wall_slack_s",
+                     "missing_grace_s", "clock_restart_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 < v <= 3600):
+                raise ValueError(f"{name} must be in (0, 3600] s, got {v}")
+        if not (math.isfinite(self.finish_grace_s) and 0 <= self.finish_grace_s <= 5):
+            raise ValueError(f"finish_grace_s must be in [0, 5] s, got {self.finish_grace_s}")
+        if not (math.isfinite(self.estop_confirm_s) and 0 <= self.estop_confirm_s <= 3600):
+            raise ValueError(f"estop_confirm_s must be in [0, 3600] s (0 = off), got {self.estop_confirm_s}")
+        self.deadlines.validate()
+        return self
+
+    @property
+    def limit(self) -> float:
+        """The violation threshold a + tolerance (rad/s)."""
+        return self.a + self.tolerance
+
+    def is_critical(self, rel: str) -> bool:
+        return any(s in self.critical for s in PRODUCERS.get(rel, ()))
+
+    @cached_property
+    def watch_table(self) -> tuple[tuple[str, float, int, tuple[str, ...], bool], ...]:
+        """(key, deadline s, deadline ns, producers, critical) per watched input, computed once."""
+        return tuple((rel, s, round(s * 1e9), PRODUCERS.get(rel, ()), rel == "state/plant" or self.is_critical(rel))
+                     for rel, s in self.deadlines.items())
+
+    @property
+    def watched_services(self) -> tuple[str, ...]:
+        """Services whose liveliness and diagnostics the monitor follows."""
+        return tuple(dict.fromkeys((*self.critical, *PLANT_PRODUCERS)))
+
+
+# -- state ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ThetaStats:
+    """The θ̇ rule's running figures (rad/s, stamps in ns on the run's clock).
+
+    over: the newest sample is over a + tol; episode_ns / episode_value: the
+    sample that crossed into the current (or last) episode; first_violation_ns:
+    the first crossing of the run.
+    """
+
+    theta_dot: float = 0.0
+    source: str = "none"
+    stamp_ns: int | None = None
+    samples: int = 0
+    peak: float = 0.0
+    worst_stamp_ns: int = 0
+    violations: int = 0
+    over: bool = False
+    episode_ns: int | None = None
+    episode_value: float = 0.0
+    first_violation_ns: int | None = None
+
+
+@dataclass(frozen=True)
+class MonitorState:
+    """Everything the monitor knows; replaced, never mutated, by the step functions."""
+
+    theta: ThetaStats = ThetaStats()
+    collision: bool = False
+    collision_ns: int | None = None
+    collision_clearance: float | None = None
+    collisions: int = 0
+    plant_estop: bool = False
+    now_ns: int | None = None             # the run's clock: newest plant stamp (or wall-clock run time)
+    first_state_ns: int | None = None
+    newest_state_ns: int | None = None
+    wall_s: float | None = None           # newest wall time seen
+    state_wall_s: float | None = None     # wall time of the last plant state (re-sends included)
+    first_state_wall_s: float | None = None
+    last_ns: Mapping[str, int] = field(default_factory=dict)      # newest stamp per key
+    last_wall_s: Mapping[str, float] = field(default_factory=dict)  # wall time it arrived
+    alive: Mapping[str, bool] = field(default_factory=dict)
+    finished: frozenset[str] = frozenset()
+    lost_wall_s: Mapping[str, float] = field(default_factory=dict)  # wall time each token vanished
+    latched: bool = False
+    latch_reason: str = ""
+    latch_by: str = ""
+    latch_ns: int | None = None
+    assert_ns: int | None = None          # run clock of our last engaged e-stop (for the plant's confirmation)
+    assert_wall_s: float | None = None    # and its wall time
+    latches: int = 0
+    resets: int = 0
+    refused_resets: int = 0
+    reasserts: int = 0
+    duplicates: int = 0
+    clock_restarts: int = 0
+    next_status_ns: int | None = None
+    status_wall_s: float | None = None
+    signature: tuple | None = None
+
+    @property
+    def plant_finished(self) -> bool:
+        return any(s in self.finished for s in PLANT_PRODUCERS)
+
+
+@dataclass(frozen=True)
+class Outputs:
+    """What one step asks the node to do: publish a status, latch an e-stop, log events."""
+
+    status: SafetyStatus | None = None
+    estop: EStop | None = None
+    events: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One rule's verdict. tag: stable identity (e.g. `controller:lost`); degraded: about a source's health."""
+
+    rule: str
+    action: Action
+    tag: str
+    reason: str
+    degraded: bool = False
+
+
+# -- input events (what the node hands over, in order) ---------------------------------
+
+@dataclass(frozen=True)
+class Sample:
+    """A decoded message on relative key `rel`, received at wall_s; run_ns: wall-clock runs only."""
+
+    rel: str
+    msg: Message
+    wall_s: float
+    run_ns: int | None = None
+
+
+@dataclass(frozen=True)
+class Alive:
+    """A liveliness token of `service` appeared (alive=True) or vanished."""
+
+    service: str
+    alive: bool
+    wall_s: float
+
+
+@dataclass(frozen=True)
+class Diag:
+    """A service's diagnostics state (`ServiceStatus.state`)."""
+
+    service: str
+    state: str
+    wall_s: float
+
+
+@dataclass(frozen=True)
+class Tick:
+    """Time passes with no input (wall s; run_ns: the run's clock where it is wall time)."""
+
+    wall_s: float
+    run_ns: int | None = None
+
+
+Event = Sample | Alive | Diag | Tick
+
+
+# -- rules ---------------------------------------------------------------------------
+
+class ThetaRateRule:
+    """|θ̇| > a + tolerance on the newest sample of the best source: STOP."""
+
+    name = "theta_rate"
+
+    def findings(self, st: MonitorState, p: MonitorParams) -> Iterator[Finding]:
+        th = st.theta
+        if th.over:
+            yield Finding(self.name, Action.STOP, self.name,
+                          f"theta_rate: |θ̇| {abs(th.episode_value):.4f} > a+tol {p.limit:.4f} rad/s "
+                          f"from stamp_ns={th.episode_ns} ({th.source})")
+
+
+class CollisionRule:
+    """The plant reports its footprint meets an obstacle: STOP."""
+
+    name = "collision"
+
+    def findings(self, st: MonitorState, p: MonitorParams) -> Iterator[Finding]:
+        if st.collision:
+            c = "" if st.collision_clearance is None else f", clearance {st.collision_clearance:.3f} m"
+            yield Finding(self.name, Action.STOP, self.name,
+                          f"collision: footprint meets an obstacle from stamp_ns={st.collision_ns}{c}")
+
+
+class LivelinessRule:
+    """A critical service's token vanished (lost) or never appeared (missing): STOP."""
+
+    name = "liveliness"
+
+    def findings(self, st: MonitorState, p: MonitorParams) -> Iterator[Finding]:
+        for svc in p.critical:
+            alive = st.alive.get(svc)
+            if alive:
+                continue
+            if svc in st.finished:
+                yield Finding(self.name, Action.DEGRADED, f"{svc}:done", f"{svc}: finished", degraded=True)
+            elif alive is False:
+                gone = st.lost_wall_s.get(svc)
+                waiting = (svc in PLANT_PRODUCERS and gone is not None and st.wall_s is not None
+                           and st.wall_s - gone <= p.finish_grace_s)
+                yield Finding(self.name, Action.DEGRADED if waiting else Action.STOP, f"{svc}:lost",
+                              f"liveliness: critical service {svc} lost (its token vanished)", degraded=True)
+            elif _past_grace(st, p):
+                yield Finding(self.name, Action.STOP, f"{svc}:missing",
+                              f"liveliness: critical service {svc} not alive while the plant runs", degraded=True)
+
+
+def _past_grace(st: MonitorState, p: MonitorParams) -> bool:
+    """The plant has run for missing_grace_s of wall time since the monitor saw it first.
+
+    Until then a critical service or input that was never seen is not judged:
+    a monitor joining a running bus needs a moment for its subscriptions and
+    the liveliness history to arrive.
+    """
+    return (st.first_state_wall_s is not None and st.wall_s is not None
+            and st.wall_s - st.first_state_wall_s > p.missing_grace_s)
+
+
+class StalenessRule:
+    """Inputs older than their deadline on the run's clock, and a plant silent in wall time."""
+
+    name = "staleness"
+
+    def findings(self, st: MonitorState, p: MonitorParams) -> Iterator[Finding]:
+        if (st.state_wall_s is not None and st.wall_s is not None
+                and st.wall_s - st.state_wall_s > p.state_wall_timeout_s):
+            yield Finding(self.name, Action.STOP, "state/plant:stale",
+                          f"staleness: no state/plant for {st.wall_s - st.state_wall_s:.2f} s of wall time "
+                          f"(deadline {p.state_wall_timeout_s:g} s): plant gone, monitor blind", degraded=True)
+            return
+        if st.now_ns is None:
+            return
+        for rel, deadline, deadline_ns, producers, critical in p.watch_table:
+            if st.finished and any(s in st.finished for s in producers):
+                continue
+            if rel == "state/plant":
+                last, arrived = st.newest_state_ns, st.state_wall_s
+            else:
+                last, arrived = st.last_ns.get(rel), st.last_wall_s.get(rel)
+                if last is None and critical and _past_grace(st, p):
+                    last, arrived = st.first_state_ns, st.first_state_wall_s  # must flow once the plant runs
+            if last is None:
+                continue
+            age = st.now_ns - last
+            if age > deadline_ns and st.wall_s - arrived > p.stale_wall_slack_s:
+                who = "/".join(producers) or "?"
+                yield Finding(self.name, Action.STOP if critical else Action.DEGRADED, f"{rel}:stale",
+                              f"staleness: {rel} ({who}) {age / 1e9:.3f} s old on the run's clock "
+                              f"(deadline {deadline:g} s)", degraded=True)
+
+
+RULES = (ThetaRateRule(), CollisionRule(), LivelinessRule(), StalenessRule())
+
+
+def evaluate(st: MonitorState, p: MonitorParams) -> list[Finding]:
+    """Every rule's findings, most severe first (stable: rule order within an action).
+
+    Once the plant has finished nothing can move: losses and stale inputs are
+    then reported (DEGRADED) but do not stop.
+    """
+    out = [f for rule in RULES for f in rule.findings(st, p)]
+    if st.plant_finished:
+        out = [replace(f, action=Action.DEGRADED) if f.rule in ("liveliness", "staleness") else f for f in out]
+    out.sort(key=lambda f: -f.action)
+    return out
+
+
+# -- step functions ---------------------------------------------------------------------
+
+def _evolve(obj, **changes):
+    """A copy of a frozen state dataclass with `changes` (like dataclasses.replace, ~20x cheaper).
+
+    replace() re-runs __init__ over all ~40 fields (~30 µs here); the monitor
+    does this several times per input at control rate, so it copies the
+    instance dict instead. Field names are checked.
+    """
+    unknown = changes.keys() - _FIELD_NAMES[type(obj)]
+    if unknown:
+        raise TypeError(f"{type(obj).__name__} has no field {sorted(unknown)[0]!r}")
+    new = object.__new__(type(obj))
+    new.__dict__.update(obj.__dict__)
+    new.__dict__.update(changes)
+    return new
+
+
+_FIELD_NAMES = {cls: frozenset(f.name for f in fields(cls)) for cls in (MonitorState, ThetaStats)}
+
+
+def initial_state(params: MonitorParams | None = None) -> MonitorState:
+    """The state of a monitor that has seen nothing (params: for symmetry with the step functions)."""
+    return MonitorState()
+
+
+def step(st: MonitorState, ev: Event, p: MonitorParams) -> tuple[MonitorState, Outputs]:
+    """Dispatch one input event to its handler."""
+    if isinstance(ev, Sample):
+        if isinstance(ev.msg, PlantState):
+            return step_state(st, ev.msg, p, ev.wall_s, ev.run_ns)
+        if isinstance(ev.msg, EStop):
+            return on_estop(st, ev.msg, p, ev.wall_s)
+        return on_key(st, ev.rel, ev.msg.stamp_ns, p, ev.wall_s, ev.run_ns)
+    if isinstance(ev, Alive):
+        return on_alive(st, ev.service, ev.alive, p, ev.wall_s)
+    if isinstance(ev, Diag):
+        return on_diag(st, ev.service, ev.state, p, ev.wall_s)
+    if isinstance(ev, Tick):
+        return tick_wall(st, ev.wall_s, p, ev.run_ns)
+    raise TypeError(f"unknown monitor event {ev!r}")
+
+
+def _advance(st: MonitorState, wall_s: float | None, run_ns: int | None) -> MonitorState:
+    changes = {}
+    if wall_s is not None and (st.wall_s is None or wall_s > st.wall_s):
+        changes["wall_s"] = wall_s
+    if run_ns is not None and (st.now_ns is None or run_ns > st.now_ns):
+        changes["now_ns"] = run_ns
+    return _evolve(st, **changes) if changes else st
+
+
+def step_state(st: MonitorState, msg: PlantState, p: MonitorParams, wall_s: float,
+               run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
+    """One plant-state sample: θ̇ and collision rules, the run's clock, the plant's wall heartbeat.
+
+    A sample stamped at or before the newest one is a re-send (the sim twin
+    re-sends while it waits) or out of order: it proves the plant is there
+    but is not counted again. A stamp more than clock_restart_s behind starts
+    a new run clock (a new run on the same bus): deadlines start afresh, the
+    latch holds, and peak and counts are the monitor's lifetime figures.
+    """
+    events: list[str] = []
+    t = msg.stamp_ns
+    st = _advance(st, wall_s, run_ns)
+    st = _evolve(st, state_wall_s=wall_s if st.state_wall_s is None else max(st.state_wall_s, wall_s),
+                 first_state_wall_s=wall_s if st.first_state_wall_s is None else st.first_state_wall_s)
+    if st.newest_state_ns is not None and t <= st.newest_state_ns:
+        if st.newest_state_ns - t <= round(p.clock_restart_s * 1e9):
+            # A re-send of the newest tick may carry news (the e-stop arrived while the plant waited).
+            pe = msg.estop if t == st.newest_state_ns else st.plant_estop
+            return _conclude(_evolve(st, duplicates=st.duplicates + 1, plant_estop=pe), p, events)
+        events.append(f"run clock restarted: stamp_ns={t} after {st.newest_state_ns}")
+        st = _evolve(st, now_ns=None, first_state_ns=None, newest_state_ns=None, last_ns={}, last_wall_s={},
+                     first_state_wall_s=wall_s, next_status_ns=None, theta=_evolve(st.theta, over=False),
+                     collision=False, assert_ns=None, assert_wall_s=None, clock_restarts=st.clock_restarts + 1)
+    st = _evolve(st, newest_state_ns=t, now_ns=t if st.now_ns is None else max(st.now_ns, t),
+                 first_state_ns=t if st.first_state_ns is None else st.first_state_ns, plant_estop=msg.estop)
+    # θ̇ from the best source: state/plant is the only one today.
+    th = st.theta
+    v = float(msg.Xdot[2])
+    over = abs(v) > p.limit
+    peak, worst = (abs(v), t) if abs(v) > th.peak else (th.peak, th.worst_stamp_ns)
+    th = _evolve(th, theta_dot=v, source="state/plant", stamp_ns=t, samples=th.samples + 1, peak=peak,
+                 worst_stamp_ns=worst, violations=th.violations + over, over=over)
+    if over and not st.theta.over:
+        th = _evolve(th, episode_ns=t, episode_value=v,
+                     first_violation_ns=t if th.first_violation_ns is None else th.first_violation_ns)
+        events.append(f"violation: |θ̇| {abs(v):.4f} > a+tol {p.limit:.4f} rad/s at stamp_ns={t}")
+    elif not over and st.theta.over:
+        events.append(f"|θ̇| back within a+tol at stamp_ns={t} (peak {peak:.4f} rad/s at stamp_ns={worst})")
+    st = _evolve(st, theta=th)
+    if msg.collision:
+        if not st.collision:
+            events.append(f"collision at stamp_ns={t} (clearance {msg.clearance})")
+            st = _evolve(st, collision_ns=t)
+        st = _evolve(st, collision=True, collision_clearance=msg.clearance, collisions=st.collisions + 1)
+    elif st.collision:
+        st = _evolve(st, collision=False)
+    return _conclude(st, p, events)
+
+
+def on_key(st: MonitorState, rel: str, stamp_ns: int, p: MonitorParams, wall_s: float,
+           run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
+    """A message on a watched key other than the plant state: its freshness on the run's clock."""
+    st = _advance(st, wall_s, run_ns)
+    last = dict(st.last_ns)
+    if rel not in last or stamp_ns > last[rel]:
+        last[rel] = stamp_ns
+        st = _evolve(st, last_ns=last, last_wall_s={**st.last_wall_s, rel: wall_s})
+    return _conclude(st, p, [])
+
+
+def on_alive(st: MonitorState, service: str, alive: bool, p: MonitorParams,
+             wall_s: float) -> tuple[MonitorState, Outputs]:
+    """A liveliness token appeared or vanished."""
+    st = _advance(st, wall_s, None)
+    events = []
+    if st.alive.get(service) != alive and service in p.watched_services:
+        events.append(f"{service}: liveliness token {'appeared' if alive else 'vanished'}")
+    finished = st.finished - {service} if alive else st.finished  # a restarted service is back in play
+    lost = dict(st.lost_wall_s)
+    if alive:
+        lost.pop(service, None)
+    elif st.alive.get(service, True):
+        lost[service] = wall_s
+    st = _evolve(st, alive={**st.alive, service: alive}, finished=finished, lost_wall_s=lost)
+    return _conclude(st, p, events)
+
+
+def on_diag(st: MonitorState, service: str, state: str, p: MonitorParams,
+            wall_s: float) -> tuple[MonitorState, Outputs]:
+    """A service's diagnostics: "done" before its token goes means it finished, not crashed."""
+    st = _advance(st, wall_s, None)
+    events = []
+    if state == "done" and service not in st.finished and service in p.watched_services:
+        events.append(f"{service}: finished")
+        st = _evolve(st, finished=st.finished | {service})
+    return _conclude(st, p, events)
+
+
+def tick_wall(st: MonitorState, wall_s: float, p: MonitorParams,
+              run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
+    """Wall time passes (and, for a wall-clock run, the run's clock): deadlines, status period."""
+    return _conclude(_advance(st, wall_s, run_ns), p, [])
+
+
+def on_estop(st: MonitorState, msg: EStop, p: MonitorParams, wall_s: float) -> tuple[MonitorState, Outputs]:
+    """An EStop on the bus from someone else (our own echo is ignored)."""
+    if msg.source == p.name:
+        return st, Outputs()
+    if msg.engaged:
+        return engage(st, msg.source, msg.reason, p, wall_s)
+    return reset(st, msg.source, p, msg.reason, wall_s)
+
+
+def engage(st: MonitorState, source: str, reason: str, p: MonitorParams,
+           wall_s: float | None = None) -> tuple[MonitorState, Outputs]:
+    """An e-stop engaged by `source`: the monitor adopts it (enforce: re-latches it for late joiners)."""
+    st = _advance(st, wall_s, None)
+    if st.latched:
+        return _conclude(st, p, [f"e-stop engaged again by {source}: {reason}"])
+    text = _clip(f"engaged by {source}: {reason}" if reason else f"engaged by {source}")
+    st = _evolve(st, latched=True, latch_reason=text, latch_by=source, latch_ns=_now(st), assert_ns=_now(st),
+                 assert_wall_s=st.wall_s, latches=st.latches + 1)
+    estop = EStop(stamp_ns=_now(st), engaged=True, reason=text, source=p.name) if p.mode == "enforce" else None
+    return _conclude(st, p, [f"e-stop {text}"], estop)
+
+
+def reset(st: MonitorState, source: str, p: MonitorParams, reason: str = "",
+          wall_s: float | None = None) -> tuple[MonitorState, Outputs]:
+    """A reset request from `source`: honoured only from reset_sources; a persisting cause re-latches."""
+    st = _advance(st, wall_s, None)
+    if source not in p.reset_sources:
+        st = _evolve(st, refused_resets=st.refused_resets + 1)
+        text = f"{refusal_prefix(source)} (allowed: {', '.join(p.reset_sources)})"
+        estop = None
+        if st.latched and p.mode == "enforce":
+            estop = EStop(stamp_ns=_now(st), engaged=True, reason=_clip(f"{text}; still latched: {st.latch_reason}"),
+                          source=p.name)
+            st = _evolve(st, assert_ns=_now(st), assert_wall_s=st.wall_s, reasserts=st.reasserts + 1)
+        return _conclude(st, p, [text], estop)
+    if not st.latched:
+        return _conclude(st, p, [f"reset by {source} (nothing latched)"])
+    text = _clip(f"reset by {source}: {reason}" if reason else f"reset by {source}")
+    st = _evolve(st, latched=False, latch_reason="", latch_by="", latch_ns=None, assert_ns=None,
+                 assert_wall_s=None, resets=st.resets + 1)
+    estop = EStop(stamp_ns=_now(st), engaged=False, reason=text, source=p.name) if p.mode == "enforce" else None
+    return _conclude(st, p, [f"e-stop {text}"], estop)
+
+
+def refusal_prefix(source: str) -> str:
+    """How the reason of the monitor's answer to a refused reset from `source` begins."""
+    return f"reset from {source!r} refused"
+
+
+#: How the reason of an e-stop the monitor publishes again (the plant did not show it) begins.
+REASSERT_PREFIX = "re-asserted:"
+
+
+# -- conclusion: latch and status ---------------------------------------------------------
+
+def _now(st: MonitorState) -> int:
+    return st.now_ns if st.now_ns is not None else 0
+
+
+def _clip(text: str) -> str:
+    return text if len(text) <= TEXT_MAX else text[:TEXT_MAX - 1] + "…"
+
+
+def _conclude(st: MonitorState, p: MonitorParams, events: list[str],
+              estop: EStop | None = None) -> tuple[MonitorState, Outputs]:
+    """Evaluate the rules, latch on STOP (enforce), confirm the plant obeys, emit status when due."""
+    findings = evaluate(st, p)
+    events = list(events)
+    now = _now(st)
+    stops = [f for f in findings if f.action is Action.STOP]
+    if p.mode == "enforce" and stops and not st.latched:
+        reason = _clip(stops[0].reason)
+        st = _evolve(st, latched=True, latch_reason=reason, latch_by=p.name, latch_ns=now, assert_ns=now,
+                     assert_wall_s=st.wall_s, latches=st.latches + 1)
+        estop = EStop(stamp_ns=now, engaged=True, reason=reason, source=p.name)
+        events.append(f"e-stop latched at stamp_ns={now}: {reason}")
+    elif (p.mode == "enforce" and st.latched and p.estop_confirm_s > 0 and not st.plant_estop
+          and st.assert_ns is not None and st.newest_state_ns is not None
+          and st.newest_state_ns - st.assert_ns > round(p.estop_confirm_s * 1e9)
+          and (st.assert_wall_s is None or st.wall_s - st.assert_wall_s > p.estop_confirm_s)
+          and not st.plant_finished):
+        estop = EStop(stamp_ns=now, engaged=True, source=p.name,
+                      reason=_clip(f"{REASSERT_PREFIX} plant reports no e-stop {p.estop_confirm_s:g} s after "
+                                   f"the latch; {st.latch_reason}"))
+        st = _evolve(st, assert_ns=now, assert_wall_s=st.wall_s, reasserts=st.reasserts + 1)
+        events.append(f"plant does not report the e-stop at stamp_ns={st.newest_state_ns}: published again")
+    status = None
+    signature = (st.latched, st.latch_reason, tuple(f.tag for f in findings))
+    due = (signature != st.signature
+           or (st.now_ns is not None and (st.next_status_ns is None or st.now_ns >= st.next_status_ns))
+           or (st.wall_s is not None and st.status_wall_s is not None
+               and st.wall_s - st.status_wall_s >= p.heartbeat_wall_s))
+    if due:
+        status = make_status(st, p, findings)
+        period = round(p.status_period_s * 1e9)
+        st = _evolve(st, signature=signature, status_wall_s=st.wall_s,
+                     next_status_ns=None if st.now_ns is None else (st.now_ns // period + 1) * period)
+    return st, Outputs(status=status, estop=estop, events=tuple(events))
+
+
+def make_status(st: MonitorState, p: MonitorParams, findings: list[Finding] | None = None) -> SafetyStatus:
+    """The SafetyStatus for the current state (stamp = the run's clock)."""
+    findings = evaluate(st, p) if findings is None else findings
+    th = st.theta
+    if st.latched:
+        reason = st.latch_reason
+    else:
+        reason = findings[0].reason if findings else ""
+    return SafetyStatus(
+        stamp_ns=_now(st), theta_dot=th.theta_dot, a=p.a, margin=p.a - abs(th.theta_dot), peak=th.peak,
+        violations=th.violations, worst_stamp_ns=th.worst_stamp_ns, mode=p.mode, estop=st.latched,
+        source=th.source, degraded=tuple(dict.fromkeys(f.tag for f in findings if f.degraded)),
+        reason=_clip(reason))

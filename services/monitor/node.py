@@ -1,0 +1,188 @@
+"""Safety monitor node: watches the robot's keys and services, publishes `safety/status`, latches `safety/estop`.
+
+The rules are `services.monitor.core`; this node only moves messages. Every
+zenoh callback (subscribers, liveliness, diagnostics) only stamps the
+sample with the wall time of receipt and puts it on one queue; the main
+thread takes them and runs the core, so rules run one input at a time, in
+the order the inputs arrived within each of two classes: liveliness,
+diagnostics and e-stops go before data, so a lost service is acted on even
+while a plant that lost its commander floods the queue with states (seen
+here: ~20 ms of backlog). When the queue is empty for a moment the main
+thread ticks the core with the wall time (deadlines, heartbeat).
+
+Subscriptions and the liveliness watcher are declared, and the latched
+e-stop (if anyone serves one) is fetched, before the node's own liveliness
+token: once `alive/monitor` shows, the monitor sees everything.
+
+In enforce mode the e-stop is latched with `Node.latch` (reliable BLOCK
+publisher plus a queryable, so a late joiner gets it); the monitor also
+re-latches an e-stop engaged by someone else (`cushion estop`), whose own
+process is gone a moment later. The diagnostics count rejected messages
+(undecodable ones, and resets from sources that may not reset) and carry
+the monitor's figures.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from functools import partial
+
+from schemas import EStop, ServiceStatus
+
+from . import core
+
+SERVICE = "monitor"
+# The plant state last: the inputs judged against it are subscribed before it starts to flow.
+WATCHED = ("safety/estop", "cmd/wheels", "plan/reference", "sense/ranges", "state/plant")
+TICK_S = 0.02  # wall: tick the core when no input arrived for this long
+TRAIL = 24  # inputs logged with an e-stop
+
+
+class MonitorNode:
+    def __init__(self, node, params: core.MonitorParams, clock: str = "sim"):
+        self.node, self.params, self.clock = node, params, clock
+        self.state = core.initial_state(params)
+        self.q: queue.PriorityQueue = queue.PriorityQueue()
+        self._seq = itertools.count()
+        self.lag_max_s = 0.0
+        self.trail: deque[str] = deque(maxlen=TRAIL)  # the inputs before a latch, for the log
+        self.status_pub = node.publisher("safety/status")
+        for rel in WATCHED:
+            node.subscribe(rel, partial(self._on_msg, rel))
+        for svc in params.watched_services:
+            node.subscribe(f"diag/{svc}", partial(self._on_diag, svc), ServiceStatus)
+        node.watch_alive(self._on_alive)
+
+    # -- zenoh threads: stamp and hand over, nothing else ------------------------------
+    def _run_ns(self) -> int | None:
+        return time.time_ns() if self.clock == "wall" else None
+
+    def _put(self, urgent: bool, ev) -> None:
+        self.q.put((0 if urgent else 1, next(self._seq), ev))
+
+    def _on_msg(self, rel: str, msg) -> None:
+        self._put(rel == "safety/estop", core.Sample(rel, msg, time.monotonic(), self._run_ns()))
+
+    def _on_diag(self, service: str, msg: ServiceStatus) -> None:
+        self._put(True, core.Diag(service, msg.state, time.monotonic()))
+
+    def _on_alive(self, service: str, alive: bool) -> None:
+        self._put(True, core.Alive(service, alive, time.monotonic()))
+
+    # -- main thread ---------------------------------------------------------------------
+    def fetch_latched(self, timeout: float = 0.5) -> None:
+        """Adopt an e-stop that is already latched on the bus (e.g. the monitor restarted)."""
+        for msg in self.node.get("safety/estop", EStop, timeout=timeout):
+            self._on_msg("safety/estop", msg)
+
+    def handle(self, ev) -> None:
+        """Run one input through the core and carry out its outputs (e-stop first: it matters most)."""
+        refused = self.state.refused_resets
+        self.state, out = core.step(self.state, ev, self.params)
+        if out.estop is not None:
+            self.node.latch("safety/estop", out.estop)
+        if out.status is not None:
+            self.status_pub.put(out.status)
+        done = time.monotonic()
+        if isinstance(ev, core.Sample):
+            self.lag_max_s = max(self.lag_max_s, done - ev.wall_s)
+        if not isinstance(ev, core.Tick):
+            self.trail.append(_describe(ev))
+        for text in out.events:
+            self.node.event(text, logging.WARNING if _is_warning(text) else logging.INFO)
+        if out.estop is not None and out.estop.engaged:
+            lag = 1e3 * (done - getattr(ev, "wall_s", done))
+            self.node.extra["latch_lag_ms"] = lag  # input received -> e-stop sent (wall)
+            self.node.log.info("e-stop sent %.2f ms after its input arrived; inputs before it (oldest first): %s",
+                               lag, "; ".join(self.trail))
+        if self.state.refused_resets > refused:
+            self.node.reject("safety/estop", f"reset from {ev.msg.source!r} refused")
+        if out.events or out.estop is not None:
+            self._update_extra()
+            self.node.publish_status()
+
+    def _update_extra(self) -> None:
+        st = self.state
+        th = st.theta
+        self.node.extra.update(
+            peak=th.peak, violations=th.violations, latches=st.latches, resets=st.resets,
+            refused_resets=st.refused_resets, reasserts=st.reasserts, collisions=st.collisions,
+            duplicates=st.duplicates, estop=float(st.latched), lag_max_ms=1e3 * self.lag_max_s)
+        fv = th.first_violation_ns
+        if fv is not None and fv / 1e6 <= 1e9:  # ServiceStatus.extra is bounded: sim stamps fit, epoch ns do not
+            self.node.extra["first_violation_ms"] = fv / 1e6
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                _, _, ev = self.q.get(timeout=TICK_S)
+            except queue.Empty:
+                ev = core.Tick(time.monotonic(), self._run_ns())
+            self.handle(ev)
+        self._update_extra()
+
+
+def _describe(ev) -> str:
+    if isinstance(ev, core.Sample):
+        return f"{ev.rel} {ev.msg.stamp_ns} @{ev.wall_s:.4f}"
+    if isinstance(ev, core.Alive):
+        return f"alive/{ev.service}={ev.alive} @{ev.wall_s:.4f}"
+    return f"diag/{ev.service}={ev.state} @{ev.wall_s:.4f}"
+
+
+def _is_warning(text: str) -> bool:
+    return any(w in text for w in ("latched", "violation", "collision", "vanished", "refused", "lost", "engaged",
+                                   "does not report", "restarted"))
+
+
+def main(argv: list[str]) -> int:
+    from services.bus import Node, build_config
+    from services.config import _Parser, load_params, service_parser, setup_logging, stop_event
+
+    prog, about = "cushion monitor", ("Live safety monitor: |θ̇| ≤ a, collisions, lost or stale critical services; "
+                                      "latches safety/estop in enforce mode.")
+    # The common service flags, except that the monitor's --mode is observe|enforce: zenoh's is --zenoh-mode.
+    p = _Parser(prog=prog, description=about, parents=[service_parser(prog, about)], conflict_handler="resolve")
+    p.add_argument("--zenoh-mode", dest="zenoh_mode", choices=["client", "peer", "router"],
+                   help="zenoh mode (default client)")
+    p.add_argument("--mode", choices=["observe", "enforce"], help="observe: report only; enforce (default): latch "
+                   "the e-stop on a violation, a collision or a lost/stale critical service")
+    p.add_argument("--a", type=float, help="safe angular velocity a (rad/s), default π/6")
+    p.add_argument("--tolerance", type=float, help="a sample violates when |θ̇| > a + tolerance (rad/s), default 0")
+    p.add_argument("--critical", help="comma-separated critical services (default twin,controller; "
+                   "also planner, reference, ultrasonics)")
+    p.add_argument("--reset-sources", help="comma-separated EStop sources allowed to reset (default user)")
+    p.add_argument("--clock", choices=["sim", "wall"], default="sim",
+                   help="wall: the run's clock is wall time, so run-clock deadlines advance without data")
+    args = p.parse_args(argv)
+
+    def csv(text):
+        return None if text is None else [s.strip() for s in text.split(",") if s.strip()]
+
+    params = load_params(core.MonitorParams, args.params, {
+        "mode": args.mode, "a": args.a, "tolerance": args.tolerance, "critical": csv(args.critical),
+        "reset_sources": csv(args.reset_sources)})
+    conf = build_config(args.config, mode=args.zenoh_mode, connect=args.connect, listen=args.listen,
+                        overrides=args.cfg)
+    log = setup_logging(SERVICE, args.log_level)
+    stop = stop_event()
+    with Node(SERVICE, args.robot, conf, log) as node:
+        mon = MonitorNode(node, params, args.clock)
+        mon.fetch_latched()
+        node.ready()
+        log.info("mode %s: a=%.4f rad/s tolerance=%.4f critical=%s reset by %s", params.mode, params.a,
+                 params.tolerance, ",".join(params.critical), ",".join(params.reset_sources))
+        mon.run(stop)
+        node.state = "done"
+    return 0
+
+
+if __name__ == "__main__":
+    from services.config import service_main
+
+    service_main(main)
