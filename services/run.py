@@ -25,7 +25,19 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from schemas import Gains, Load, PlantState, Reference, SchemaError, ServiceStatus, codec, relative, type_for
+from schemas import (
+    EStop,
+    Gains,
+    Load,
+    PlantState,
+    Reference,
+    SafetyStatus,
+    SchemaError,
+    ServiceStatus,
+    codec,
+    relative,
+    type_for,
+)
 
 from .bus import Node, build_config, wait_alive
 from .config import _Parser
@@ -47,6 +59,8 @@ class BusWatch:
     refs: dict[int, Reference] = field(default_factory=dict)
     diags: dict[str, ServiceStatus] = field(default_factory=dict)
     gains: list[tuple[int, Gains]] = field(default_factory=list)
+    safety: SafetyStatus | None = None
+    estops: list[EStop] = field(default_factory=list)
     last_state_ns: int = -1
     lock: threading.Lock = field(default_factory=threading.Lock)
     cond: threading.Condition = field(default_factory=threading.Condition)
@@ -80,6 +94,11 @@ class BusWatch:
         elif isinstance(msg, Reference):
             self.refs[msg.stamp_ns] = msg
             self._ref_mode = msg.mode
+        elif isinstance(msg, SafetyStatus):
+            self.safety = msg
+        elif isinstance(msg, EStop):
+            with self.lock:
+                self.estops.append(msg)
         elif isinstance(msg, Gains):
             with self.lock:
                 self.gains.append((len(self.gains), msg))
@@ -150,6 +169,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", default="r1")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--view", action="store_true", help="spawn a rerun viewer and stream the run to it live")
+    p.add_argument("--monitor", choices=["enforce", "observe"], default="enforce",
+                   help="safety monitor mode: enforce (default) latches the e-stop on a violation, a collision "
+                        "or a lost critical service; observe only reports")
     p.add_argument("--no-record", dest="record", action="store_false",
                    help="do not start the recorder (no run.mcap / run.rrd)")
     p.add_argument("--duration", type=float, help="run length on the run's clock (s); default: the scenario's")
@@ -203,12 +225,14 @@ def services_for(args, spec, out: Path) -> list[tuple[str, list[str]]]:
     if args.view:
         rec.append("--view")
     recorder = [("recorder", rec)] if args.record else []
+    critical = "twin,controller" + ("" if spec.kind == "path" else ",planner,ultrasonics")
+    monitor = [("monitor", ["--mode", args.monitor, "--clock", args.clock, "--critical", critical])]
     ctl = ("controller", ["--gains", args.gains, "--clock", args.clock])
     lmi = [("gains", [])] if args.gains == "lmi" else []
     if spec.kind == "path":
-        return [*recorder, *lmi, ctl, ("reference", common)]
+        return [*recorder, *monitor, *lmi, ctl, ("reference", common)]
     planner = [*common, "--planner", args.planner] + (["--gains-wait", "60"] if lmi else [])
-    return [*recorder, *lmi, ctl, ("ultrasonics", common), ("planner", planner)]
+    return [*recorder, *monitor, *lmi, ctl, ("ultrasonics", common), ("planner", planner)]
 
 
 def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
@@ -364,6 +388,15 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
         "exit_codes": codes,
         "failures": failures,
     }
+    st = watch.safety
+    summary["safety"] = {
+        "monitor": args.monitor,
+        "estop_engaged": any(e.engaged for e in watch.estops),
+        "estops": [{"engaged": e.engaged, "source": e.source, "reason": e.reason, "stamp_s": e.stamp_ns / 1e9}
+                   for e in watch.estops],
+        "monitor_peak": st.peak if st else None,
+        "monitor_violations": st.violations if st else None,
+    }
     if nav is not None:
         summary["planner"] = args.planner
         summary["navigation"] = nav
@@ -404,6 +437,12 @@ def format_summary(s: dict) -> str:
             f"  navigation        path {nav['path_length_m']:.2f} m, {nav['collisions']} collisions, "
             f"min clearance {_f(nav['min_clearance_m'], '.3f')} m, max |θ̇_d| {nav['max_abs_theta_d_dot']:.4f} rad/s",
         ]
+    saf = s.get("safety")
+    if saf:
+        first = next((e for e in saf["estops"] if e["engaged"]), None)
+        lines.append(f"  safety monitor    {saf['monitor']}: " + (
+            f"E-STOP at t = {first['stamp_s']:.3f} s by {first['source']}: {first['reason']}" if first
+            else "no e-stop"))
     rec = s.get("recording")
     if rec and rec.get("mcap"):
         lines.append(f"  recorded          {sum(rec['messages'].values())} messages to {rec['mcap']}"

@@ -26,6 +26,8 @@ from .catalog import UnknownScenario, resolve
 from .plant import PlantCore, TwinParams
 
 SERVICE = "twin"
+RESET_SOURCES = ("user", "monitor")
+"""EStop sources whose reset the plant obeys (anyone may engage it)."""
 
 
 class TwinNode:
@@ -33,6 +35,7 @@ class TwinNode:
                  load_at: tuple[int, float] | None = None):
         self.node, self.core, self.clock, self.t_end_ns = node, core, clock, t_end_ns
         self.load_at = load_at
+        self.reset_sources = frozenset(RESET_SOURCES)
         self.world = world
         self.commander = commander
         self.cond = threading.Condition()
@@ -59,6 +62,11 @@ class TwinNode:
             self.cond.notify_all()
 
     def on_estop(self, msg: EStop) -> None:
+        """Engage from anyone; reset only from an allowed source (a refused reset is counted)."""
+        if not msg.engaged and msg.source not in self.reset_sources:
+            allowed = sorted(self.reset_sources)
+            self.node.reject("safety/estop", f"reset from {msg.source!r} refused (allowed: {allowed})")
+            return
         with self.cond:
             self.core.set_estop(msg.engaged)
         self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
@@ -197,6 +205,8 @@ def main(argv: list[str]) -> int:
     with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
         world = scenario.source.world() if scenario.kind == "world" else None
         twin = TwinNode(node, core, args.clock, round(duration * 1e9), args.commander, world, load_at)
+        for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
+            twin.on_estop(e)
         node.ready()
         want = [s for s in args.wait_for.split(",") if s]
         missing = wait_alive(node, want, args.start_timeout, stop)

@@ -25,6 +25,8 @@ from schemas import EStop, Gains, PlantState, Reference, WheelForces
 from . import core
 
 SERVICE = "controller"
+RESET_SOURCES = ("user", "monitor")
+"""EStop sources whose reset the controller obeys (anyone may engage it)."""
 
 
 def ref_sample(msg: Reference) -> core.RefSample:
@@ -77,6 +79,10 @@ class ControllerNode:
             self.cond.notify_all()
 
     def on_estop(self, msg: EStop) -> None:
+        """Engage from anyone; reset only from an allowed source (a refused reset is counted)."""
+        if not msg.engaged and msg.source not in RESET_SOURCES:
+            self.node.reject("safety/estop", f"reset from {msg.source!r} refused (allowed: {list(RESET_SOURCES)})")
+            return
         with self.cond:
             if msg.engaged:
                 self.estop = True
@@ -185,6 +191,8 @@ def main(argv: list[str]) -> int:
             ctl.params = params
             ctl.pending_gains = None  # the latched value is the starting set, not a switch
             node.event(f"starting with gains from {g.source}: certified |θ̇| ≤ {g.certified_bound}", logging.INFO)
+        for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
+            ctl.on_estop(e)
         node.ready()
         log.info("gains %s: Kp=%s Kd=%s, m_nom=%.1f kg", args.gains or "config", params.gains.kp, params.gains.kd,
                  params.m_nom)

@@ -21,7 +21,8 @@ def test_killed_controller_makes_the_twin_zero_the_force_within_100ms(run_args):
         stack.kill("controller", signal.SIGKILL)
         seen["watch"] = watch
 
-    args = run_args("--scenario", "eq28", name="kill")
+    # The monitor only observes: this is the twin's own watchdog (test_monitor covers the e-stop).
+    args = run_args("--scenario", "eq28", "--monitor", "observe", name="kill")
     args.duration = 10.0
     code, s = run(args, on_started=kill_mid_run)
     assert code == 1, "a run whose controller died has failed"
@@ -78,7 +79,8 @@ def test_killed_reference_makes_the_controller_stop_the_robot_safely(run_args):
         stack.kill("reference", signal.SIGKILL)
         seen["watch"] = watch
 
-    args = run_args("--scenario", "eq28", name="noref")
+    # The monitor only observes: this is the controller's own stale-reference stop.
+    args = run_args("--scenario", "eq28", "--monitor", "observe", name="noref")
     args.duration = 30.0
     code, s = run(args, on_started=kill_reference)
     assert code == 1 and any("reference died" in f for f in s["failures"])

@@ -65,8 +65,8 @@ class Probe:
 
 
 def start_monitor(stack, watch, probe: Probe, *args: str) -> None:
+    """`cushion run` starts the monitor (enforce) before the twin; the probe just joins it."""
     probe.open(stack.endpoint)
-    stack.start("monitor", ["--mode", "enforce", *args], module=MONITOR)
     missing = wait_alive(probe.node, ["monitor"], timeout=20)
     assert not missing, f"the monitor did not come up: {stack.procs['monitor'].tail()}"
     probe.ready_state_ns = watch.last_state_ns

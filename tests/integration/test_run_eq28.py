@@ -16,17 +16,23 @@ pytestmark = pytest.mark.integration
 def _comparable(summary: dict) -> dict:
     """A summary less what depends on wall time or on the run directory.
 
-    Diagnostics (`diag/*`) are published on wall-clock schedules (the recorder's every
-    second, the twin's heartbeat while it waits), so their counts, and nothing else, vary
-    with the machine's speed.
+    Diagnostics (`diag/*`) and the monitor's `safety/status` heartbeat are published on
+    wall-clock schedules (the recorder's every second, the twin's and the monitor's while the
+    sim waits), and the monitor logs liveliness tokens in the order the processes came up;
+    those counts and that order, and nothing else, vary with the machine's speed.
     """
     s = json.loads(json.dumps(summary))
     s.pop("wall_time_s")
     s.pop("run_dir")  # two runs, two directories
     s["events"].pop("recorder", None)
+    s["events"]["monitor"] = sorted(s["events"].get("monitor", []))
     rec = s.pop("recording")
-    data = {k: v for k, v in s.pop("messages").items() if not k.startswith("diag/")}
-    recorded = {k: v for k, v in rec["messages"].items() if not k.startswith("diag/")}
+
+    def wall_driven(key: str) -> bool:
+        return key.startswith("diag/") or key == "safety/status"
+
+    data = {k: v for k, v in s.pop("messages").items() if not wall_driven(k)}
+    recorded = {k: v for k, v in rec["messages"].items() if not wall_driven(k)}
     assert data == recorded, "the recorder has every message the supervisor saw"
     return {**s, "messages": data, "recording_finished": rec["finished"]}
 
@@ -58,9 +64,12 @@ def test_eq28_completes_and_repeats(run_args, tmp_path):
 
 
 def test_unconstrained_gains_exceed_a_on_the_heading_step(run_args):
-    code, s = run(run_args("--scenario", "eq13-step", "--gains", "paper-unconstrained", name="u"))
+    # The monitor only observes here: in enforce mode it would stop the robot at the crossing.
+    code, s = run(run_args("--scenario", "eq13-step", "--gains", "paper-unconstrained", "--monitor", "observe",
+                           name="u"))
     assert code == 0
     assert 0.84 <= s["max_abs_theta_dot"] <= 0.91
+    assert s["safety"]["estop_engaged"] is False and s["safety"]["monitor_violations"] > 0
     assert s["theta_dot_violations"] > 0
 
 

@@ -18,7 +18,8 @@ def test_killed_ultrasonics_make_the_planner_stop_the_robot(run_args):
         stack.kill("ultrasonics", signal.SIGKILL)
         seen["watch"] = watch
 
-    args = run_args("--scenario", "paper-sim", name="nosonar")
+    # The monitor only observes: this is the planner's own stale-ranges stop.
+    args = run_args("--scenario", "paper-sim", "--monitor", "observe", name="nosonar")
     args.duration = 25.0
     code, s = run(args, on_started=kill_sensors)
     assert code == 1 and any("ultrasonics died" in f for f in s["failures"])
