@@ -220,6 +220,10 @@ class ControllerParams:
     ref_timeout_s: grace (s) after the reference's promised next sample (or its stamp
     when no promise) before it counts stale; state_timeout_s: the node's deadline (s)
     for a fresh plant state in wall-clock mode; stop: the controlled-stop law.
+    resume_rate (rad/s), resume_speed (m/s), resume_min_s (s): when tracking resumes after a
+    stop (e-stop reset, stale reference or state), the reference has usually moved on while the
+    robot stood still; the controller re-anchors (see `Anchor`) so that closing that gap adds
+    at most resume_rate to the planned |θ̇_d| and resume_speed to the planned speed.
     """
 
     gains: Gains = PAPER_SAFE
@@ -227,6 +231,9 @@ class ControllerParams:
     ref_timeout_s: float = 0.1
     state_timeout_s: float = 0.05
     stop: StopParams = field(default_factory=StopParams)
+    resume_rate: float = 0.2
+    resume_speed: float = 0.25
+    resume_min_s: float = 0.5
 
     def validate(self) -> ControllerParams:
         self.gains.validate()
@@ -302,6 +309,50 @@ def ref_deadline_ns(ref: RefSample, ref_timeout_s: float) -> int:
     return base + int(round(ref_timeout_s * 1e9))
 
 
+RESUME_FROM = ("stop_estop", "stop_stale_ref", "stop_stale_state")
+"""Modes after which tracking re-anchors. Not "idle": the start is what the gains' certificate
+covers (an initial error within its set), and re-anchoring would change those error dynamics."""
+
+
+@dataclass(frozen=True, eq=False)
+class Anchor:
+    """A re-anchoring of the reference on resuming: Xd_eff = Xd + off(t), off fading from the gap to 0.
+
+    Why: after a stop the reference has moved on (an e-stop does not stop the planner), and
+    tracking it at once is a step response: 0.58–0.76 rad/s with the paper's safe gains.
+    off(t) = p0 h00(τ) + v0 T h10(τ), τ = (t − t0)/T, cubic Hermite: off(t0) = p0 = X − Xd and
+    off'(t0) = v0 = Ẋ − Ẋd (no jump in error or error rate), off = off' = 0 at τ = 1.
+    |off'| ≤ 1.5|p0|/T + |v0|, and v0 is the robot's own motion relative to the reference, so
+    T = max(resume_min_s, 1.5|p0_θ|/resume_rate, 1.5|p0_xy|/resume_speed) keeps the added rate
+    within those budgets.
+    """
+
+    t0_ns: int
+    T_ns: int
+    p0: np.ndarray
+    v0: np.ndarray
+
+    @staticmethod
+    def make(t_ns: int, e1: np.ndarray, e2: np.ndarray, params: ControllerParams) -> Anchor:
+        T = max(params.resume_min_s, 1.5 * abs(float(e1[2])) / params.resume_rate,
+                1.5 * math.hypot(float(e1[0]), float(e1[1])) / params.resume_speed)
+        return Anchor(int(t_ns), int(round(T * 1e9)), np.asarray(e1, dtype=float).copy(),
+                      np.asarray(e2, dtype=float).copy())
+
+    def offset(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(off, off', off'') at t_ns, or None once the anchor has faded out."""
+        T = self.T_ns / 1e9
+        tau = (int(t_ns) - self.t0_ns) / self.T_ns
+        if tau >= 1.0:
+            return None
+        tau = max(0.0, tau)
+        h00, h10 = 2 * tau**3 - 3 * tau**2 + 1, tau**3 - 2 * tau**2 + tau
+        d00, d10 = (6 * tau**2 - 6 * tau) / T, 3 * tau**2 - 4 * tau + 1
+        dd00, dd10 = (12 * tau - 6) / T**2, (6 * tau - 4) / T
+        p0, v0 = self.p0, self.v0
+        return p0 * h00 + v0 * T * h10, p0 * d00 + v0 * d10, p0 * dd00 + v0 * dd10
+
+
 @dataclass(frozen=True, eq=False)
 class ControllerState:
     """Everything the controller remembers between ticks (immutable; `step` returns a new one).
@@ -335,6 +386,7 @@ class ControllerState:
     blend_t0_ns: int = 0
     blend_ns: int = 0
     gain_switches: int = 0
+    anchor: Anchor | None = None
 
 
 def effective_gains(state: ControllerState, t_ns: int, params: ControllerParams) -> Gains:
@@ -449,11 +501,22 @@ def step(
         stale_stamp = None
         mode = "idle" if last_ref.mode == "stop" else "track"
 
+    anchor = state.anchor
     if mode == "track":
         Xd, Xd_dot, Xd_ddot = reference_at(last_ref, t_ns)
+        if state.mode in RESUME_FROM:  # resuming: close the gap gently instead of with a step response
+            e1 = X - Xd
+            e1[2] = wrap_angle(float(e1[2]))
+            anchor = Anchor.make(t_ns, e1, Xdot - Xd_dot, params)
+        off = anchor.offset(t_ns) if anchor is not None else None
+        if off is None:
+            anchor = None
+        else:
+            Xd, Xd_dot, Xd_ddot = Xd + off[0], Xd_dot + off[1], Xd_ddot + off[2]
         u = computed_torque(X, Xdot, Xd, Xd_dot, Xd_ddot, effective_gains(state, t_ns, params), params.M0_nom,
                             params.l)
     else:
+        anchor = None
         u = controlled_stop(X, Xdot, params.M0_nom, params.l, params.stop)
 
     new = ControllerState(  # every field changes or is carried: built directly (cheaper than replace)
@@ -478,6 +541,7 @@ def step(
         blend_t0_ns=state.blend_t0_ns,
         blend_ns=state.blend_ns,
         gain_switches=state.gain_switches,
+        anchor=anchor,
     )
     return new, u, mode
 

@@ -329,7 +329,7 @@ def test_gain_switch_is_bumpless_within_the_stated_bound():
     ref = c.RefSample(0, np.zeros(3), np.array([0.5, 0.0, 0.0]), np.zeros(3), next_ns=10**12)
     X, Xdot = np.array([0.05, -0.03, 0.02]), np.array([0.45, 0.02, -0.01])  # a tracking error
     dt_ns, blend_s = 5_000_000, 0.5
-    st = c.ControllerState()
+    st = c.ControllerState(mode="track")  # already tracking: no resume re-anchoring in the way
     st, u_prev, _ = c.step(st, 0, X, Xdot, ref, False, params)
     st = c.switch_gains(st, new, 0, params, blend_s=blend_s)
     Xd, Xd_dot, _ = c.reference_at(ref, 0)
@@ -349,3 +349,30 @@ def test_gain_switch_is_bumpless_within_the_stated_bound():
     # Without the blend the same switch is one step of blend_s/dt times the bound.
     hard = c.gain_bump_bound(params.gains, new, e1, e2, params.M0_nom, params.l, 1.0, 1.0)
     assert hard > 50 * bound
+
+
+def test_resuming_after_an_estop_reset_re_anchors_instead_of_a_step_response():
+    """The reference moved on while the robot stood still: resuming closes the gap within the budgets."""
+    from services.controller import core as c
+    from twin.dynamics import PlantParams, integrate
+
+    # Unconstrained gains: without re-anchoring this 0.65 rad gap is the eq13 step, 0.86 rad/s > a.
+    params = c.ControllerParams(gains=c.PAPER_UNCONSTRAINED)
+    plant = PlantParams()
+    a = math.pi / 6
+    dt_ns = 5_000_000
+    X, Xdot = np.zeros(3), np.zeros(3)
+    st = c.ControllerState(mode="stop_estop", estop_latched=False)  # just reset, robot at rest
+    # The reference is 0.65 rad and 0.4 m ahead, moving at 0.5 m/s (a planner that never stopped).
+    peak = 0.0
+    for k in range(0, 2000):
+        t = k * dt_ns
+        ref = c.RefSample(t, np.array([0.4 + 0.5 * t / 1e9, 0.0, 0.65]), np.array([0.5, 0.0, 0.0]), np.zeros(3),
+                          next_ns=t + dt_ns)
+        st, u, mode = c.step(st, t, X, Xdot, ref, False, params)
+        assert mode == "track"
+        X, Xdot = integrate(X, Xdot, u, dt_ns / 1e9, 5, plant)
+        peak = max(peak, abs(Xdot[2]))
+    assert peak <= params.resume_rate * 1.2 < a, f"peak |θ̇| {peak:.3f} after the reset"
+    assert st.anchor is None, "the anchor has faded out"
+    assert abs(X[2] - 0.65) < 1e-3, "and the robot tracks the reference again"
