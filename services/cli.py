@@ -28,6 +28,8 @@ VERBS: dict[str, tuple[str, str]] = {
     "replay": ("services.recorder.replay", "republish a recorded MCAP file on the bus (and to rerun)"),
     "monitor": ("services.monitor.node", "the safety monitor service: watches |θ̇| ≤ a, latches the e-stop"),
     "estop": ("services.monitor.estop_cli", "engage (or --reset) the latched e-stop"),
+    "camera": ("twin.camera_node", "the twin's synthetic roof camera (sense/camera, 30 Hz)"),
+    "localiser": ("services.localiser.node", "the ArUco localiser (sense/camera or a cv2 capture -> sense/pose)"),
     "schemas": ("schemas.cli", "export or check the JSON Schemas of the messages"),
     "fuzzy": ("services.planner.fuzzy_cli", "evaluate the fuzzy planner on one input"),
 }

@@ -28,6 +28,8 @@ MODULES = {
     "gains": "services.gains.node",
     "recorder": "services.recorder.node",
     "monitor": "services.monitor.node",
+    "camera": "twin.camera_node",
+    "localiser": "services.localiser.node",
 }
 
 

@@ -1,0 +1,163 @@
+"""Twin camera node: publishes `sense/camera` (JPEG CameraFrame) rendered at the plant's true pose (issue 6).
+
+Timing
+------
+Frames follow the plant's clock, not the wall: the grid is t0 + round(k · 1e9 / fps) ns, with t0 the
+stamp of the first `state/plant` seen. A state is rendered when it is the first one at or after the
+next grid point (so at 200 Hz control rate and 30 fps every 6th or 7th state); the grid then moves
+past that state's stamp. The frame carries the state's stamp. A re-sent or older state is ignored.
+
+Threads
+-------
+The zenoh callback only picks the grid states and hands them to one worker thread through a
+one-slot mailbox; rendering (~24 ms at 1280 × 720) and encoding happen on the worker. If a new grid
+state arrives before the worker took the previous one, the previous one is dropped and counted in
+the diagnostics (`extra["dropped_frames"]`).
+
+Faults for tests: `--occlude-from T --occlude-for D` renders the robot without its marker for grid
+states with T ≤ (stamp − t0) / 1e9 < T + D (seconds after the first state), counted in
+`extra["occluded_frames"]`. Noise is drawn from one generator seeded by the scenario's seed (0 for a
+path scenario), in frame order.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+
+from schemas import CameraFrame, PlantState
+
+SERVICE = "camera"
+
+
+class TwinCamera:
+    """Grid picking in the callback, render + encode + publish on a worker thread."""
+
+    def __init__(self, node, camera, world, seed: int, fps: float, noise: float,
+                 occlude: tuple[float, float] | None = None, quality: int = 90):
+        self.node, self.camera, self.world = node, camera, world
+        self.rng = np.random.default_rng(seed)
+        self.fps, self.noise, self.quality = fps, noise, quality
+        self.occlude = occlude
+        self.t0: int | None = None
+        self.k = 0  # index of the next grid point
+        self.last: int | None = None
+        self.pending: PlantState | None = None
+        self.cond = threading.Condition()
+        self.stopping = False
+        self.pub = node.publisher("sense/camera")
+        node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0)
+        self.worker = threading.Thread(target=self._run, name="camera-render", daemon=True)
+        self.worker.start()
+        node.subscribe("state/plant", self.on_state)
+
+    def _grid(self, k: int) -> int:
+        return self.t0 + round(k * 1e9 / self.fps)
+
+    def on_state(self, st: PlantState) -> None:
+        """Zenoh callback: keep a state that reaches the next grid point, never render here."""
+        with self.cond:
+            t = st.stamp_ns
+            if self.t0 is None:
+                self.t0 = t
+            if (self.last is not None and t <= self.last) or t < self._grid(self.k):
+                return
+            self.last = t
+            while self._grid(self.k) <= t:
+                self.k += 1
+            if self.pending is not None:
+                self.node.extra["dropped_frames"] += 1
+            self.pending = st
+            self.cond.notify()
+
+    def stop(self) -> None:
+        with self.cond:
+            self.stopping = True
+            self.cond.notify()
+        self.worker.join(timeout=2.0)
+
+    def _run(self) -> None:
+        import time
+
+        from twin.camera import encode_jpeg
+
+        while True:
+            with self.cond:
+                self.cond.wait_for(lambda: self.pending is not None or self.stopping)
+                if self.stopping:
+                    return
+                st, self.pending = self.pending, None
+            x, y, th = st.X
+            show = True
+            if self.occlude is not None:
+                rel = (st.stamp_ns - self.t0) / 1e9
+                show = not (self.occlude[0] <= rel < self.occlude[0] + self.occlude[1])
+            t_start = time.perf_counter()
+            try:
+                img = self.camera.render(self.world, (x, y, th), self.rng, noise_std=self.noise, show_marker=show)
+                data = encode_jpeg(img, self.quality)
+            except ValueError as exc:  # CameraError: e.g. a non-finite pose, counted not fatal
+                self.node.reject("state/plant", f"cannot render: {exc}")
+                continue
+            self.pub.put(CameraFrame(stamp_ns=st.stamp_ns, width=self.camera.width, height=self.camera.height,
+                                     encoding="jpeg", frame_id="roof_camera",
+                                     calibration_id=self.camera.calibration_id, data=data))
+            self.node.extra["frames"] += 1
+            self.node.extra["render_ms_last"] = (time.perf_counter() - t_start) * 1e3
+            if not show:
+                self.node.extra["occluded_frames"] += 1
+
+
+def main(argv: list[str]) -> int:
+    from services.bus import Node
+    from services.config import service_parser, setup_logging, stop_event, zenoh_config
+    from services.errors import ConfigError
+    from twin.camera import CameraModel
+    from twin.catalog import UnknownScenario, resolve
+
+    p = service_parser("cushion camera", "Synthetic roof camera: renders the robot at the plant's pose.")
+    p.add_argument("--scenario", default="paper-sim", help="the world to render (a path scenario: no obstacles)")
+    p.add_argument("--clock", choices=["sim", "wall"], default="sim", help="(the camera follows the plant's stamps)")
+    p.add_argument("--fps", type=float, default=30.0, help="frames per second on the plant's clock (default 30)")
+    p.add_argument("--noise", type=float, default=2.0, help="sensor noise std (grey levels, default 2)")
+    p.add_argument("--quality", type=int, default=90, help="JPEG quality 1-100 (default 90)")
+    p.add_argument("--occlude-from", type=float, default=None, metavar="T",
+                   help="hide the marker from T s after the first state (fault tests)")
+    p.add_argument("--occlude-for", type=float, default=1.0, metavar="D", help="for D s (default 1)")
+    args = p.parse_args(argv)
+    if not (0 < args.fps <= 240) or not math.isfinite(args.fps):
+        raise ConfigError(f"--fps must be in (0, 240], got {args.fps:g}")
+    if not (0 <= args.noise <= 100):
+        raise ConfigError(f"--noise must be in [0, 100] grey levels, got {args.noise:g}")
+    if not (1 <= args.quality <= 100):
+        raise ConfigError(f"--quality must be 1-100, got {args.quality}")
+    if args.occlude_from is not None and (args.occlude_from < 0 or args.occlude_for <= 0):
+        raise ConfigError("--occlude-from must be >= 0 and --occlude-for > 0")
+    try:
+        spec = resolve(args.scenario)
+    except UnknownScenario as exc:
+        raise ConfigError(str(exc)) from None
+    world, seed = None, 0
+    if spec.kind == "world":
+        world, seed = spec.source.world(), int(spec.source.seed)
+    occlude = (args.occlude_from, args.occlude_for) if args.occlude_from is not None else None
+    log = setup_logging(SERVICE, args.log_level)
+    stop = stop_event()
+    with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
+        camera = CameraModel(fps=args.fps)
+        # Warm the renderer's caches (undistortion map, floor image: ~1 s) before declaring ready, with its own
+        # generator so the frames' noise sequence does not depend on it.
+        camera.render(world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0))
+        cam = TwinCamera(node, camera, world, seed, args.fps, args.noise, occlude, args.quality)
+        node.ready()
+        stop.wait()
+        cam.stop()
+        return 0
+
+
+if __name__ == "__main__":
+    from services.config import service_main
+
+    service_main(main)
