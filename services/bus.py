@@ -330,3 +330,44 @@ def wait_alive(node: Node, services: Iterable[str], timeout: float, stop: thread
     with cond:
         cond.wait_for(lambda: want <= seen or (stop is not None and stop.is_set()), timeout=timeout)
         return want - seen
+
+
+class LatestMailbox:
+    """Hand the newest item from a zenoh callback to one worker thread.
+
+    Slow work (rendering, image decoding) must never run in a zenoh callback; the callback
+    `put`s and returns. The mailbox holds one item: an item replaced before the worker took it
+    is dropped, and `put` says so (True) so the node can count it.
+    """
+
+    def __init__(self, handler: Callable[[Any], None], name: str):
+        self._handler = handler
+        self._cond = threading.Condition()
+        self._item: Any = None
+        self._full = False
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def put(self, item: Any) -> bool:
+        """Leave `item` for the worker; True when it replaced one the worker had not taken."""
+        with self._cond:
+            dropped = self._full
+            self._item, self._full = item, True
+            self._cond.notify()
+            return dropped
+
+    def stop(self, timeout: float = 2.0) -> None:
+        with self._cond:
+            self._stopping = True
+            self._cond.notify()
+        self._thread.join(timeout=timeout)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._full or self._stopping)
+                if self._stopping:
+                    return
+                item, self._item, self._full = self._item, None, False
+            self._handler(item)

@@ -28,6 +28,7 @@ import threading
 import numpy as np
 
 from schemas import CameraFrame, PlantState
+from services.bus import LatestMailbox
 
 SERVICE = "camera"
 
@@ -44,13 +45,10 @@ class TwinCamera:
         self.t0: int | None = None
         self.k = 0  # index of the next grid point
         self.last: int | None = None
-        self.pending: PlantState | None = None
-        self.cond = threading.Condition()
-        self.stopping = False
+        self.lock = threading.Lock()
         self.pub = node.publisher("sense/camera")
         node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0)
-        self.worker = threading.Thread(target=self._run, name="camera-render", daemon=True)
-        self.worker.start()
+        self.mailbox = LatestMailbox(self._render, "camera-render")
         node.subscribe("state/plant", self.on_state)
 
     def _grid(self, k: int) -> int:
@@ -58,7 +56,7 @@ class TwinCamera:
 
     def on_state(self, st: PlantState) -> None:
         """Zenoh callback: keep a state that reaches the next grid point, never render here."""
-        with self.cond:
+        with self.lock:
             t = st.stamp_ns
             if self.t0 is None:
                 self.t0 = t
@@ -67,47 +65,37 @@ class TwinCamera:
             self.last = t
             while self._grid(self.k) <= t:
                 self.k += 1
-            if self.pending is not None:
-                self.node.extra["dropped_frames"] += 1
-            self.pending = st
-            self.cond.notify()
+        if self.mailbox.put(st):
+            self.node.extra["dropped_frames"] += 1
 
     def stop(self) -> None:
-        with self.cond:
-            self.stopping = True
-            self.cond.notify()
-        self.worker.join(timeout=2.0)
+        self.mailbox.stop()
 
-    def _run(self) -> None:
+    def _render(self, st: PlantState) -> None:
+        """Worker thread: render at the state's pose, encode, publish."""
         import time
 
         from twin.camera import encode_jpeg
 
-        while True:
-            with self.cond:
-                self.cond.wait_for(lambda: self.pending is not None or self.stopping)
-                if self.stopping:
-                    return
-                st, self.pending = self.pending, None
-            x, y, th = st.X
-            show = True
-            if self.occlude is not None:
-                rel = (st.stamp_ns - self.t0) / 1e9
-                show = not (self.occlude[0] <= rel < self.occlude[0] + self.occlude[1])
-            t_start = time.perf_counter()
-            try:
-                img = self.camera.render(self.world, (x, y, th), self.rng, noise_std=self.noise, show_marker=show)
-                data = encode_jpeg(img, self.quality)
-            except ValueError as exc:  # CameraError: e.g. a non-finite pose, counted not fatal
-                self.node.reject("state/plant", f"cannot render: {exc}")
-                continue
-            self.pub.put(CameraFrame(stamp_ns=st.stamp_ns, width=self.camera.width, height=self.camera.height,
-                                     encoding="jpeg", frame_id="roof_camera",
-                                     calibration_id=self.camera.calibration_id, data=data))
-            self.node.extra["frames"] += 1
-            self.node.extra["render_ms_last"] = (time.perf_counter() - t_start) * 1e3
-            if not show:
-                self.node.extra["occluded_frames"] += 1
+        x, y, th = st.X
+        show = True
+        if self.occlude is not None:
+            rel = (st.stamp_ns - self.t0) / 1e9
+            show = not (self.occlude[0] <= rel < self.occlude[0] + self.occlude[1])
+        t_start = time.perf_counter()
+        try:
+            img = self.camera.render(self.world, (x, y, th), self.rng, noise_std=self.noise, show_marker=show)
+            data = encode_jpeg(img, self.quality)
+        except ValueError as exc:  # CameraError: e.g. a non-finite pose, counted not fatal
+            self.node.reject("state/plant", f"cannot render: {exc}")
+            return
+        self.pub.put(CameraFrame(stamp_ns=st.stamp_ns, width=self.camera.width, height=self.camera.height,
+                                 encoding="jpeg", frame_id="roof_camera",
+                                 calibration_id=self.camera.calibration_id, data=data))
+        self.node.extra["frames"] += 1
+        self.node.extra["render_ms_last"] = (time.perf_counter() - t_start) * 1e3
+        if not show:
+            self.node.extra["occluded_frames"] += 1
 
 
 def main(argv: list[str]) -> int:

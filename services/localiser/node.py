@@ -23,6 +23,7 @@ import threading
 import time
 
 from schemas import CameraFrame, Pose2D
+from services.bus import LatestMailbox
 
 SERVICE = "localiser"
 
@@ -68,11 +69,7 @@ class TopicSource:
     def __init__(self, node, worker: PoseWorker):
         self.node, self.worker = node, worker
         self.cam = worker.loc.camera
-        self.pending: CameraFrame | None = None
-        self.cond = threading.Condition()
-        self.stopping = False
-        self.thread = threading.Thread(target=self._run, name="localiser", daemon=True)
-        self.thread.start()
+        self.mailbox = LatestMailbox(lambda f: self.worker.process(f.stamp_ns, jpeg=f.data), "localiser")
         node.subscribe("sense/camera", self.on_frame)
 
     def on_frame(self, f: CameraFrame) -> None:
@@ -80,26 +77,11 @@ class TopicSource:
             self.worker.reject_size(f"frame {f.width}×{f.height} does not match the calibration's "
                                     f"{self.cam.width}×{self.cam.height}")
             return
-        with self.cond:
-            if self.pending is not None:
-                self.node.extra["dropped_frames"] += 1
-            self.pending = f
-            self.cond.notify()
+        if self.mailbox.put(f):
+            self.node.extra["dropped_frames"] += 1
 
     def stop(self) -> None:
-        with self.cond:
-            self.stopping = True
-            self.cond.notify()
-        self.thread.join(timeout=2.0)
-
-    def _run(self) -> None:
-        while True:
-            with self.cond:
-                self.cond.wait_for(lambda: self.pending is not None or self.stopping)
-                if self.stopping:
-                    return
-                f, self.pending = self.pending, None
-            self.worker.process(f.stamp_ns, jpeg=f.data)
+        self.mailbox.stop()
 
 
 def capture_loop(node, worker: PoseWorker, device: str, fps: float, loop: bool, stop: threading.Event) -> int:
