@@ -12,16 +12,18 @@ from .messages import (
     Message,
     PlantState,
     Pose2D,
+    PoseLost,
     Ranges,
     Reference,
     SafetyStatus,
     ServiceStatus,
+    StateEstimate,
     WheelForces,
 )
 
 __all__ = [
     "CameraFrame", "DEFAULT_ROBOT", "EStop", "Gains", "Goal", "Keys", "LATCHED", "Load",
-    "MESSAGE_TYPES", "Message", "PlantState", "Pose2D", "Ranges", "Reference", "SafetyStatus",
-    "SchemaError", "ServiceStatus", "TOPICS", "WheelForces", "decode", "encode", "key_for",
+    "MESSAGE_TYPES", "Message", "PlantState", "Pose2D", "PoseLost", "Ranges", "Reference", "SafetyStatus",
+    "SchemaError", "ServiceStatus", "StateEstimate", "TOPICS", "WheelForces", "decode", "encode", "key_for",
     "relative", "type_for", "validate",
 ]

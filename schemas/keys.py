@@ -19,6 +19,7 @@ _NAME_RE = re.compile(r"^[a-z0-9_]+(/[a-z0-9_]+)*$")
 #: The message catalogue: relative key -> message type.
 TOPICS: dict[str, type[m.Message]] = {
     "sense/pose": m.Pose2D,
+    "sense/pose_lost": m.PoseLost,
     "sense/ranges": m.Ranges,
     "sense/camera": m.CameraFrame,
     "plan/goal": m.Goal,
@@ -27,6 +28,7 @@ TOPICS: dict[str, type[m.Message]] = {
     "control/gains": m.Gains,
     "cmd/wheels": m.WheelForces,
     "state/plant": m.PlantState,
+    "state/estimate": m.StateEstimate,
     "safety/status": m.SafetyStatus,
     "safety/estop": m.EStop,
 }

@@ -60,6 +60,20 @@ class Pose2D(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     frame_id: Name = "floor"
 
 
+LostReason = Literal["not_found", "wrong_id", "partial", "implausible", "undecodable"]
+
+
+class PoseLost(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """A camera frame that gave no pose (`sense/pose_lost`): every frame gives a Pose2D or a PoseLost.
+
+    stamp_ns is the frame's stamp; reason says why (the localiser's status).
+    """
+
+    reason: LostReason
+    marker_id: Annotated[int, Meta(ge=-1, le=100000)] = -1
+    frame_id: Name = "roof_camera"
+
+
 class Ranges(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Ultrasonic sector distances (`sense/ranges`), 10–20 Hz.
 
@@ -165,7 +179,9 @@ class PlantState(Message, frozen=True, kw_only=True, forbid_unknown_fields=True)
     X [m, m, rad], Xdot [m/s, m/s, rad/s]; u_applied [N] is the force
     actually applied over the step that ended at this stamp (after
     saturation, watchdog and e-stop); saturated and cmd_stale say why it
-    differs from the command. In a world scenario, clearance [m] is the
+    differs from the command. wheel_speeds [m/s] are the wheels' rim speeds
+    (encoders: w = B(θ)ᵀ Ẋ), the odometry an estimator may use without
+    reading X. In a world scenario, clearance [m] is the
     distance from the footprint to the nearest obstacle or wall (negative:
     penetration) and collision says they meet.
     """
@@ -178,7 +194,29 @@ class PlantState(Message, frozen=True, kw_only=True, forbid_unknown_fields=True)
     estop: bool = False
     collision: bool = False
     clearance: Metres | None = None
+    wheel_speeds: Vec3 | None = None
     source: Literal["twin", "robot", "shadow", "replay"] = "twin"
+
+
+class StateEstimate(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The estimator's state (`state/estimate`) at control rate, for the controller and the monitor.
+
+    X [m, m, rad] (θ continuous), Xdot [m/s, m/s, rad/s], std = 1-sigma of
+    [x, y, θ, ẋ, ẏ, θ̇] (same units). pose_age_s [s] is how old the newest
+    fused camera pose is (the frame's age, latency included; 1e6 before any);
+    degraded says the estimate is coasting (pose too old or std too large),
+    with why in `reason`. Same X/Xdot/stamp fields as PlantState, so a
+    controller can take either.
+    """
+
+    X: Vec3
+    Xdot: Vec3
+    std: tuple[NonNegMetres, NonNegMetres, NonNegMetres, NonNegMetres, NonNegMetres, NonNegMetres]
+    pose_age_s: Annotated[float, Meta(ge=0.0, le=1e6, description="s")] = 1e6
+    degraded: bool = False
+    poses: Count = 0
+    reason: Text = ""
+    source: Name = "estimator"
 
 
 class SafetyStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -238,6 +276,8 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         Gains,
         WheelForces,
         PlantState,
+        StateEstimate,
+        PoseLost,
         SafetyStatus,
         EStop,
         ServiceStatus,
@@ -254,10 +294,12 @@ __all__ = [
     "Message",
     "PlantState",
     "Pose2D",
+    "PoseLost",
     "Ranges",
     "Reference",
     "SafetyStatus",
     "ServiceStatus",
+    "StateEstimate",
     "WheelForces",
     "msgspec",
 ]

@@ -333,18 +333,20 @@ def wait_alive(node: Node, services: Iterable[str], timeout: float, stop: thread
 
 
 class LatestMailbox:
-    """Hand the newest item from a zenoh callback to one worker thread.
+    """Hand items from a zenoh callback to one worker thread.
 
     Slow work (rendering, image decoding) must never run in a zenoh callback; the callback
-    `put`s and returns. The mailbox holds one item: an item replaced before the worker took it
-    is dropped, and `put` says so (True) so the node can count it.
+    `put`s and returns. By default the mailbox holds one item: an item replaced before the worker
+    took it is dropped, and `put` says so (True) so the node can count it (wall clock: only the
+    newest frame matters). With `keep_all` it is a FIFO that drops nothing (sim lockstep: every
+    frame is part of the run, and the lockstep waits downstream pace the producer).
     """
 
-    def __init__(self, handler: Callable[[Any], None], name: str):
+    def __init__(self, handler: Callable[[Any], None], name: str, keep_all: bool = False):
         self._handler = handler
         self._cond = threading.Condition()
-        self._item: Any = None
-        self._full = False
+        self._items: deque[Any] = deque()
+        self._keep_all = keep_all
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
@@ -352,8 +354,10 @@ class LatestMailbox:
     def put(self, item: Any) -> bool:
         """Leave `item` for the worker; True when it replaced one the worker had not taken."""
         with self._cond:
-            dropped = self._full
-            self._item, self._full = item, True
+            dropped = bool(self._items) and not self._keep_all
+            if dropped:
+                self._items.clear()
+            self._items.append(item)
             self._cond.notify()
             return dropped
 
@@ -366,8 +370,8 @@ class LatestMailbox:
     def _run(self) -> None:
         while True:
             with self._cond:
-                self._cond.wait_for(lambda: self._full or self._stopping)
+                self._cond.wait_for(lambda: self._items or self._stopping)
                 if self._stopping:
                     return
-                item, self._item, self._full = self._item, None, False
+                item = self._items.popleft()
             self._handler(item)

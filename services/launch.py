@@ -30,6 +30,7 @@ MODULES = {
     "monitor": "services.monitor.node",
     "camera": "twin.camera_node",
     "localiser": "services.localiser.node",
+    "estimator": "services.estimator.node",
 }
 
 

@@ -34,6 +34,7 @@ from schemas import (
     SafetyStatus,
     SchemaError,
     ServiceStatus,
+    StateEstimate,
     codec,
     relative,
     type_for,
@@ -45,6 +46,7 @@ from .errors import ConfigError, RunError
 from .launch import Stack
 
 A_DEFAULT = math.pi / 6
+DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "deploy" / "camera" / "roof_camera.toml"
 REST_SPEED = 0.05  # m/s: "at rest" for arrival (twin.metrics.WorldMetrics uses the same default)
 
 
@@ -56,6 +58,7 @@ class BusWatch:
     counts: dict[str, int] = field(default_factory=dict)
     bad: dict[str, int] = field(default_factory=dict)
     states: dict[int, PlantState] = field(default_factory=dict)
+    estimates: dict[int, StateEstimate] = field(default_factory=dict)
     refs: dict[int, Reference] = field(default_factory=dict)
     diags: dict[str, ServiceStatus] = field(default_factory=dict)
     gains: list[tuple[int, Gains]] = field(default_factory=list)
@@ -91,6 +94,8 @@ class BusWatch:
             with self.cond:
                 self.last_state_ns = max(self.last_state_ns, msg.stamp_ns)
                 self.cond.notify_all()
+        elif isinstance(msg, StateEstimate):
+            self.estimates[msg.stamp_ns] = msg
         elif isinstance(msg, Reference):
             self.refs[msg.stamp_ns] = msg
             self._ref_mode = msg.mode
@@ -174,6 +179,12 @@ def parser() -> argparse.ArgumentParser:
                         "or a lost critical service; observe only reports")
     p.add_argument("--no-record", dest="record", action="store_false",
                    help="do not start the recorder (no run.mcap / run.rrd)")
+    p.add_argument("--feedback", choices=["state", "camera"], default="state",
+                   help="state: the controller reads the twin's true state (default); camera: the loop closes "
+                        "through the roof camera, the ArUco localiser and the Kalman estimator")
+    p.add_argument("--occlude", metavar="T:D", help="camera feedback: hide the marker for D s from T s (fault test)")
+    p.add_argument("--calibration", default=str(DEFAULT_CALIBRATION),
+                   help="camera feedback: the localiser's calibration file (default deploy/camera/roof_camera.toml)")
     p.add_argument("--duration", type=float, help="run length on the run's clock (s); default: the scenario's")
     p.add_argument("--timeout", type=float, default=600.0, help="wall-time bound on the whole run (s)")
     return p
@@ -190,6 +201,17 @@ def parse_load_change(text: str) -> tuple[float, float]:
     return t, kg
 
 
+def parse_occlude(text: str) -> tuple[float, float]:
+    """`T:D` -> (from s, for s); ConfigError on anything else."""
+    try:
+        t, d = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ConfigError(f"--occlude expects T:D (start s:duration s), got {text!r}") from None
+    if not (math.isfinite(t) and math.isfinite(d) and t >= 0 and 0 < d <= 3600):
+        raise ConfigError(f"--occlude needs T >= 0 s and 0 < D <= 3600 s, got {text!r}")
+    return t, d
+
+
 def check_args(args: argparse.Namespace):
     """Validate arguments before anything starts (ConfigError = one line, exit 2)."""
     from services.controller.core import GAIN_PRESETS
@@ -201,6 +223,13 @@ def check_args(args: argparse.Namespace):
         raise ConfigError(f"unknown --gains {args.gains!r} (known: lmi, {', '.join(sorted(GAIN_PRESETS))})")
     if args.load_change is not None:
         args.load_change_at = parse_load_change(args.load_change)
+    args.occlude_at = None
+    if args.occlude is not None:
+        if args.feedback != "camera":
+            raise ConfigError("--occlude needs --feedback camera")
+        args.occlude_at = parse_occlude(args.occlude)
+    if args.feedback == "camera" and args.calibration and not Path(args.calibration).is_file():
+        raise ConfigError(f"--calibration: no such file {args.calibration}")
     if not (args.timeout > 0):
         raise ConfigError("--timeout must be positive")
     if args.duration is not None and not (0 < args.duration <= 3600):
@@ -225,14 +254,26 @@ def services_for(args, spec, out: Path) -> list[tuple[str, list[str]]]:
     if args.view:
         rec.append("--view")
     recorder = [("recorder", rec)] if args.record else []
-    critical = "twin,controller" + ("" if spec.kind == "path" else ",planner,ultrasonics")
-    monitor = [("monitor", ["--mode", args.monitor, "--clock", args.clock, "--critical", critical])]
-    ctl = ("controller", ["--gains", args.gains, "--clock", args.clock])
+    camera = args.feedback == "camera"
+    critical = ("twin,controller" + ("" if spec.kind == "path" else ",planner,ultrasonics")
+                + (",estimator" if camera else ""))
+    monitor = [("monitor", ["--mode", args.monitor, "--clock", args.clock, "--critical", critical,
+                            "--feedback", args.feedback])]
+    ctl = ("controller", ["--gains", args.gains, "--clock", args.clock]
+           + (["--state-key", "state/estimate"] if camera else []))
     lmi = [("gains", [])] if args.gains == "lmi" else []
+    sensing: list[tuple[str, list[str]]] = []
+    if camera:
+        cam = ["--scenario", args.scenario, "--clock", args.clock]
+        if args.occlude_at is not None:
+            cam += ["--occlude-from", str(args.occlude_at[0]), "--occlude-for", str(args.occlude_at[1])]
+        loc = ["--clock", args.clock] + (["--calibration", args.calibration] if args.calibration else [])
+        sensing = [("camera", cam), ("localiser", loc), ("estimator", ["--clock", args.clock])]
     if spec.kind == "path":
-        return [*recorder, *monitor, *lmi, ctl, ("reference", common)]
-    planner = [*common, "--planner", args.planner] + (["--gains-wait", "60"] if lmi else [])
-    return [*recorder, *monitor, *lmi, ctl, ("ultrasonics", common), ("planner", planner)]
+        return [*recorder, *monitor, *lmi, ctl, ("reference", common), *sensing]
+    planner = ([*common, "--planner", args.planner] + (["--gains-wait", "60"] if lmi else [])
+               + (["--state-key", "state/estimate"] if camera else []))
+    return [*recorder, *monitor, *lmi, ctl, ("ultrasonics", common), ("planner", planner), *sensing]
 
 
 def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
@@ -241,6 +282,8 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     if args.load_kg is None:
         args.load_kg = spec.source.load_kg if spec.kind == "world" else 60.0
     label = f"{args.scenario}-{args.planner}" if spec.kind == "world" else args.scenario
+    if args.feedback == "camera":
+        label += "-camera"
     out = Path(args.out or f"runs/{Path(label).stem}-{args.gains}-{args.load_kg:g}kg-{args.clock}")
     out.mkdir(parents=True, exist_ok=True)
     t_wall0 = time.monotonic()
@@ -362,6 +405,7 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
         "kind": spec.kind,
         "run_dir": str(out_dir),
         "clock": args.clock,
+        "feedback": args.feedback,
         "load_kg": args.load_kg,
         "load_change": args.load_change,
         "a": A_DEFAULT,
@@ -400,7 +444,37 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
     if nav is not None:
         summary["planner"] = args.planner
         summary["navigation"] = nav
+    if args.feedback == "camera":
+        summary["estimator"] = estimator_summary(watch, args.occlude)
     return summary
+
+
+def estimator_summary(watch: BusWatch, occlude: str | None) -> dict:
+    """How well the estimate (what the controller saw) matched the twin's true state, per stamp."""
+    common = sorted(set(watch.states) & set(watch.estimates))
+    out: dict = {"estimates": len(watch.estimates), "paired": len(common), "occlude": occlude}
+    d = watch.diags.get("estimator")
+    if d is not None:
+        out.update({k: d.extra.get(k) for k in ("poses_fused", "poses_rejected", "frames_lost", "degraded_episodes",
+                                               "degraded_ticks", "pose_age_max_s", "frame_waits_timed_out")})
+    if common:
+        X = np.array([watch.states[t].X for t in common])
+        Xe = np.array([watch.estimates[t].X for t in common])
+        V = np.array([watch.states[t].Xdot for t in common])
+        Ve = np.array([watch.estimates[t].Xdot for t in common])
+        e = Xe - X
+        e[:, 2] = (e[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        pos = np.hypot(e[:, 0], e[:, 1])
+        out.update({
+            "rmse_position_m": float(np.sqrt(np.mean(pos**2))),
+            "max_position_error_m": float(pos.max()),
+            "rmse_theta_rad": float(np.sqrt(np.mean(e[:, 2] ** 2))),
+            "max_theta_error_rad": float(np.abs(e[:, 2]).max()),
+            "rmse_theta_dot": float(np.sqrt(np.mean((Ve[:, 2] - V[:, 2]) ** 2))),
+            "rmse_speed_m_s": float(np.sqrt(np.mean(np.sum((Ve[:, :2] - V[:, :2]) ** 2, axis=1)))),
+            "degraded_estimates": int(sum(watch.estimates[t].degraded for t in common)),
+        })
+    return out
 
 
 def _f(v, fmt: str = ".4f") -> str:
@@ -443,6 +517,12 @@ def format_summary(s: dict) -> str:
         lines.append(f"  safety monitor    {saf['monitor']}: " + (
             f"E-STOP at t = {first['stamp_s']:.3f} s by {first['source']}: {first['reason']}" if first
             else "no e-stop"))
+    est = s.get("estimator")
+    if est and est.get("paired"):
+        lines.append(f"  estimator         |X̂ − X| rms {est['rmse_position_m'] * 1e3:.2f} mm (max "
+                     f"{est['max_position_error_m'] * 1e3:.2f}), θ rms {math.degrees(est['rmse_theta_rad']):.3f}° (max "
+                     f"{math.degrees(est['max_theta_error_rad']):.3f}°); {_f(est.get('poses_fused'), '.0f')} poses, "
+                     f"{_f(est.get('frames_lost'), '.0f')} frames lost, {est['degraded_estimates']} degraded ticks")
     rec = s.get("recording")
     if rec and rec.get("mcap"):
         lines.append(f"  recorded          {sum(rec['messages'].values())} messages to {rec['mcap']}"

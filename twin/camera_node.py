@@ -7,12 +7,16 @@ stamp of the first `state/plant` seen. A state is rendered when it is the first 
 next grid point (so at 200 Hz control rate and 30 fps every 6th or 7th state); the grid then moves
 past that state's stamp. The frame carries the state's stamp. A re-sent or older state is ignored.
 
+`FrameGrid` is that rule; the estimator runs the same one in sim lockstep to know which frames
+exist, so it can wait for each frame's outcome (a pose or a `sense/pose_lost`).
+
 Threads
 -------
-The zenoh callback only picks the grid states and hands them to one worker thread through a
-one-slot mailbox; rendering (~24 ms at 1280 × 720) and encoding happen on the worker. If a new grid
-state arrives before the worker took the previous one, the previous one is dropped and counted in
-the diagnostics (`extra["dropped_frames"]`).
+The zenoh callback only picks the grid states and hands them to one worker thread; rendering and
+encoding happen on the worker. Wall clock: a one-slot mailbox, so if a new grid state arrives
+before the worker took the previous one, the previous one is dropped and counted in the
+diagnostics (`extra["dropped_frames"]`). Sim clock: a FIFO that drops nothing (the estimator's
+lockstep wait for each frame paces the twin).
 
 Faults for tests: `--occlude-from T --occlude-for D` renders the robot without its marker for grid
 states with T ≤ (stamp − t0) / 1e9 < T + D (seconds after the first state), counted in
@@ -33,38 +37,59 @@ from services.bus import LatestMailbox
 SERVICE = "camera"
 
 
-class TwinCamera:
-    """Grid picking in the callback, render + encode + publish on a worker thread."""
+class FrameGrid:
+    """The camera's frame times on the plant's clock: the first state at or after each grid point
+    t0 + round(k · 1e9 / fps) ns (t0 = the first stamp offered) is a frame; a repeated or older
+    stamp never is."""
 
-    def __init__(self, node, camera, world, seed: int, fps: float, noise: float,
-                 occlude: tuple[float, float] | None = None, quality: int = 90):
-        self.node, self.camera, self.world = node, camera, world
-        self.rng = np.random.default_rng(seed)
-        self.fps, self.noise, self.quality = fps, noise, quality
-        self.occlude = occlude
+    def __init__(self, fps: float):
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps must be a finite number > 0, got {fps!r}")
+        self.fps = fps
         self.t0: int | None = None
         self.k = 0  # index of the next grid point
         self.last: int | None = None
-        self.lock = threading.Lock()
-        self.pub = node.publisher("sense/camera")
-        node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0)
-        self.mailbox = LatestMailbox(self._render, "camera-render")
-        node.subscribe("state/plant", self.on_state)
 
     def _grid(self, k: int) -> int:
         return self.t0 + round(k * 1e9 / self.fps)
 
+    def offer(self, t_ns: int) -> bool:
+        """True if the state stamped t_ns (ns) is a frame; advances the grid past it."""
+        if self.t0 is None:
+            self.t0 = t_ns
+        if (self.last is not None and t_ns <= self.last) or t_ns < self._grid(self.k):
+            return False
+        self.last = t_ns
+        while self._grid(self.k) <= t_ns:
+            self.k += 1
+        return True
+
+
+class TwinCamera:
+    """Grid picking in the callback, render + encode + publish on a worker thread."""
+
+    def __init__(self, node, camera, world, seed: int, fps: float, noise: float,
+                 occlude: tuple[float, float] | None = None, quality: int = 90, keep_all: bool = False):
+        self.node, self.camera, self.world = node, camera, world
+        self.rng = np.random.default_rng(seed)
+        self.fps, self.noise, self.quality = fps, noise, quality
+        self.occlude = occlude
+        self.grid = FrameGrid(fps)
+        self.lock = threading.Lock()
+        self.pub = node.publisher("sense/camera")
+        node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0)
+        self.mailbox = LatestMailbox(self._render, "camera-render", keep_all=keep_all)
+        node.subscribe("state/plant", self.on_state)
+
+    @property
+    def t0(self) -> int | None:
+        return self.grid.t0
+
     def on_state(self, st: PlantState) -> None:
         """Zenoh callback: keep a state that reaches the next grid point, never render here."""
         with self.lock:
-            t = st.stamp_ns
-            if self.t0 is None:
-                self.t0 = t
-            if (self.last is not None and t <= self.last) or t < self._grid(self.k):
+            if not self.grid.offer(st.stamp_ns):
                 return
-            self.last = t
-            while self._grid(self.k) <= t:
-                self.k += 1
         if self.mailbox.put(st):
             self.node.extra["dropped_frames"] += 1
 
@@ -107,7 +132,8 @@ def main(argv: list[str]) -> int:
 
     p = service_parser("cushion camera", "Synthetic roof camera: renders the robot at the plant's pose.")
     p.add_argument("--scenario", default="paper-sim", help="the world to render (a path scenario: no obstacles)")
-    p.add_argument("--clock", choices=["sim", "wall"], default="sim", help="(the camera follows the plant's stamps)")
+    p.add_argument("--clock", choices=["sim", "wall"], default="sim",
+                   help="the camera follows the plant's stamps; sim renders every frame, wall drops late ones")
     p.add_argument("--fps", type=float, default=30.0, help="frames per second on the plant's clock (default 30)")
     p.add_argument("--noise", type=float, default=2.0, help="sensor noise std (grey levels, default 2)")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality 1-100 (default 90)")
@@ -138,7 +164,8 @@ def main(argv: list[str]) -> int:
         # Warm the renderer's caches (undistortion map, floor image: ~1 s) before declaring ready, with its own
         # generator so the frames' noise sequence does not depend on it.
         camera.render(world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0))
-        cam = TwinCamera(node, camera, world, seed, args.fps, args.noise, occlude, args.quality)
+        cam = TwinCamera(node, camera, world, seed, args.fps, args.noise, occlude, args.quality,
+                         keep_all=args.clock == "sim")
         node.ready()
         stop.wait()
         cam.stop()

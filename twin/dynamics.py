@@ -117,6 +117,24 @@ def B_inv(theta: float, l: float) -> np.ndarray:
     return B(theta, l).T * np.array([2.0 / 3.0, 2.0 / 3.0, 1.0 / (3.0 * l * l)])
 
 
+def wheel_speeds(theta: float, Xdot, l: float) -> np.ndarray:
+    """Rim speeds of the three wheels (m/s), what wheel encoders measure: w = B(θ)ᵀ Ẋ.
+
+    Wheel i rolls along column i of B(θ) (force direction and lever arm), so its rim moves at
+    that column dotted with Ẋ = (ẋ, ẏ, θ̇) (m/s, m/s, rad/s); the omniwheels' rollers take the rest.
+    """
+    return B(theta, l).T @ np.asarray(Xdot, dtype=float)
+
+
+def body_velocity_from_wheels(w, l: float) -> np.ndarray:
+    """Body-frame velocity (ẋ_b m/s, ẏ_b m/s, θ̇ rad/s) from wheel rim speeds w (m/s).
+
+    B(θ) is B(0) with its force rows rotated by θ, so w = B(0)ᵀ v_body with v_body the velocity in
+    the robot's frame: v_body = B(0)⁻ᵀ w, independent of θ (odometry needs no heading).
+    """
+    return B_inv(0.0, l).T @ np.asarray(w, dtype=float)
+
+
 def saturate(u: np.ndarray, f_max: float) -> tuple[np.ndarray, bool]:
     """Clip each wheel force to [−f_max, f_max] (N); return (u_sat, any wheel clipped).
 

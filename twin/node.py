@@ -92,7 +92,8 @@ class TwinNode:
             u_applied=tuple(map(float, rep.u_applied)) if rep else (0.0, 0.0, 0.0),
             saturated=bool(rep.saturated) if rep else False,
             cmd_stale=bool(rep.cmd_stale) if rep else False,
-            estop=c.estop_since_ns is not None, collision=collision, clearance=clearance, source="twin"))
+            estop=c.estop_since_ns is not None, collision=collision, clearance=clearance,
+            wheel_speeds=tuple(map(float, c.wheel_speeds())), source="twin"))
 
     def wait_command(self, stop: threading.Event) -> WheelForces | None:
         """Sim clock: the command stamped for this tick, waiting (bounded) unless the source is lost."""

@@ -39,7 +39,10 @@ class TwinParams:
     its reference (2 s) and the planner's for its ranges (1 s), so a fault
     upstream is reported by the service that sees it, not mistaken for a lost
     controller; heartbeat_s: while waiting, the twin publishes its diagnostics
-    this often (s, wall), so a monitor can tell a waiting plant from a dead one.
+    this often (s, wall), so a monitor can tell a waiting plant from a dead one;
+    encoder_noise: std of the reported wheel rim speeds (m/s, white, per
+    wheel; 0 = exact), encoder_seed: its generator's seed (drawn in tick order,
+    so a sim run stays repeatable).
     """
 
     control_hz: float = float(dynamics.CONTROL_HZ)
@@ -51,6 +54,8 @@ class TwinParams:
     estop_stop_s: float = 3.0
     lockstep_timeout_s: float = 4.0
     heartbeat_s: float = 0.5
+    encoder_noise: float = 0.005
+    encoder_seed: int = 0
 
     def validate(self) -> None:
         for name in ("control_hz", "physics_hz", "f_max", "cmd_timeout_s", "lockstep_timeout_s", "heartbeat_s"):
@@ -67,6 +72,8 @@ class TwinParams:
                              f"({self.control_hz})")
         if self.estop_stop_s < 0:
             raise ValueError(f"estop_stop_s must be >= 0, got {self.estop_stop_s}")
+        if not (math.isfinite(self.encoder_noise) and 0 <= self.encoder_noise <= 1):
+            raise ValueError(f"encoder_noise must be in [0, 1] m/s, got {self.encoder_noise}")
 
     @property
     def substeps(self) -> int:
@@ -113,11 +120,20 @@ class PlantCore:
     stale_steps: int = 0
     first_stale_ns: int | None = None
     _plant: PlantParams = field(init=False)
+    _encoder_rng: np.random.Generator = field(init=False)
 
     def __post_init__(self) -> None:
         self.X = np.asarray(self.X, dtype=float).copy()
         self.Xdot = np.asarray(self.Xdot, dtype=float).copy()
         self._plant = self.params.plant()
+        self._encoder_rng = np.random.default_rng(self.params.encoder_seed)
+
+    def wheel_speeds(self) -> np.ndarray:
+        """The wheels' rim speeds now (m/s), what encoders would read: B(θ)ᵀ Ẋ plus encoder_noise."""
+        w = dynamics.wheel_speeds(float(self.X[2]), self.Xdot, self._plant.l)
+        if self.params.encoder_noise > 0:
+            w = w + self.params.encoder_noise * self._encoder_rng.standard_normal(3)
+        return w
 
     def set_load(self, m: float) -> None:
         """The user's load changes to m (kg): the plant's true M0 from the next step on."""

@@ -1,4 +1,7 @@
-"""Controller node: `state/plant` + `plan/reference` (+ `safety/estop`) -> `cmd/wheels`.
+"""Controller node: `state/plant` (or `state/estimate`) + `plan/reference` (+ `safety/estop`) -> `cmd/wheels`.
+
+`--state-key state/estimate` closes the loop through the camera and the estimator instead of the
+plant's true state; both messages carry X, Xdot and the tick's stamp, and the node treats them alike.
 
 The algorithm is `services.controller.core`; this node only moves messages
 between the bus and the core. Callbacks run on zenoh threads and only hand
@@ -35,7 +38,7 @@ def ref_sample(msg: Reference) -> core.RefSample:
 
 class ControllerNode:
     def __init__(self, node, params: core.ControllerParams, clock: str, lockstep_timeout_s: float,
-                 blend_s: float = 0.5, follow_gains: bool = True):
+                 blend_s: float = 0.5, follow_gains: bool = True, state_key: str = "state/plant"):
         self.node, self.params, self.clock = node, params, clock
         self.blend_s = blend_s
         self.pending_gains: Gains | None = None
@@ -48,7 +51,7 @@ class ControllerNode:
         self.estop = False
         self.answered: dict[int, WheelForces] = {}
         self.pub = node.publisher("cmd/wheels")
-        node.subscribe("state/plant", self.states.put)
+        node.subscribe(state_key, self.states.put)
         node.subscribe("plan/reference", self.on_ref)
         node.subscribe("safety/estop", self.on_estop)
         if follow_gains:
@@ -161,6 +164,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--blend", type=float, default=0.5, help="gain switch blend time (s), bumpless transfer")
     p.add_argument("--m-nom", type=float, help="load the controller assumes (kg), default 60")
     p.add_argument("--clock", choices=["sim", "wall"], default="sim")
+    p.add_argument("--state-key", choices=["state/plant", "state/estimate"], default="state/plant",
+                   help="feedback: the plant's state (default) or the estimator's (camera)")
     p.add_argument("--lockstep-timeout", type=float, default=2.0, help="sim: wall bound on waiting for a reference (s)")
     args = p.parse_args(argv)
     params = load_params(core.ControllerParams, args.params, {"m_nom": args.m_nom})
@@ -176,7 +181,8 @@ def main(argv: list[str]) -> int:
     stop = stop_event()
     with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
         lmi = args.gains == "lmi"
-        ctl = ControllerNode(node, params, args.clock, args.lockstep_timeout, args.blend, follow_gains=lmi)
+        ctl = ControllerNode(node, params, args.clock, args.lockstep_timeout, args.blend, follow_gains=lmi,
+                             state_key=args.state_key)
         if lmi:
             first = node.get("control/gains", timeout=args.gains_timeout, wait=True)
             if not first:

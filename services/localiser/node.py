@@ -10,9 +10,15 @@ The same core (`services.localiser.core.Localiser`) behind two frame sources, ch
   stamped on the wall clock at read time. A file is paced at `--fps`; `--loop` rewinds it at its end
   (replaying a recording as a camera), otherwise the node stays up and reports the end of the stream.
 
-A located frame gives one Pose2D (x, y, theta, std = (std_x, std_y, std_theta), source "camera",
-marker_id). A lost frame gives no pose; its reason is counted in the diagnostics as
-`extra["lost_<reason>"]` (not_found, wrong_id, partial, implausible, undecodable). A frame whose
+Every frame gives exactly one message: a located frame one Pose2D on `sense/pose` (x, y, theta,
+std = (std_x, std_y, std_theta), source "camera", marker_id), a lost frame one PoseLost on
+`sense/pose_lost` with its reason (not_found, wrong_id, partial, implausible, undecodable), also
+counted in the diagnostics as `extra["lost_<reason>"]`. So a consumer in sim lockstep (the
+estimator) can wait for each frame's outcome instead of a timeout. With `--clock sim` the topic
+source keeps every frame in order (FIFO); with `--clock wall` only the newest.
+
+Calibration: `--calibration FILE` (the TOML `cushion calibrate` writes, e.g.
+`deploy/camera/roof_camera.toml`); without it the twin camera's default model. A frame whose
 width/height do not match the calibration is rejected (`rejected["sense/camera"]`,
 `extra["rejected_size"]`), never fatal.
 """
@@ -22,7 +28,7 @@ from __future__ import annotations
 import threading
 import time
 
-from schemas import CameraFrame, Pose2D
+from schemas import CameraFrame, Pose2D, PoseLost
 from services.bus import LatestMailbox
 
 SERVICE = "localiser"
@@ -34,6 +40,7 @@ class PoseWorker:
     def __init__(self, node, localiser):
         self.node, self.loc = node, localiser
         self.pub = node.publisher("sense/pose")
+        self.pub_lost = node.publisher("sense/pose_lost")
         self.lock = threading.Lock()
         node.extra.update(frames=0, dropped_frames=0, rejected_size=0, locate_ms_last=0.0)
         node.extra.update({f"lost_{s}": 0 for s in localiser.counts if s != "located"})
@@ -53,6 +60,7 @@ class PoseWorker:
         self.node.extra["locate_ms_last"] = (time.perf_counter() - t0) * 1e3
         if est is None:
             self.node.extra[f"lost_{status}"] = self.node.extra.get(f"lost_{status}", 0) + 1
+            self.pub_lost.put(PoseLost(stamp_ns=stamp_ns, reason=status, marker_id=self.loc.marker_id))
             return None
         return self.pub.put(Pose2D(stamp_ns=stamp_ns, x=est.x, y=est.y, theta=est.theta,
                                    std=(est.std_x, est.std_y, est.std_theta), source="camera",
@@ -66,10 +74,11 @@ class PoseWorker:
 class TopicSource:
     """`sense/camera` frames: checked in the callback, located on a worker thread."""
 
-    def __init__(self, node, worker: PoseWorker):
+    def __init__(self, node, worker: PoseWorker, keep_all: bool = False):
         self.node, self.worker = node, worker
         self.cam = worker.loc.camera
-        self.mailbox = LatestMailbox(lambda f: self.worker.process(f.stamp_ns, jpeg=f.data), "localiser")
+        self.mailbox = LatestMailbox(lambda f: self.worker.process(f.stamp_ns, jpeg=f.data), "localiser",
+                                     keep_all=keep_all)
         node.subscribe("sense/camera", self.on_frame)
 
     def on_frame(self, f: CameraFrame) -> None:
@@ -133,6 +142,10 @@ def main(argv: list[str]) -> int:
 
     p = service_parser("cushion localiser", "Camera localiser: ArUco marker on the robot -> sense/pose.")
     p.add_argument("--source", choices=["topic", "capture"], default="topic")
+    p.add_argument("--clock", choices=["sim", "wall"], default="wall",
+                   help="topic source: sim keeps every frame in order, wall only the newest (default)")
+    p.add_argument("--calibration", help="camera calibration file (TOML from `cushion calibrate`); "
+                   "default: the twin camera's model")
     p.add_argument("--device", help="capture source: device index, video file or stream URL")
     p.add_argument("--fps", type=float, default=30.0, help="capture source: pace for a video file (default 30)")
     p.add_argument("--loop", action="store_true", help="capture source: rewind a video file at its end")
@@ -145,7 +158,13 @@ def main(argv: list[str]) -> int:
     if not (0 < args.fps <= 1000):
         raise ConfigError(f"--fps must be in (0, 1000], got {args.fps:g}")
     try:
-        loc = Localiser(CameraModel(), args.marker_size, args.marker_height, marker_id=args.marker_id)
+        if args.calibration:
+            from .calibration import load_calibration
+
+            camera = load_calibration(args.calibration)
+        else:
+            camera = CameraModel()
+        loc = Localiser(camera, args.marker_size, args.marker_height, marker_id=args.marker_id)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     log = setup_logging(SERVICE, args.log_level)
@@ -154,7 +173,7 @@ def main(argv: list[str]) -> int:
         worker = PoseWorker(node, loc)
         if args.source == "capture":
             return capture_loop(node, worker, args.device, args.fps, args.loop, stop)
-        src = TopicSource(node, worker)
+        src = TopicSource(node, worker, keep_all=args.clock == "sim")
         node.ready()
         stop.wait()
         src.stop()

@@ -66,7 +66,7 @@ from enum import IntEnum
 from functools import cached_property
 from typing import Literal
 
-from schemas import EStop, Message, PlantState, SafetyStatus
+from schemas import EStop, Message, PlantState, SafetyStatus, StateEstimate
 
 SAFE_RATE = math.pi / 6  # a, rad/s (paper)
 
@@ -76,6 +76,7 @@ PRODUCERS: dict[str, tuple[str, ...]] = {
     "cmd/wheels": ("controller",),
     "plan/reference": ("reference", "planner"),
     "sense/ranges": ("ultrasonics",),
+    "state/estimate": ("estimator",),
 }
 PLANT_PRODUCERS = PRODUCERS["state/plant"]
 
@@ -107,6 +108,7 @@ class Deadlines:
     cmd_wheels: float = 0.1
     plan_reference: float = 0.3
     sense_ranges: float = 0.3
+    state_estimate: float = 0.0  # camera feedback (`--feedback camera`): 0.1
 
     def validate(self) -> None:
         for f in fields(self):
@@ -153,7 +155,11 @@ class MonitorParams:
     diagnostics (wall s): a service's final status travels at data priority
     and can be overtaken by its token's undeclaration (seen here at the end
     of a run); losing any other critical service stops at once; name: the
-    monitor's EStop source (its own messages are ignored on receipt).
+    monitor's EStop source (its own messages are ignored on receipt);
+    max_degraded_s: the estimator's state (`state/estimate`, camera
+    feedback) may be degraded (coasting without camera poses) for this long
+    on the run's clock before it counts as lost and stops (s); until then it
+    is reported as a degraded source.
     """
 
     a: float = SAFE_RATE
@@ -170,6 +176,7 @@ class MonitorParams:
     clock_restart_s: float = 1.0
     finish_grace_s: float = 0.1
     name: str = "monitor"
+    max_degraded_s: float = 2.0
     deadlines: Deadlines = field(default_factory=Deadlines)
 
     def validate(self) -> MonitorParams:
@@ -190,7 +197,7 @@ class MonitorParams:
         if self.name in self.reset_sources:
             raise ValueError(f"the monitor ({self.name!r}) cannot be one of its own reset_sources")
         for name in ("status_period_s", "heartbeat_wall_s", "state_wall_timeout_s", "stale_wall_slack_s",
-                     "missing_grace_s", "clock_restart_s"):
+                     "missing_grace_s", "clock_restart_s", "max_degraded_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 < v <= 3600):
                 raise ValueError(f"{name} must be in (0, 3600] s, got {v}")
@@ -278,6 +285,11 @@ class MonitorState:
     reasserts: int = 0
     duplicates: int = 0
     clock_restarts: int = 0
+    estimate_degraded: bool = False
+    estimate_degraded_ns: int | None = None  # stamp where the current degraded episode began
+    estimate_reason: str = ""
+    estimate_episodes: int = 0
+    estimate_pose_age_s: float = 0.0
     next_status_ns: int | None = None
     status_wall_s: float | None = None
     signature: tuple | None = None
@@ -442,7 +454,22 @@ class StalenessRule:
                               f"(deadline {deadline:g} s)", degraded=True)
 
 
-RULES = (ThetaRateRule(), CollisionRule(), LivelinessRule(), StalenessRule())
+class EstimateRule:
+    """The estimator coasts without camera poses: DEGRADED; for longer than max_degraded_s: STOP."""
+
+    name = "estimate"
+
+    def findings(self, st: MonitorState, p: MonitorParams) -> Iterator[Finding]:
+        if not st.estimate_degraded or st.estimate_degraded_ns is None:
+            return
+        since = (_now(st) - st.estimate_degraded_ns) / 1e9
+        action = Action.STOP if since > p.max_degraded_s else Action.DEGRADED
+        yield Finding(self.name, action, "state/estimate:degraded",
+                      f"estimate: degraded for {since:.2f} s (limit {p.max_degraded_s:g} s): {st.estimate_reason}",
+                      degraded=True)
+
+
+RULES = (ThetaRateRule(), CollisionRule(), LivelinessRule(), StalenessRule(), EstimateRule())
 
 
 def evaluate(st: MonitorState, p: MonitorParams) -> list[Finding]:
@@ -491,6 +518,8 @@ def step(st: MonitorState, ev: Event, p: MonitorParams) -> tuple[MonitorState, O
             return step_state(st, ev.msg, p, ev.wall_s, ev.run_ns)
         if isinstance(ev.msg, EStop):
             return on_estop(st, ev.msg, p, ev.wall_s)
+        if isinstance(ev.msg, StateEstimate):
+            return on_estimate(st, ev.msg, p, ev.wall_s, ev.run_ns)
         return on_key(st, ev.rel, ev.msg.stamp_ns, p, ev.wall_s, ev.run_ns)
     if isinstance(ev, Alive):
         return on_alive(st, ev.service, ev.alive, p, ev.wall_s)
@@ -569,6 +598,27 @@ def on_key(st: MonitorState, rel: str, stamp_ns: int, p: MonitorParams, wall_s: 
         last[rel] = stamp_ns
         st = _evolve(st, last_ns=last, last_wall_s={**st.last_wall_s, rel: wall_s})
     return _conclude(st, p, [])
+
+
+def on_estimate(st: MonitorState, msg: StateEstimate, p: MonitorParams, wall_s: float,
+                run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
+    """The estimator's state: its freshness like any key, and whether it is degraded (coasting)."""
+    st, out = on_key(st, "state/estimate", msg.stamp_ns, p, wall_s, run_ns)
+    if st.last_ns.get("state/estimate") != msg.stamp_ns:
+        return st, out  # older than one already seen
+    events = []
+    if msg.degraded and not st.estimate_degraded:
+        events.append(f"estimate degraded at stamp_ns={msg.stamp_ns}: {msg.reason}")
+        st = _evolve(st, estimate_degraded=True, estimate_degraded_ns=msg.stamp_ns,
+                     estimate_episodes=st.estimate_episodes + 1)
+    elif not msg.degraded and st.estimate_degraded:
+        since = (msg.stamp_ns - (st.estimate_degraded_ns or msg.stamp_ns)) / 1e9
+        events.append(f"estimate good again at stamp_ns={msg.stamp_ns} after {since:.3f} s degraded")
+        st = _evolve(st, estimate_degraded=False, estimate_degraded_ns=None)
+    st = _evolve(st, estimate_reason=_clip(msg.reason), estimate_pose_age_s=msg.pose_age_s)
+    if not events:
+        return st, out
+    return _conclude(st, p, events)
 
 
 def on_alive(st: MonitorState, service: str, alive: bool, p: MonitorParams,

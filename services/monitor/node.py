@@ -38,7 +38,7 @@ from . import core
 
 SERVICE = "monitor"
 # The plant state last: the inputs judged against it are subscribed before it starts to flow.
-WATCHED = ("safety/estop", "cmd/wheels", "plan/reference", "sense/ranges", "state/plant")
+WATCHED = ("safety/estop", "cmd/wheels", "plan/reference", "sense/ranges", "state/estimate", "state/plant")
 TICK_S = 0.02  # wall: tick the core when no input arrived for this long
 TRAIL = 24  # inputs logged with an e-stop
 
@@ -112,7 +112,8 @@ class MonitorNode:
         self.node.extra.update(
             peak=th.peak, violations=th.violations, latches=st.latches, resets=st.resets,
             refused_resets=st.refused_resets, reasserts=st.reasserts, collisions=st.collisions,
-            duplicates=st.duplicates, estop=float(st.latched), lag_max_ms=1e3 * self.lag_max_s)
+            duplicates=st.duplicates, estop=float(st.latched), lag_max_ms=1e3 * self.lag_max_s,
+            estimate_degraded_episodes=st.estimate_episodes)
         fv = th.first_violation_ns
         if fv is not None and fv / 1e6 <= 1e9:  # ServiceStatus.extra is bounded: sim stamps fit, epoch ns do not
             self.node.extra["first_violation_ms"] = fv / 1e6
@@ -137,7 +138,7 @@ def _describe(ev) -> str:
 
 def _is_warning(text: str) -> bool:
     return any(w in text for w in ("latched", "violation", "collision", "vanished", "refused", "lost", "engaged",
-                                   "does not report", "restarted"))
+                                   "does not report", "restarted", "degraded"))
 
 
 def main(argv: list[str]) -> int:
@@ -159,6 +160,11 @@ def main(argv: list[str]) -> int:
     p.add_argument("--reset-sources", help="comma-separated EStop sources allowed to reset (default user)")
     p.add_argument("--clock", choices=["sim", "wall"], default="sim",
                    help="wall: the run's clock is wall time, so run-clock deadlines advance without data")
+    p.add_argument("--feedback", choices=["state", "camera"], default="state",
+                   help="camera: the controller runs on state/estimate; watch its freshness (0.1 s) and how long "
+                        "it is degraded")
+    p.add_argument("--max-degraded", type=float, help="camera feedback: degraded estimate for longer than this "
+                   "stops (s, default 2)")
     args = p.parse_args(argv)
 
     def csv(text):
@@ -166,7 +172,11 @@ def main(argv: list[str]) -> int:
 
     params = load_params(core.MonitorParams, args.params, {
         "mode": args.mode, "a": args.a, "tolerance": args.tolerance, "critical": csv(args.critical),
-        "reset_sources": csv(args.reset_sources)})
+        "reset_sources": csv(args.reset_sources), "max_degraded_s": args.max_degraded})
+    if args.feedback == "camera" and params.deadlines.state_estimate == 0:
+        from dataclasses import replace
+
+        params = replace(params, deadlines=replace(params.deadlines, state_estimate=0.1)).validate()
     conf = build_config(args.config, mode=args.zenoh_mode, connect=args.connect, listen=args.listen,
                         overrides=args.cfg)
     log = setup_logging(SERVICE, args.log_level)

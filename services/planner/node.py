@@ -1,4 +1,5 @@
-"""Planner node: `sense/ranges` + pose (`state/plant`) + `plan/goal` -> `plan/reference` at 20 Hz.
+"""Planner node: `sense/ranges` + pose (`state/plant`, or `state/estimate` with camera feedback) + `plan/goal`
+-> `plan/reference` at 20 Hz.
 
 The algorithm is the planner core (fuzzy or APF, services/planner/select.py).
 The node runs on the plant's clock: at every tick on its 50 ms grid it takes
@@ -25,7 +26,7 @@ SERVICE = "planner"
 
 class PlannerNode:
     def __init__(self, node, planner: Planner, goal, clock: str, period_s: float, ranges_timeout_s: float,
-                 lockstep_timeout_s: float):
+                 lockstep_timeout_s: float, state_key: str = "state/plant"):
         self.node, self.planner, self.goal, self.clock = node, planner, goal, clock
         self.period_ns = round(period_s * 1e9)
         self.ranges_timeout_ns = round(ranges_timeout_s * 1e9)
@@ -38,7 +39,7 @@ class PlannerNode:
         self.last: int | None = None
         self.states: queue.Queue[PlantState] = queue.Queue()
         self.pub = node.publisher("plan/reference")
-        node.subscribe("state/plant", self.states.put)
+        node.subscribe(state_key, self.states.put)
         node.subscribe("sense/ranges", self.on_ranges)
         node.subscribe("plan/goal", self.on_goal)
         node.subscribe("control/gains", self.on_gains)
@@ -119,6 +120,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--scenario", help="take the goal (and speed) from this world scenario")
     p.add_argument("--goal", help="x,y[,tolerance] in m (overrides the scenario's)")
     p.add_argument("--clock", choices=["sim", "wall"], default="sim")
+    p.add_argument("--state-key", choices=["state/plant", "state/estimate"], default="state/plant",
+                   help="pose source: the plant's state (default) or the estimator's (camera feedback)")
     p.add_argument("--period", type=float, default=0.05, help="reference period (s), default 0.05 (20 Hz)")
     p.add_argument("--ranges-timeout", type=float, default=0.25, help="ranges older than this are stale (s)")
     p.add_argument("--gains-wait", type=float, default=0.0,
@@ -165,7 +168,8 @@ def main(argv: list[str]) -> int:
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
     with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
-        pn = PlannerNode(node, planner, goal, args.clock, args.period, args.ranges_timeout, args.lockstep_timeout)
+        pn = PlannerNode(node, planner, goal, args.clock, args.period, args.ranges_timeout, args.lockstep_timeout,
+                         state_key=args.state_key)
         for g in node.get("plan/goal", timeout=0.5):  # a latched goal outranks the scenario's
             pn.on_goal(g)
         if args.gains_wait > 0:  # the certificate's reference class, before the first reference

@@ -112,6 +112,20 @@ def eq28(v: float = 0.5) -> PiecewisePath:
     )
 
 
+def eq28_room(v: float = 0.1) -> PiecewisePath:
+    """Eq. (28) scaled to fit the roof camera's 8 × 6 m room: the same headings and durations at
+    v = 0.1 m/s, from (1.0, 0.8) m, so it spans x 1.0–5.5 m, y 0.8–5.5 m. At the paper's 0.5 m/s
+    eq. (28) covers 22.6 × 23.3 m, which no single roof camera over a room sees (the marker would
+    be ~6 px wide); the θ steps at the corners, which set |θ̇|, are unchanged."""
+    return PiecewisePath(
+        start=(1.0, 0.8),
+        headings=(math.pi / 4, 0.921, 0.701, 0.806),
+        durations=(24.0, 11.0, 10.0, 20.0),
+        v=v,
+        name="eq28-room",
+    )
+
+
 def eq13_step(v: float = 0.5) -> PiecewisePath:
     """First corner of eq. (13): heading π/4, then 0.136 rad (a 0.649 rad step).
 
@@ -123,7 +137,7 @@ def eq13_step(v: float = 0.5) -> PiecewisePath:
     )
 
 
-PATHS = {"eq28": eq28, "eq13-step": eq13_step}
+PATHS = {"eq28": eq28, "eq13-step": eq13_step, "eq28-room": eq28_room}
 
 
 def get_path(name: str) -> PiecewisePath:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from schemas import EStop, PlantState, Reference, SafetyStatus, WheelForces, codec
+from schemas import EStop, PlantState, Reference, SafetyStatus, StateEstimate, WheelForces, codec
 from services.config import load_params
 from services.errors import ConfigError
 from services.monitor import core
@@ -594,3 +594,50 @@ def test_state_copies_are_new_objects_and_check_their_fields():
     assert s1.latched and not s0.latched and s1 == MonitorState(latched=True)
     with pytest.raises(TypeError, match="no field 'latchd'"):
         core._evolve(s0, latchd=True)
+
+
+# -- the estimator's state (camera feedback) -------------------------------------------------
+
+def est(t_ms: float, degraded: bool = False, reason: str = "") -> StateEstimate:
+    return StateEstimate(stamp_ns=round(t_ms * MS), X=(0.0, 0.0, 0.0), Xdot=(0.0, 0.0, 0.0), std=(0.001,) * 6,
+                         pose_age_s=0.06, degraded=degraded, reason=reason)
+
+
+def _camera_feed(**kw) -> Feed:
+    p = MonitorParams(critical=("twin", "controller", "estimator"),
+                      deadlines=core.Deadlines(state_estimate=0.1), **kw).validate()
+    return Feed(p).up()
+
+
+def test_degraded_estimate_is_reported_then_stops_only_past_the_limit():
+    f = _camera_feed(max_degraded_s=2.0)
+    for k in range(400):  # 2 s at 200 Hz, degraded from 0.5 s to 1.5 s (a 1 s occlusion)
+        t = k * 5.0
+        f.loop(t)
+        f.ev(Sample("state/estimate", est(t, 500 <= t < 1500, "no camera pose"), wall(t)))
+        if t == 1000:
+            assert "state/estimate:degraded" in make_status_tags(f)
+    assert not f.estops, "a 1 s degraded episode must not stop"
+    assert any("estimate degraded at stamp_ns=500000000" in e for e in f.events)
+    assert any("good again" in e and "after 1.000 s" in e for e in f.events)
+    assert f.st.estimate_episodes == 1 and not f.st.estimate_degraded
+    # Degraded for longer than the limit: the monitor stops the robot.
+    for k in range(400, 1000):
+        t = k * 5.0
+        f.loop(t)
+        f.ev(Sample("state/estimate", est(t, True, "no camera pose"), wall(t)))
+    assert f.estops and f.estops[0].engaged and "estimate: degraded for 2.0" in f.estops[0].reason
+
+
+def test_stale_estimate_is_critical_with_camera_feedback():
+    f = _camera_feed()
+    for k in range(100):
+        t = k * 5.0
+        f.loop(t)
+        if t < 200:
+            f.ev(Sample("state/estimate", est(t), wall(t)))
+    assert f.estops and "state/estimate" in f.estops[0].reason and "estimator" in f.estops[0].reason
+
+
+def make_status_tags(f: Feed) -> tuple[str, ...]:
+    return core.make_status(f.st, f.p).degraded

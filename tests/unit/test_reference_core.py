@@ -78,7 +78,7 @@ def test_eq13_step_first_corner():
     assert p.duration == 20.0
     assert p.sample(9.999)[0][2] == math.pi / 4 and p.sample(10.0)[0][2] == 0.136
     assert math.pi / 4 - 0.136 == pytest.approx(0.649, abs=5e-4)
-    assert set(PATHS) == {"eq28", "eq13-step"}
+    assert set(PATHS) == {"eq28", "eq13-step", "eq28-room"}
     assert get_path("eq13-step") == p
     with pytest.raises(ValueError, match="eq28"):
         get_path("nope")
@@ -122,3 +122,14 @@ def test_source_with_offset_and_extrapolation_is_exact_between_samples():
     assert src.tick(t0 + 65_000 * MS).mode == "arrived"
     with pytest.raises(ValueError):
         ReferenceSource(eq28(), period_s=0.0)
+
+
+def test_eq28_room_is_eq28_scaled_into_the_camera_room():
+    from services.reference.core import eq28, eq28_room
+
+    big, room = eq28(), eq28_room()
+    assert room.headings == big.headings and room.durations == big.durations and room.v == 0.1
+    ts = np.linspace(0.0, room.duration, 651)
+    P = np.array([room.sample(t)[0][:2] for t in ts])
+    # Inside the 8 x 6 m room the roof camera sees, with a robot radius of margin.
+    assert P[:, 0].min() >= 0.5 and P[:, 0].max() <= 7.5 and P[:, 1].min() >= 0.5 and P[:, 1].max() <= 5.5

@@ -136,5 +136,6 @@ def _sample(tp):
                 "Xd_ddot": (0.0, 0.0, 0.0), "m": 60.0, "kp": (-1.0, -1.0, -1.0), "kd": (-1.0, -1.0, -1.0),
                 "a": 0.5, "f1": 1.0, "f2": 2.0, "f3": 3.0, "X": (0.0, 0.0, 0.0), "Xdot": (0.0, 0.0, 0.0),
                 "theta_dot": 0.1, "margin": 0.4, "peak": 0.2, "engaged": True, "service": "twin",
+                "reason": "not_found", "std": (0.01,) * 6,
             }[f.name]
     return tp(**values)

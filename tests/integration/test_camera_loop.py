@@ -1,0 +1,54 @@
+"""The loop closed through the roof camera: twin camera -> localiser -> estimator -> controller (issue 6).
+
+Every service is its own process over a real router; the sim clock keeps the run in lockstep, the
+estimator waiting for each frame's outcome (a pose or a PoseLost) at its modelled latency.
+"""
+
+import math
+
+import pytest
+
+from services.controller.core import Gains
+from services.run import run
+from twin.batch import simulate
+
+pytestmark = pytest.mark.integration
+
+A = math.pi / 6
+
+
+def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):
+    duration, occ_from, occ_for = 14.0, 6.0, 1.0
+    code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--duration", str(duration),
+                           "--occlude", f"{occ_from}:{occ_for}", "--no-record", "--calibration", ""))
+    assert code == 0, s["failures"]
+    n_ticks = round(duration * 200) + 1
+    # The controller ran on the estimate at every tick, and the estimate followed the truth.
+    assert s["messages"]["state/estimate"] == n_ticks
+    assert s["messages"]["cmd/wheels"] == n_ticks
+    est = s["estimator"]
+    assert est["paired"] == n_ticks
+    assert est["rmse_position_m"] < 0.005 and est["max_position_error_m"] < 0.02
+    assert est["rmse_theta_rad"] < math.radians(0.5)
+    # Every frame of the occlusion was lost, and only those; the rest were fused.
+    n_frames = s["messages"]["sense/camera"]
+    assert n_frames == pytest.approx(duration * 30, abs=2)
+    assert s["messages"]["sense/pose_lost"] == pytest.approx(occ_for * 30, abs=1)
+    assert est["frames_lost"] == s["messages"]["sense/pose_lost"]
+    assert est["poses_fused"] == s["messages"]["sense/pose"] == n_frames - s["messages"]["sense/pose_lost"]
+    # The estimate coasted and said so: degraded once the newest pose was > 0.2 s old, for about the
+    # occlusion less that grace (ticks at 200 Hz), good again after the first frame back.
+    degraded_s = est["degraded_estimates"] / 200
+    assert 0.6 <= degraded_s <= occ_for + 0.1, degraded_s
+    assert est["degraded_episodes"] == 1
+    # The monitor saw the degraded source, did not stop for a 1 s episode, and nothing unsafe moved.
+    mon = s["events"]["monitor"]
+    assert any("estimate degraded" in e for e in mon) and any("estimate good again" in e for e in mon)
+    assert not s["safety"]["estop_engaged"]
+    assert s["theta_dot_violations"] == 0 and s["max_abs_theta_dot"] <= A
+    # Tracking through the camera is close to tracking on the true state (the same cores in-process).
+    g = s["gains"]
+    batch = simulate("eq28-room", Gains(kp=tuple(g["kp"]), kd=tuple(g["kd"]), source="lmi"), t_end=duration).metrics
+    for axis in ("x", "y"):
+        assert s["rmse"][axis] <= batch["rmse"][axis] + 0.005
+    assert abs(s["max_abs_theta_dot"] - batch["max_abs_theta_dot"]) < 0.05
