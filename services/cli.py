@@ -30,6 +30,8 @@ VERBS: dict[str, tuple[str, str]] = {
     "estop": ("services.monitor.estop_cli", "engage (or --reset) the latched e-stop"),
     "camera": ("twin.camera_node", "the twin's synthetic roof camera (sense/camera, 30 Hz)"),
     "localiser": ("services.localiser.node", "the ArUco localiser (sense/camera or a cv2 capture -> sense/pose)"),
+    "calibrate": ("services.calibrate.cli",
+                  "camera intrinsics from board images and the floor pose from floor markers -> calibration file"),
     "estimator": ("services.estimator.node", "the Kalman estimator (camera poses + wheel odometry -> state/estimate)"),
     "schemas": ("schemas.cli", "export or check the JSON Schemas of the messages"),
     "fuzzy": ("services.planner.fuzzy_cli", "evaluate the fuzzy planner on one input"),

@@ -9,8 +9,11 @@ the camera looks straight down, image right is floor +x and image up is floor +y
 drawn the way `twin.figures` plots it (not mirrored).
 
 `extrinsics()` gives (R, t) with p_cam = R @ p_floor + t. The camera's orientation in the floor
-frame is R_wc = Rz(yaw) @ R0 @ Rx(tilt), where R0 = diag(1, -1, -1) is the straight-down camera
-and Rx(tilt) a pitch about the camera's own x axis; R = R_wcᵀ, t = -R @ C with C = (x, y, height).
+frame is R_wc = Rz(yaw) @ R0 @ Rx(tilt) @ Ry(roll), where R0 = diag(1, -1, -1) is the straight-down
+camera, Rx(tilt) a pitch about the camera's own x axis and Ry(roll) a roll about its own y axis;
+R = R_wcᵀ, t = -R @ C with C = (x, y, height). Every floor → camera pose whose camera looks down
+(|tilt|, |roll| < 45°) has exactly one such (x, y, height, yaw, tilt, roll): `CameraModel.from_extrinsics`
+recovers them from a calibrated (R, t).
 
 Lens model: OpenCV's 5-coefficient Brown–Conrady model (k1, k2, p1, p2, k3), exactly what
 `cv2.projectPoints` and `cv2.undistortPoints` implement.
@@ -81,6 +84,11 @@ def _rot_x(a: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
+def _rot_y(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
 def _rot_z(a: float) -> np.ndarray:
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -100,6 +108,7 @@ class CameraModel:
     mount_x, mount_y : camera centre over the room (m, floor frame).
     tilt : pitch about the camera's x axis (rad, small; 0 = straight down).
     yaw : rotation about the vertical (rad; 0 = image right along floor +x).
+    roll : rotation about the camera's own y axis, after the tilt (rad, small; 0 = none).
     fps : frame rate (Hz), metadata for the publisher.
     calibration_id : a name for this calibration, carried in frame metadata.
     """
@@ -122,12 +131,13 @@ class CameraModel:
     yaw: float = 0.01
     fps: float = 30.0
     calibration_id: str = "twin-default"
+    roll: float = 0.0
 
     def __post_init__(self):
         if int(self.width) != self.width or int(self.height) != self.height or self.width < 16 or self.height < 16:
             raise CameraError(f"image size must be whole pixels of at least 16, got {self.width!r} × {self.height!r}")
         nums = (self.fx, self.fy, self.cx, self.cy, self.k1, self.k2, self.p1, self.p2, self.k3,
-                self.mount_height, self.mount_x, self.mount_y, self.tilt, self.yaw, self.fps)
+                self.mount_height, self.mount_x, self.mount_y, self.tilt, self.yaw, self.fps, self.roll)
         if not all(math.isfinite(float(v)) for v in nums):
             raise CameraError("camera parameters must be finite numbers")
         if self.fx <= 0 or self.fy <= 0:
@@ -136,6 +146,8 @@ class CameraModel:
             raise CameraError(f"the camera must be above the floor, got mount_height={self.mount_height!r} m")
         if abs(self.tilt) >= math.pi / 4:
             raise CameraError(f"tilt must be below 45° so the camera looks down, got {self.tilt!r} rad")
+        if abs(self.roll) >= math.pi / 4:
+            raise CameraError(f"roll must be below 45° so the camera looks down, got {self.roll!r} rad")
         if self.fps <= 0:
             raise CameraError(f"fps must be positive, got {self.fps!r}")
 
@@ -155,7 +167,41 @@ class CameraModel:
 
     def rotation_cam_to_floor(self) -> np.ndarray:
         """R_wc (3 × 3): camera axes expressed in the floor frame (columns)."""
-        return _rot_z(self.yaw) @ np.diag([1.0, -1.0, -1.0]) @ _rot_x(self.tilt)
+        R = _rot_z(self.yaw) @ np.diag([1.0, -1.0, -1.0]) @ _rot_x(self.tilt)
+        return R @ _rot_y(self.roll) if self.roll else R  # roll = 0: bit for bit the model without roll
+
+    @classmethod
+    def from_extrinsics(cls, R, t, **intrinsics) -> CameraModel:
+        """The camera whose `extrinsics()` are the floor → camera pose (R, t) (p_cam = R @ p_floor + t, m).
+
+        `intrinsics` are the other fields (width, height, fx, …, fps, calibration_id; defaults otherwise),
+        not the mounting, which comes from (R, t): C = -Rᵀ t, and R_wc = Rᵀ = Rz(yaw) R0 Rx(tilt) Ry(roll)
+        read off its columns. The camera's y axis in the floor frame is Rz(yaw) (0, -cos tilt, -sin tilt),
+        so yaw = atan2(y_x, -y_y) and tilt = atan2(-y_z, |y_xy|); then Ry(roll) = Rx(-tilt) R0 Rz(-yaw) R_wc.
+        Raises CameraError if R is not a rotation (within 1e-6), or the pose is not representable:
+        the camera not above the floor, or not looking down (|tilt| or |roll| ≥ 45°).
+        """
+        mounting = {"mount_x", "mount_y", "mount_height", "yaw", "tilt", "roll"} & set(intrinsics)
+        if mounting:
+            raise CameraError(f"from_extrinsics takes the mounting from (R, t), not {sorted(mounting)}")
+        R = np.asarray(R, dtype=float)
+        t = np.asarray(t, dtype=float).reshape(-1)
+        if R.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            raise CameraError("from_extrinsics needs a finite 3 × 3 rotation and a 3-vector translation")
+        if np.max(np.abs(R @ R.T - np.eye(3))) > 1e-6 or np.linalg.det(R) < 0:
+            raise CameraError("from_extrinsics: R is not a rotation matrix")
+        u, _, vt = np.linalg.svd(R)
+        R_wc = (u @ vt).T  # the nearest rotation, transposed: camera → floor
+        C = -R_wc @ t
+        y = R_wc[:, 1]
+        if R_wc[2, 2] >= 0:
+            raise CameraError("from_extrinsics: the camera does not look down at the floor")
+        yaw = math.atan2(y[0], -y[1])
+        tilt = math.atan2(-y[2], math.hypot(y[0], y[1]))
+        Ry = _rot_x(-tilt) @ np.diag([1.0, -1.0, -1.0]) @ _rot_z(-yaw) @ R_wc
+        roll = math.atan2(Ry[0, 2], Ry[0, 0])
+        return cls(mount_x=float(C[0]), mount_y=float(C[1]), mount_height=float(C[2]), yaw=yaw, tilt=tilt,
+                   roll=roll, **intrinsics)
 
     def extrinsics(self) -> tuple[np.ndarray, np.ndarray]:
         """(R, t), floor → camera: p_cam = R @ p_floor + t (R 3 × 3, t (3,) in m)."""
