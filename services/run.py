@@ -46,6 +46,8 @@ from .errors import ConfigError, RunError
 from .launch import Stack
 
 A_DEFAULT = math.pi / 6
+CAMERA_MARKER_HEIGHT = 0.60  # m, the marker on top of the robot (localiser and camera defaults)
+CAMERA_VIEW_MARGIN_PX = 10  # px: most of the marker's black square (27 px wide at 3 m) inside the image
 DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "deploy" / "camera" / "roof_camera.toml"
 REST_SPEED = 0.05  # m/s: "at rest" for arrival (twin.metrics.WorldMetrics uses the same default)
 
@@ -212,6 +214,39 @@ def parse_occlude(text: str) -> tuple[float, float]:
     return t, d
 
 
+def check_camera_view(args, spec) -> None:
+    """Camera feedback needs the robot's marker in view wherever the scenario may take it: the whole room
+    (less the robot's radius + 0.1 m) or every point of a fixed path, at the marker's height, inside the image
+    with a margin. Otherwise the run would lose the camera mid-way: refuse it before anything starts."""
+    from services.localiser.calibration import load_calibration
+    from twin.camera import CameraModel
+
+    try:
+        cam = load_calibration(args.calibration) if args.calibration else CameraModel()
+    except ValueError as exc:
+        raise ConfigError(f"--calibration: {exc}") from None
+    if spec.kind == "world":
+        # Every pose 0.1 m clear of the walls (closer is a collision, which stops the run anyway).
+        w, h, r = spec.source.room[0], spec.source.room[1], spec.source.robot_radius + 0.1
+        s = np.linspace(0.0, 1.0, 41)
+        pts = np.vstack([np.column_stack([r + s * (w - 2 * r), np.full_like(s, y)]) for y in (r, h - r)]
+                        + [np.column_stack([np.full_like(s, x), r + s * (h - 2 * r)]) for x in (r, w - r)])
+        what = f"room {w:g} × {h:g} m"
+    else:
+        ts = np.linspace(0.0, spec.source.duration, 401)
+        pts = np.array([spec.source.sample(t)[0][:2] for t in ts])
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        what = f"path (x {lo[0]:.1f}–{hi[0]:.1f} m, y {lo[1]:.1f}–{hi[1]:.1f} m)"
+    px = cam.project(np.column_stack([pts, np.full(len(pts), CAMERA_MARKER_HEIGHT)]))
+    m = CAMERA_VIEW_MARGIN_PX
+    inside = (np.isfinite(px).all(axis=1) & (px[:, 0] >= m) & (px[:, 0] <= cam.width - 1 - m)
+              & (px[:, 1] >= m) & (px[:, 1] <= cam.height - 1 - m))
+    if not inside.all():
+        raise ConfigError(f"--feedback camera: the roof camera ({cam.calibration_id}) does not see the whole "
+                          f"{what} of scenario {args.scenario}; use a scenario inside its view (eq28-room, clutter) "
+                          "or --calibration for a camera that covers it")
+
+
 def check_args(args: argparse.Namespace):
     """Validate arguments before anything starts (ConfigError = one line, exit 2)."""
     from services.controller.core import GAIN_PRESETS
@@ -228,8 +263,8 @@ def check_args(args: argparse.Namespace):
         if args.feedback != "camera":
             raise ConfigError("--occlude needs --feedback camera")
         args.occlude_at = parse_occlude(args.occlude)
-    if args.feedback == "camera" and args.calibration and not Path(args.calibration).is_file():
-        raise ConfigError(f"--calibration: no such file {args.calibration}")
+    if args.feedback == "camera":
+        check_camera_view(args, resolve(args.scenario))
     if not (args.timeout > 0):
         raise ConfigError("--timeout must be positive")
     if args.duration is not None and not (0 < args.duration <= 3600):
@@ -264,7 +299,8 @@ def services_for(args, spec, out: Path) -> list[tuple[str, list[str]]]:
     lmi = [("gains", [])] if args.gains == "lmi" else []
     sensing: list[tuple[str, list[str]]] = []
     if camera:
-        cam = ["--scenario", args.scenario, "--clock", args.clock]
+        cam = ["--scenario", args.scenario, "--clock", args.clock] + (["--camera", args.calibration]
+                                                                      if args.calibration else [])
         if args.occlude_at is not None:
             cam += ["--occlude-from", str(args.occlude_at[0]), "--occlude-for", str(args.occlude_at[1])]
         loc = ["--clock", args.clock] + (["--calibration", args.calibration] if args.calibration else [])

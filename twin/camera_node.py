@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import threading
+from dataclasses import replace
 
 import numpy as np
 
@@ -134,6 +135,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--scenario", default="paper-sim", help="the world to render (a path scenario: no obstacles)")
     p.add_argument("--clock", choices=["sim", "wall"], default="sim",
                    help="the camera follows the plant's stamps; sim renders every frame, wall drops late ones")
+    p.add_argument("--camera", metavar="FILE", help="the camera's model: a calibration file (TOML, as the localiser "
+                   "reads); default the twin's built-in roof camera (deploy/camera/roof_camera.toml)")
     p.add_argument("--fps", type=float, default=30.0, help="frames per second on the plant's clock (default 30)")
     p.add_argument("--noise", type=float, default=2.0, help="sensor noise std (grey levels, default 2)")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality 1-100 (default 90)")
@@ -157,10 +160,19 @@ def main(argv: list[str]) -> int:
     if spec.kind == "world":
         world, seed = spec.source.world(), int(spec.source.seed)
     occlude = (args.occlude_from, args.occlude_for) if args.occlude_from is not None else None
+    try:
+        if args.camera:
+            from services.localiser.calibration import load_calibration
+
+            camera = load_calibration(args.camera)
+        else:
+            camera = CameraModel()
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
     with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
-        camera = CameraModel(fps=args.fps)
+        camera = replace(camera, fps=args.fps)
         # Warm the renderer's caches (undistortion map, floor image: ~1 s) before declaring ready, with its own
         # generator so the frames' noise sequence does not depend on it.
         camera.render(world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0))

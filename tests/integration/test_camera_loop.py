@@ -20,7 +20,7 @@ A = math.pi / 6
 def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):
     duration, occ_from, occ_for = 14.0, 6.0, 1.0
     code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--duration", str(duration),
-                           "--occlude", f"{occ_from}:{occ_for}", "--no-record", "--calibration", ""))
+                           "--occlude", f"{occ_from}:{occ_for}", "--no-record"))
     assert code == 0, s["failures"]
     n_ticks = round(duration * 200) + 1
     # The controller ran on the estimate at every tick, and the estimate followed the truth.
@@ -35,7 +35,9 @@ def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):
     assert n_frames == pytest.approx(duration * 30, abs=2)
     assert s["messages"]["sense/pose_lost"] == pytest.approx(occ_for * 30, abs=1)
     assert est["frames_lost"] == s["messages"]["sense/pose_lost"]
-    assert est["poses_fused"] == s["messages"]["sense/pose"] == n_frames - s["messages"]["sense/pose_lost"]
+    assert s["messages"]["sense/pose"] == n_frames - s["messages"]["sense/pose_lost"]
+    # Fused: all but the frames taken in the last 50 ms (due after the run ends).
+    assert s["messages"]["sense/pose"] - 2 <= est["poses_fused"] <= s["messages"]["sense/pose"]
     # The estimate coasted and said so: degraded once the newest pose was > 0.2 s old, for about the
     # occlusion less that grace (ticks at 200 Hz), good again after the first frame back.
     degraded_s = est["degraded_estimates"] / 200
@@ -52,3 +54,18 @@ def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):
     for axis in ("x", "y"):
         assert s["rmse"][axis] <= batch["rmse"][axis] + 0.005
     assert abs(s["max_abs_theta_dot"] - batch["max_abs_theta_dot"]) < 0.05
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--scenario", "paper-sim", "--feedback", "camera"], "does not see the whole room 14 × 10 m"),
+    (["--scenario", "eq28", "--feedback", "camera"], "does not see the whole path"),
+    (["--scenario", "eq28-room", "--occlude", "5:1"], "--occlude needs --feedback camera"),
+    (["--scenario", "eq28-room", "--feedback", "camera", "--occlude", "5"], "--occlude expects T:D"),
+    (["--scenario", "eq28-room", "--feedback", "camera", "--calibration", "/nonexistent.toml"], "--calibration"),
+])
+def test_camera_runs_refuse_what_cannot_work(run_args, argv, words):
+    from services.errors import ConfigError
+    from services.run import check_args
+
+    with pytest.raises(ConfigError, match=words.replace("(", r"\(")):
+        check_args(run_args(*argv))
