@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from twin.sensor import shared_sensor
 from twin.world import DEFAULT_ROBOT_RADIUS, Box, Circle, World
 
 __all__ = [
@@ -283,10 +284,9 @@ class CameraModel:
                     c + c * math.cos(blur_angle), c - c * math.sin(blur_angle))
             cv2.line(k, (round(ends[0]), round(ends[1])), (round(ends[2]), round(ends[3])), 1.0, 1)
             img = cv2.filter2D(img, -1, k / k.sum(), borderType=cv2.BORDER_REPLICATE)
-        img = img * exposure
-        if noise_std > 0:
-            img = img + np.float32(noise_std) * rng.standard_normal(img.shape, dtype=np.float32)
-        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        # Exposure, Gaussian read noise from a pre-drawn bank (one rng draw per frame; see twin.sensor for
+        # what that keeps of the statistics), rounding and clipping: one OpenCV pass instead of ~10 ms.
+        return shared_sensor(img.shape).apply(img, exposure, noise_std=noise_std, rng=rng)
 
     def _plane_from_block(self, u0: int, u1: int, v0: int, v1: int, offs: np.ndarray, z: float) -> np.ndarray:
         """Floor x, y (m) at height z of the rays through sub-pixel samples, shape (rows·ss, cols·ss, 2).
