@@ -184,6 +184,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--feedback", choices=["state", "camera"], default="state",
                    help="state: the controller reads the twin's true state (default); camera: the loop closes "
                         "through the roof camera, the ArUco localiser and the Kalman estimator")
+    p.add_argument("--no-odometry", dest="odometry", action="store_false",
+                   help="camera feedback: the estimator does not fuse the wheel encoders (camera + force model only)")
     p.add_argument("--occlude", metavar="T:D", help="camera feedback: hide the marker for D s from T s (fault test)")
     p.add_argument("--calibration", default=str(DEFAULT_CALIBRATION),
                    help="camera feedback: the localiser's calibration file (default deploy/camera/roof_camera.toml)")
@@ -265,6 +267,8 @@ def check_args(args: argparse.Namespace):
         args.occlude_at = parse_occlude(args.occlude)
     if args.feedback == "camera":
         check_camera_view(args, resolve(args.scenario))
+    elif not args.odometry:
+        raise ConfigError("--no-odometry needs --feedback camera")
     if not (args.timeout > 0):
         raise ConfigError("--timeout must be positive")
     if args.duration is not None and not (0 < args.duration <= 3600):
@@ -304,7 +308,8 @@ def services_for(args, spec, out: Path) -> list[tuple[str, list[str]]]:
         if args.occlude_at is not None:
             cam += ["--occlude-from", str(args.occlude_at[0]), "--occlude-for", str(args.occlude_at[1])]
         loc = ["--clock", args.clock] + (["--calibration", args.calibration] if args.calibration else [])
-        sensing = [("camera", cam), ("localiser", loc), ("estimator", ["--clock", args.clock])]
+        est = ["--clock", args.clock] + ([] if args.odometry else ["--no-odometry"])
+        sensing = [("camera", cam), ("localiser", loc), ("estimator", est)]
     if spec.kind == "path":
         return [*recorder, *monitor, *lmi, ctl, ("reference", common), *sensing]
     planner = ([*common, "--planner", args.planner] + (["--gains-wait", "60"] if lmi else [])
@@ -481,14 +486,15 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
         summary["planner"] = args.planner
         summary["navigation"] = nav
     if args.feedback == "camera":
-        summary["estimator"] = estimator_summary(watch, args.occlude)
+        summary["estimator"] = estimator_summary(watch, args.occlude, args.odometry)
     return summary
 
 
-def estimator_summary(watch: BusWatch, occlude: str | None) -> dict:
+def estimator_summary(watch: BusWatch, occlude: str | None, odometry: bool = True) -> dict:
     """How well the estimate (what the controller saw) matched the twin's true state, per stamp."""
     common = sorted(set(watch.states) & set(watch.estimates))
-    out: dict = {"estimates": len(watch.estimates), "paired": len(common), "occlude": occlude}
+    out: dict = {"estimates": len(watch.estimates), "paired": len(common), "occlude": occlude,
+                 "odometry": odometry}
     d = watch.diags.get("estimator")
     if d is not None:
         out.update({k: d.extra.get(k) for k in ("poses_fused", "poses_rejected", "frames_lost", "degraded_episodes",

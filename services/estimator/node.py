@@ -30,8 +30,9 @@ the awaited frame means that frame was skipped (counted, not waited for).
 
 Wall clock: poses are fused as they arrive, at their own stamps.
 
-Waits nest: this node's 1 s < the controller's 2 s < the twin's 4 s (each longer than the waits
-upstream of it).
+Waits nest: this node's 0.5 s < the controller's 2 s < the twin's 4 s (each longer than the waits
+upstream of it), and 0.5 s < the monitor's 1 s bound on a silent plant: while this node waits the
+twin publishes nothing, so a longer wait would read as a dead plant.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ class NodeParams:
     odometry: bool = True
     odometry_std: tuple[float, float, float] = (0.01, 0.01, 0.02)
     max_pose_age_s: float = 0.2
-    lockstep_timeout_s: float = 1.0
+    lockstep_timeout_s: float = 0.5
 
 
 class EstimatorNode:
@@ -232,7 +233,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--m-nom", type=float, default=60.0, help="load the model assumes (kg, default 60)")
     p.add_argument("--accel-psd", type=float, default=None,
                    help="model-error acceleration PSD per axis ((m/s²)²/Hz, default the core's)")
-    p.add_argument("--lockstep-timeout", type=float, default=1.0,
+    p.add_argument("--lockstep-timeout", type=float, default=0.5,
                    help="sim: wall bound on waiting for a frame's outcome (s)")
     args = p.parse_args(argv)
     for name, lo, hi in (("fps", 0.0, 1000.0), ("camera_latency", -1e-12, 5.0), ("max_pose_age", 0.0, 60.0),

@@ -69,3 +69,29 @@ def test_camera_runs_refuse_what_cannot_work(run_args, argv, words):
 
     with pytest.raises(ConfigError, match=words.replace("(", r"\(")):
         check_args(run_args(*argv))
+
+
+def test_killed_localiser_coasts_then_the_monitor_stops_the_robot(run_args):
+    """The camera chain dies for good: the estimator's wait runs out, it coasts degraded, and after the
+    monitor's 2 s limit on a degraded estimate it latches the e-stop; the robot comes to rest safely."""
+    import signal
+
+    seen = {}
+
+    def kill_localiser(stack, watch):
+        assert watch.wait_state(3_000_000_000, timeout=120), "the run did not reach t = 3 s"
+        stack.kill("localiser", signal.SIGKILL)
+        seen["watch"] = watch
+
+    args = run_args("--scenario", "eq28-room", "--feedback", "camera", "--duration", "12", "--no-record",
+                    name="nolocaliser")
+    code, s = run(args, on_started=kill_localiser)
+    assert code == 1 and any("localiser died" in f for f in s["failures"])
+    assert any("camera lost, coasting" in e for e in s["events"]["estimator"])
+    first = next(e for e in s["safety"]["estops"] if e["engaged"])
+    assert first["source"] == "monitor" and "estimate: degraded for 2.0" in first["reason"]
+    watch = seen["watch"]
+    states = [watch.states[t] for t in sorted(watch.states)]
+    assert max(abs(st.Xdot[2]) for st in states) <= A
+    settled = [st for st in states if st.stamp_ns / 1e9 >= first["stamp_s"] + 3.0]
+    assert settled and all(math.hypot(st.Xdot[0], st.Xdot[1]) < 0.01 for st in settled), "at rest after the stop"
