@@ -36,8 +36,8 @@ from twin.camera import (
     CameraModel,
     _floor_image,
     _marker_texture,
-    _normalised_map,
     marker_corners_body,
+    normalised_block,
 )
 from twin.world import World
 
@@ -213,19 +213,8 @@ def _offsets(supersample: int) -> np.ndarray:
 
 
 def _normalised_block(camera: CameraModel, u0: int, u1: int, v0: int, v1: int, offs: np.ndarray) -> np.ndarray:
-    """Ideal normalised coordinates (rows·ss, cols·ss, 2) of sub-pixel samples (u, v) + (offs[a], offs[b])
-    for u in [u0, u1], v in [v0, v1] (px), interpolated bilinearly from `twin.camera._normalised_map`
-    (as `CameraModel._plane_from_block` does)."""
-    g = _normalised_map(camera)[v0:v1 + 3, u0:u1 + 3]  # padded by one pixel: map row j + 1 is pixel row j
-    nv, nu, ss = v1 - v0 + 1, u1 - u0 + 1, len(offs)
-    n = np.empty((nv, ss, nu, ss, 2))
-    for b, ov in enumerate(offs):
-        jv, fv = (0, 1 + ov) if ov < 0 else (1, ov)
-        rows = (1 - fv) * g[jv:jv + nv] + fv * g[jv + 1:jv + 1 + nv]
-        for a, ou in enumerate(offs):
-            iu, fu = (0, 1 + ou) if ou < 0 else (1, ou)
-            n[:, b, :, a] = (1 - fu) * rows[:, iu:iu + nu] + fu * rows[:, iu + 1:iu + 1 + nu]
-    return n.reshape(nv * ss, nu * ss, 2)
+    """Ideal normalised coordinates of sub-pixel samples: the renderer's own (`twin.camera.normalised_block`)."""
+    return normalised_block(camera, u0, u1, v0, v1, offs)
 
 
 def _bounds(camera: CameraModel, px: np.ndarray, pad: int = 3) -> tuple[int, int, int, int] | None:

@@ -296,16 +296,7 @@ class CameraModel:
         per-pixel map of `cv2.undistortPoints` (cached); the map is smooth, so the error is far below
         1e-4 px.
         """
-        g = _normalised_map(self)[v0:v1 + 3, u0:u1 + 3]  # padded by one pixel: map row j + 1 is pixel row j
-        nv, nu, ss = v1 - v0 + 1, u1 - u0 + 1, len(offs)
-        n = np.empty((nv, ss, nu, ss, 2))
-        for b, ov in enumerate(offs):
-            jv, fv = (0, 1 + ov) if ov < 0 else (1, ov)
-            rows = (1 - fv) * g[jv:jv + nv] + fv * g[jv + 1:jv + 1 + nv]
-            for a, ou in enumerate(offs):
-                iu, fu = (0, 1 + ou) if ou < 0 else (1, ou)
-                n[:, b, :, a] = (1 - fu) * rows[:, iu:iu + nu] + fu * rows[:, iu + 1:iu + 1 + nu]
-        n = n.reshape(-1, 2)
+        n = normalised_block(self, u0, u1, v0, v1, offs).reshape(-1, 2)
         d = np.column_stack([n, np.ones(len(n))]) @ self.rotation_cam_to_floor().T
         c = self.center()
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -358,6 +349,22 @@ def _marker_texture(dictionary: int, marker_id: int) -> np.ndarray:
         raise CameraError(f"marker id {marker_id!r} is not in dictionary {dictionary!r}") from None
     pad = _TEXEL_PER_CELL
     return cv2.copyMakeBorder(m, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=255).astype(np.float32)
+
+
+def normalised_block(camera: CameraModel, u0: int, u1: int, v0: int, v1: int, offs: np.ndarray) -> np.ndarray:
+    """Ideal normalised coordinates (rows·ss, cols·ss, 2) of the sub-pixel samples (u, v) + (offs[a], offs[b])
+    for u in [u0, u1], v in [v0, v1] (px), |offs| < 1/2, interpolated bilinearly from the cached per-pixel
+    map of `cv2.undistortPoints` (`_normalised_map`; the map is smooth, so the error is far below 1e-4 px)."""
+    g = _normalised_map(camera)[v0:v1 + 3, u0:u1 + 3]  # padded by one pixel: map row j + 1 is pixel row j
+    nv, nu, ss = v1 - v0 + 1, u1 - u0 + 1, len(offs)
+    n = np.empty((nv, ss, nu, ss, 2))
+    for b, ov in enumerate(offs):
+        jv, fv = (0, 1 + ov) if ov < 0 else (1, ov)
+        rows = (1 - fv) * g[jv:jv + nv] + fv * g[jv + 1:jv + 1 + nv]
+        for a, ou in enumerate(offs):
+            iu, fu = (0, 1 + ou) if ou < 0 else (1, ou)
+            n[:, b, :, a] = (1 - fu) * rows[:, iu:iu + nu] + fu * rows[:, iu + 1:iu + 1 + nu]
+    return n.reshape(nv * ss, nu * ss, 2)
 
 
 @functools.lru_cache(maxsize=4)
