@@ -24,8 +24,9 @@ latency, default 50 ms): before answering that tick the node waits (bounded, `--
 of wall time) for the frame's outcome, a Pose2D or a PoseLost, so the run does not depend on which
 process ran first. Until the first fix the node waits for every frame at once (no latency) and
 publishes nothing: the filter starts from the camera. A wait that runs out marks the camera lost
-(logged, counted); the filter coasts, the estimate turns degraded, and the node stops waiting
-until an outcome arrives again. The localiser answers frames in order, so an outcome newer than
+(logged, counted); the filter coasts, the estimate turns degraded, and each later frame is waited
+for only briefly (`LOST_POLL_S`) until one arrives in time again (a hiccup of the machine then
+costs a few coasting frames, not the rest of the run). The localiser answers frames in order, so an outcome newer than
 the awaited frame means that frame was skipped (counted, not waited for).
 
 Wall clock: poses are fused as they arrive, at their own stamps.
@@ -50,6 +51,10 @@ from twin.dynamics import body_velocity_from_wheels
 from .core import Estimator, EstimatorError, EstimatorParams
 
 SERVICE = "estimator"
+LOST_POLL_S = 0.05
+"""Sim, camera lost: how long each due frame is still waited for (wall s). Long enough for a camera that
+fell behind to catch up (the sim then runs at most ~20 frames a second), short enough that a dead one
+only slows the run down."""
 
 
 @dataclass(frozen=True)
@@ -116,18 +121,18 @@ class EstimatorNode:
     def wait_frames(self, frames: list[int], t: int) -> None:
         with self.cond:
             for tf in frames:
-                if self.camera_lost:
-                    if not self._answered(tf):
-                        continue
-                    self._resumed(t)
-                if not self.cond.wait_for(lambda tf=tf: self._answered(tf), timeout=self.p.lockstep_timeout_s):
+                timeout = LOST_POLL_S if self.camera_lost else self.p.lockstep_timeout_s
+                if self.cond.wait_for(lambda tf=tf: self._answered(tf), timeout=timeout):
+                    if self.camera_lost:
+                        self._resumed(t)
+                    if tf not in self.outcomes:
+                        self.node.extra["frames_skipped"] += 1
+                elif not self.camera_lost:
                     self.camera_lost = True
                     self.node.stale_events += 1
                     self.node.extra["frame_waits_timed_out"] += 1
                     self.node.event(f"no localiser outcome for the frame of t={tf / 1e9:.3f} s within "
                                     f"{self.p.lockstep_timeout_s} s (wall): camera lost, coasting")
-                elif tf not in self.outcomes and self.newest_outcome_ns > tf:
-                    self.node.extra["frames_skipped"] += 1
 
     def _resumed(self, t: int) -> None:
         self.camera_lost = False
