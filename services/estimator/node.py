@@ -25,9 +25,11 @@ of wall time) for the frame's outcome, a Pose2D or a PoseLost, so the run does n
 process ran first. Until the first fix the node waits for every frame at once (no latency) and
 publishes nothing: the filter starts from the camera. A wait that runs out marks the camera lost
 (logged, counted); the filter coasts, the estimate turns degraded, and each later frame is waited
-for only briefly (`LOST_POLL_S`) until one arrives in time again (a hiccup of the machine then
-costs a few coasting frames, not the rest of the run). The localiser answers frames in order, so an outcome newer than
-the awaited frame means that frame was skipped (counted, not waited for).
+for only briefly (`LOST_POLL_S`), so a dead camera slows the run instead of stalling it, until any
+new outcome arrives: then the camera is alive (perhaps behind, after a stall of the machine) and the
+node waits in full again, so the run is back in lockstep a few frames later. The localiser answers
+frames in order, so an outcome newer than the awaited frame means that frame was skipped (counted,
+not waited for).
 
 Wall clock: poses are fused as they arrive, at their own stamps.
 
@@ -84,6 +86,7 @@ class EstimatorNode:
         self.cond = threading.Condition()
         self.outcomes: dict[int, Pose2D | PoseLost] = {}  # frame stamp -> outcome not yet fused
         self.newest_outcome_ns = -1
+        self.newest_at_loss = -1  # newest outcome stamp when the camera was declared lost
         self.grid = FrameGrid(np_.fps)
         self.expected: deque[int] = deque()  # sim: frame stamps whose outcome has not been taken
         self.camera_lost = False
@@ -121,6 +124,8 @@ class EstimatorNode:
     def wait_frames(self, frames: list[int], t: int) -> None:
         with self.cond:
             for tf in frames:
+                if self.camera_lost and self.newest_outcome_ns > self.newest_at_loss:
+                    self._resumed(t)  # the camera answers again (maybe behind): back to full waits, in lockstep
                 timeout = LOST_POLL_S if self.camera_lost else self.p.lockstep_timeout_s
                 if self.cond.wait_for(lambda tf=tf: self._answered(tf), timeout=timeout):
                     if self.camera_lost:
@@ -129,6 +134,7 @@ class EstimatorNode:
                         self.node.extra["frames_skipped"] += 1
                 elif not self.camera_lost:
                     self.camera_lost = True
+                    self.newest_at_loss = self.newest_outcome_ns
                     self.node.stale_events += 1
                     self.node.extra["frame_waits_timed_out"] += 1
                     self.node.event(f"no localiser outcome for the frame of t={tf / 1e9:.3f} s within "

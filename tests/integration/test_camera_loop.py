@@ -95,3 +95,29 @@ def test_killed_localiser_coasts_then_the_monitor_stops_the_robot(run_args):
     assert max(abs(st.Xdot[2]) for st in states) <= A
     settled = [st for st in states if st.stamp_ns / 1e9 >= first["stamp_s"] + 3.0]
     assert settled and all(math.hypot(st.Xdot[0], st.Xdot[1]) < 0.01 for st in settled), "at rest after the stop"
+
+
+def test_a_stalled_localiser_is_waited_for_again_once_it_answers(run_args):
+    """A stall of the machine (here: the localiser stopped for 1.5 s of wall time) makes the estimator's
+    wait run out; it coasts, and as soon as the localiser answers again it is back in lockstep: the run
+    goes on with every later frame fused, no e-stop."""
+    import signal
+    import time
+
+    def stall_localiser(stack, watch):
+        assert watch.wait_state(3_000_000_000, timeout=120), "the run did not reach t = 3 s"
+        stack.kill("localiser", signal.SIGSTOP)
+        time.sleep(1.5)  # the fault itself is a wall-time stall
+        stack.kill("localiser", signal.SIGCONT)
+
+    code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--duration", "12", "--no-record",
+                           name="stall"), on_started=stall_localiser)
+    assert code == 0, s["failures"]
+    events = " | ".join(s["events"]["estimator"])
+    assert "camera lost, coasting" in events and "camera outcomes resumed" in events
+    est = s["estimator"]
+    assert est["frame_waits_timed_out"] == 1
+    assert est["frames_lost"] == 0 and s["messages"]["sense/pose"] == s["messages"]["sense/camera"]
+    assert est["degraded_estimates"] / 200 < 1.0  # a few coasting frames, then lockstep again
+    assert not s["safety"]["estop_engaged"] and s["theta_dot_violations"] == 0
+    assert est["max_position_error_m"] < 0.02
