@@ -121,3 +121,17 @@ def test_a_stalled_localiser_is_waited_for_again_once_it_answers(run_args):
     assert est["degraded_estimates"] / 200 < 1.0  # a few coasting frames, then lockstep again
     assert not s["safety"]["estop_engaged"] and s["theta_dot_violations"] == 0
     assert est["max_position_error_m"] < 0.02
+
+
+def test_camera_feedback_on_the_wall_clock(run_args):
+    """Real time, as with the robot: the camera drops late frames instead of pacing the twin, the
+    estimator fuses poses as they arrive at their own (wall) stamps, latency compensated."""
+    code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--clock", "wall", "--duration", "8",
+                           "--no-record", name="wall"))
+    assert code == 0, s["failures"]
+    m, est = s["messages"], s["estimator"]
+    assert m["sense/camera"] >= 8 * 15, "the camera kept up at least 15 fps"
+    assert m["sense/pose"] + m.get("sense/pose_lost", 0) >= 0.8 * m["sense/camera"]  # the rest: dropped when busy
+    assert m["state/estimate"] >= 0.95 * m["state/plant"]
+    assert est["rmse_position_m"] < 0.005 and est["max_position_error_m"] < 0.02
+    assert s["theta_dot_violations"] == 0 and not s["safety"]["estop_engaged"]
