@@ -47,6 +47,7 @@ from .launch import Stack
 
 A_DEFAULT = math.pi / 6
 CAMERA_MARKER_HEIGHT = 0.60  # m, the marker on top of the robot (localiser and camera defaults)
+CAMERA_MIN_MARKER_PX = 20  # px: the 4x4 ArUco marker's 6 cells need ~3 px each
 CAMERA_VIEW_MARGIN_PX = 10  # px: most of the marker's black square (27 px wide at 3 m) inside the image
 DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "deploy" / "camera" / "roof_camera.toml"
 REST_SPEED = 0.05  # m/s: "at rest" for arrival (twin.metrics.WorldMetrics uses the same default)
@@ -184,6 +185,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--feedback", choices=["state", "camera"], default="state",
                    help="state: the controller reads the twin's true state (default); camera: the loop closes "
                         "through the roof camera, the ArUco localiser and the Kalman estimator")
+    p.add_argument("--camera-fit", action="store_true",
+                   help="camera feedback: mount the twin's roof camera over the scenario's room (or path) as low as "
+                        "it sees all of it, with a marker sized for that height; its calibration goes to "
+                        "<run dir>/camera.toml and both the camera and the localiser use it")
     p.add_argument("--no-odometry", dest="odometry", action="store_false",
                    help="camera feedback: the estimator does not fuse the wheel encoders (camera + force model only)")
     p.add_argument("--occlude", metavar="T:D", help="camera feedback: hide the marker for D s from T s (fault test)")
@@ -216,37 +221,65 @@ def parse_occlude(text: str) -> tuple[float, float]:
     return t, d
 
 
-def check_camera_view(args, spec) -> None:
-    """Camera feedback needs the robot's marker in view wherever the scenario may take it: the whole room
-    (less the robot's radius + 0.1 m) or every point of a fixed path, at the marker's height, inside the image
-    with a margin. Otherwise the run would lose the camera mid-way: refuse it before anything starts."""
-    from services.localiser.calibration import load_calibration
-    from twin.camera import CameraModel
-
-    try:
-        cam = load_calibration(args.calibration) if args.calibration else CameraModel()
-    except ValueError as exc:
-        raise ConfigError(f"--calibration: {exc}") from None
+def camera_area(spec) -> tuple[np.ndarray, tuple[float, float, float, float], str]:
+    """Where the scenario may take the robot: outline points (N, 2) (m), their box (x0, y0, x1, y1) and a
+    description. A world: the room, every pose 0.1 m clear of the walls (closer is a collision, which stops
+    the run anyway); a fixed path: its points."""
     if spec.kind == "world":
-        # Every pose 0.1 m clear of the walls (closer is a collision, which stops the run anyway).
         w, h, r = spec.source.room[0], spec.source.room[1], spec.source.robot_radius + 0.1
-        s = np.linspace(0.0, 1.0, 41)
-        pts = np.vstack([np.column_stack([r + s * (w - 2 * r), np.full_like(s, y)]) for y in (r, h - r)]
-                        + [np.column_stack([np.full_like(s, x), r + s * (h - 2 * r)]) for x in (r, w - r)])
-        what = f"room {w:g} × {h:g} m"
+        from twin.camera import rect_outline
+
+        return rect_outline(r, r, w - r, h - r), (r, r, w - r, h - r), f"room {w:g} × {h:g} m"
+    ts = np.linspace(0.0, spec.source.duration, 401)
+    pts = np.array([spec.source.sample(t)[0][:2] for t in ts])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    return pts, (lo[0], lo[1], hi[0], hi[1]), f"path (x {lo[0]:.1f}–{hi[0]:.1f} m, y {lo[1]:.1f}–{hi[1]:.1f} m)"
+
+
+def fit_camera(args, spec):
+    """`--camera-fit`: the twin's lens mounted over the scenario's area as low as it sees all of it, and a marker
+    that spans 27 px under it; refused when the marker would be too small to read."""
+    from twin.camera import CameraError, camera_for_room, marker_size_for
+
+    _, (x0, y0, x1, y1), what = camera_area(spec)
+    pad = 0.0 if spec.kind == "world" else 0.45  # a path: its points are poses, keep the robot's top in view
+    try:
+        if spec.kind == "world":
+            cam = camera_for_room(spec.source.room[0], spec.source.room[1], x0, CAMERA_MARKER_HEIGHT)
+        else:
+            cam = camera_for_room(x1 - x0 + 2 * pad, y1 - y0 + 2 * pad, pad, CAMERA_MARKER_HEIGHT,
+                                  origin=(x0 - pad, y0 - pad))
+    except CameraError as exc:
+        raise ConfigError(f"--camera-fit: {exc}") from None
+    size = marker_size_for(cam, CAMERA_MARKER_HEIGHT)
+    px = size * cam.fx / (cam.mount_height - CAMERA_MARKER_HEIGHT)
+    if px < CAMERA_MIN_MARKER_PX:
+        raise ConfigError(f"--camera-fit: a camera that sees the whole {what} of scenario {args.scenario} hangs "
+                          f"{cam.mount_height:.1f} m up, where a {size:g} m marker is {px:.0f} px wide (the localiser "
+                          f"needs ≥ {CAMERA_MIN_MARKER_PX} px)")
+    return cam, size
+
+
+def check_camera_view(args, spec) -> None:
+    """Camera feedback needs the robot's marker in view wherever the scenario may take it (`camera_area`),
+    inside the image with a margin. Otherwise the run would lose the camera mid-way: refuse it before
+    anything starts."""
+    from services.localiser.calibration import load_calibration
+    from twin.camera import CameraModel, in_view
+
+    if args.camera_fit:
+        cam, args.marker_size = fit_camera(args, spec)
+        args.fitted_camera = cam
     else:
-        ts = np.linspace(0.0, spec.source.duration, 401)
-        pts = np.array([spec.source.sample(t)[0][:2] for t in ts])
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        what = f"path (x {lo[0]:.1f}–{hi[0]:.1f} m, y {lo[1]:.1f}–{hi[1]:.1f} m)"
-    px = cam.project(np.column_stack([pts, np.full(len(pts), CAMERA_MARKER_HEIGHT)]))
-    m = CAMERA_VIEW_MARGIN_PX
-    inside = (np.isfinite(px).all(axis=1) & (px[:, 0] >= m) & (px[:, 0] <= cam.width - 1 - m)
-              & (px[:, 1] >= m) & (px[:, 1] <= cam.height - 1 - m))
-    if not inside.all():
+        try:
+            cam = load_calibration(args.calibration) if args.calibration else CameraModel()
+        except ValueError as exc:
+            raise ConfigError(f"--calibration: {exc}") from None
+    pts, _, what = camera_area(spec)
+    if not in_view(cam, pts, CAMERA_MARKER_HEIGHT, CAMERA_VIEW_MARGIN_PX).all():
         raise ConfigError(f"--feedback camera: the roof camera ({cam.calibration_id}) does not see the whole "
-                          f"{what} of scenario {args.scenario}; use a scenario inside its view (eq28-room, clutter) "
-                          "or --calibration for a camera that covers it")
+                          f"{what} of scenario {args.scenario}; use a scenario inside its view (eq28-room, clutter), "
+                          "--camera-fit, or --calibration for a camera that covers it")
 
 
 def check_args(args: argparse.Namespace):
@@ -261,6 +294,9 @@ def check_args(args: argparse.Namespace):
     if args.load_change is not None:
         args.load_change_at = parse_load_change(args.load_change)
     args.occlude_at = None
+    args.marker_size, args.fitted_camera = None, None
+    if args.camera_fit and args.feedback != "camera":
+        raise ConfigError("--camera-fit needs --feedback camera")
     if args.occlude is not None:
         if args.feedback != "camera":
             raise ConfigError("--occlude needs --feedback camera")
@@ -303,11 +339,12 @@ def services_for(args, spec, out: Path) -> list[tuple[str, list[str]]]:
     lmi = [("gains", [])] if args.gains == "lmi" else []
     sensing: list[tuple[str, list[str]]] = []
     if camera:
-        cam = ["--scenario", args.scenario, "--clock", args.clock] + (["--camera", args.calibration]
-                                                                      if args.calibration else [])
+        marker = ["--marker-size", f"{args.marker_size:g}"] if args.marker_size else []
+        cam = (["--scenario", args.scenario, "--clock", args.clock] + marker
+               + (["--camera", args.calibration] if args.calibration else []))
         if args.occlude_at is not None:
             cam += ["--occlude-from", str(args.occlude_at[0]), "--occlude-for", str(args.occlude_at[1])]
-        loc = ["--clock", args.clock] + (["--calibration", args.calibration] if args.calibration else [])
+        loc = ["--clock", args.clock] + marker + (["--calibration", args.calibration] if args.calibration else [])
         est = ["--clock", args.clock] + ([] if args.odometry else ["--no-odometry"])
         sensing = [("camera", cam), ("localiser", loc), ("estimator", est)]
     if spec.kind == "path":
@@ -327,6 +364,13 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
         label += "-camera"
     out = Path(args.out or f"runs/{Path(label).stem}-{args.gains}-{args.load_kg:g}kg-{args.clock}")
     out.mkdir(parents=True, exist_ok=True)
+    if args.fitted_camera is not None:
+        from services.localiser.calibration import save_calibration
+
+        args.calibration = str(out / "camera.toml")
+        save_calibration(args.fitted_camera, args.calibration,
+                         meta={"source": f"cushion run --camera-fit for {args.scenario}",
+                               "marker_size_m": args.marker_size})
     t_wall0 = time.monotonic()
     failures: list[str] = []
     watch = BusWatch(args.robot)

@@ -41,6 +41,7 @@ frame (`marker_corners_body`).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -54,6 +55,10 @@ from twin.world import DEFAULT_ROBOT_RADIUS, Box, Circle, World
 __all__ = [
     "CameraError",
     "CameraModel",
+    "camera_for_room",
+    "in_view",
+    "marker_size_for",
+    "rect_outline",
     "encode_jpeg",
     "marker_corners_body",
     "FLOOR_GREY",
@@ -349,6 +354,56 @@ def _marker_texture(dictionary: int, marker_id: int) -> np.ndarray:
         raise CameraError(f"marker id {marker_id!r} is not in dictionary {dictionary!r}") from None
     pad = _TEXEL_PER_CELL
     return cv2.copyMakeBorder(m, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=255).astype(np.float32)
+
+
+def in_view(camera: CameraModel, points_xy, z: float, margin_px: float = 10.0) -> np.ndarray:
+    """Boolean mask: which floor points (N, 2) (m) seen at height z (m) land inside the image, margin_px from
+    its edges (a point behind the camera or off the lens model's range is out)."""
+    pts = np.asarray(points_xy, dtype=float).reshape(-1, 2)
+    px = camera.project(np.column_stack([pts, np.full(len(pts), float(z))]))
+    m = float(margin_px)
+    return (np.isfinite(px).all(axis=1) & (px[:, 0] >= m) & (px[:, 0] <= camera.width - 1 - m)
+            & (px[:, 1] >= m) & (px[:, 1] <= camera.height - 1 - m))
+
+
+def rect_outline(x0: float, y0: float, x1: float, y1: float, n: int = 41) -> np.ndarray:
+    """(4n, 2) points along the edges of the rectangle [x0, x1] × [y0, y1] (m)."""
+    s = np.linspace(0.0, 1.0, n)
+    return np.vstack([np.column_stack([x0 + s * (x1 - x0), np.full_like(s, y)]) for y in (y0, y1)]
+                     + [np.column_stack([np.full_like(s, x), y0 + s * (y1 - y0)]) for x in (x0, x1)])
+
+
+def camera_for_room(width: float, height: float, inset: float, marker_height: float = 0.60,
+                    base: CameraModel | None = None, margin_px: float = 10.0,
+                    origin: tuple[float, float] = (0.0, 0.0)) -> CameraModel:
+    """The base camera's lens (default the twin's) mounted over the centre of a width × height room (m,
+    from `origin`), straight down, as low as it can be while every robot pose `inset` (m) clear of the
+    walls keeps its marker (at marker_height, m) in view: the smallest such mount height, to 1 mm."""
+    base = base or CameraModel()
+    if not (width > 0 and height > 0 and 0 <= inset < min(width, height) / 2):
+        raise CameraError(f"room {width!r} × {height!r} m with inset {inset!r} m is not a room")
+    x0, y0 = (float(v) for v in origin)
+    outline = rect_outline(x0 + inset, y0 + inset, x0 + width - inset, y0 + height - inset)
+
+    def at(h: float) -> CameraModel:
+        return dataclasses.replace(base, mount_x=x0 + width / 2, mount_y=y0 + height / 2, mount_height=h, tilt=0.0,
+                                   yaw=0.0, roll=0.0, calibration_id=f"room-{width:g}x{height:g}")
+
+    lo, hi = marker_height + 0.1, marker_height + 100.0
+    if not in_view(at(hi), outline, marker_height, margin_px).all():
+        raise CameraError(f"no mount height shows a {width:g} × {height:g} m room through this lens")
+    while hi - lo > 1e-3:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if in_view(at(mid), outline, marker_height, margin_px).all() else (mid, hi)
+    return at(math.ceil(hi * 1000.0) / 1000.0)  # up to the next mm: still in view
+
+
+def marker_size_for(camera: CameraModel, marker_height: float = 0.60, px: float = 27.0,
+                    lo: float = 0.20, hi: float = 0.45) -> float:
+    """Marker side (m) that spans `px` pixels under the camera's centre at marker_height (the twin's default
+    camera gives its 0.20 m marker 27 px), within [lo, hi] m (the robot's top carries at most ~0.45 m)."""
+    gsd = (camera.mount_height - marker_height) / camera.fx
+    return float(min(hi, max(lo, round(px * gsd, 3))))
 
 
 def normalised_block(camera: CameraModel, u0: int, u1: int, v0: int, v1: int, offs: np.ndarray) -> np.ndarray:

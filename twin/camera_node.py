@@ -70,8 +70,10 @@ class TwinCamera:
     """Grid picking in the callback, render + encode + publish on a worker thread."""
 
     def __init__(self, node, camera, world, seed: int, fps: float, noise: float,
-                 occlude: tuple[float, float] | None = None, quality: int = 90, keep_all: bool = False):
+                 occlude: tuple[float, float] | None = None, quality: int = 90, keep_all: bool = False,
+                 marker_size: float = 0.20):
         self.node, self.camera, self.world = node, camera, world
+        self.marker_size = marker_size
         self.rng = np.random.default_rng(seed)
         self.fps, self.noise, self.quality = fps, noise, quality
         self.occlude = occlude
@@ -110,7 +112,8 @@ class TwinCamera:
             show = not (self.occlude[0] <= rel < self.occlude[0] + self.occlude[1])
         t_start = time.perf_counter()
         try:
-            img = self.camera.render(self.world, (x, y, th), self.rng, noise_std=self.noise, show_marker=show)
+            img = self.camera.render(self.world, (x, y, th), self.rng, noise_std=self.noise, show_marker=show,
+                                     marker_size=self.marker_size)
             data = encode_jpeg(img, self.quality)
         except ValueError as exc:  # CameraError: e.g. a non-finite pose, counted not fatal
             self.node.reject("state/plant", f"cannot render: {exc}")
@@ -138,6 +141,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--camera", metavar="FILE", help="the camera's model: a calibration file (TOML, as the localiser "
                    "reads); default the twin's built-in roof camera (deploy/camera/roof_camera.toml)")
     p.add_argument("--fps", type=float, default=30.0, help="frames per second on the plant's clock (default 30)")
+    p.add_argument("--marker-size", type=float, default=0.20, help="side of the robot's marker (m, default 0.20)")
     p.add_argument("--noise", type=float, default=2.0, help="sensor noise std (grey levels, default 2)")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality 1-100 (default 90)")
     p.add_argument("--occlude-from", type=float, default=None, metavar="T",
@@ -148,6 +152,8 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"--fps must be in (0, 240], got {args.fps:g}")
     if not (0 <= args.noise <= 100):
         raise ConfigError(f"--noise must be in [0, 100] grey levels, got {args.noise:g}")
+    if not (0.02 <= args.marker_size <= 0.6):
+        raise ConfigError(f"--marker-size must be in [0.02, 0.6] m, got {args.marker_size:g}")
     if not (1 <= args.quality <= 100):
         raise ConfigError(f"--quality must be 1-100, got {args.quality}")
     if args.occlude_from is not None and (args.occlude_from < 0 or args.occlude_for <= 0):
@@ -177,7 +183,7 @@ def main(argv: list[str]) -> int:
         # generator so the frames' noise sequence does not depend on it.
         camera.render(world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0))
         cam = TwinCamera(node, camera, world, seed, args.fps, args.noise, occlude, args.quality,
-                         keep_all=args.clock == "sim")
+                         keep_all=args.clock == "sim", marker_size=args.marker_size)
         node.ready()
         stop.wait()
         cam.stop()

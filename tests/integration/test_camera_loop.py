@@ -62,6 +62,8 @@ def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):
     (["--scenario", "eq28-room", "--occlude", "5:1"], "--occlude needs --feedback camera"),
     (["--scenario", "eq28-room", "--feedback", "camera", "--occlude", "5"], "--occlude expects T:D"),
     (["--scenario", "eq28-room", "--feedback", "camera", "--calibration", "/nonexistent.toml"], "--calibration"),
+    (["--scenario", "eq28", "--feedback", "camera", "--camera-fit"], "0.45 m marker is 14 px wide"),
+    (["--scenario", "paper-sim", "--camera-fit"], "--camera-fit needs --feedback camera"),
 ])
 def test_camera_runs_refuse_what_cannot_work(run_args, argv, words):
     from services.errors import ConfigError
@@ -135,3 +137,21 @@ def test_camera_feedback_on_the_wall_clock(run_args):
     assert m["state/estimate"] >= 0.95 * m["state/plant"]
     assert est["rmse_position_m"] < 0.005 and est["max_position_error_m"] < 0.02
     assert s["theta_dot_violations"] == 0 and not s["safety"]["estop_engaged"]
+
+
+def test_paper_sim_through_a_camera_fitted_to_its_room(run_args, tmp_path):
+    """The paper's own fuzzy-planner world (14 x 10 m) seen by the twin's lens mounted higher (--camera-fit):
+    the run reaches the goal through the camera, without collisions or |θ̇| > a, and both the camera and the
+    localiser used the fitted calibration written to the run directory."""
+    from services.localiser.calibration import load_calibration, load_quality
+
+    code, s = run(run_args("--scenario", "paper-sim", "--feedback", "camera", "--camera-fit", "--no-record",
+                           name="fit"))
+    assert code == 0, s["failures"]
+    cam = load_calibration(tmp_path / "fit" / "camera.toml")
+    assert cam.calibration_id == "room-14x10" and 4.0 < cam.mount_height < 5.0
+    assert 0.3 < load_quality(tmp_path / "fit" / "camera.toml")["marker_size_m"] < 0.4
+    nav, est = s["navigation"], s["estimator"]
+    assert s["reached_goal"] and nav["collisions"] == 0 and nav["min_clearance_m"] > 0.1
+    assert s["theta_dot_violations"] == 0 and s["max_abs_theta_dot"] <= A
+    assert est["frames_lost"] == 0 and est["rmse_position_m"] < 0.005

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
@@ -207,3 +208,39 @@ def test_bad_bytes_and_programmer_errors():
         decode_jpeg("text")
     with pytest.raises(LocaliserError, match="marker size"):
         Localiser(CAM, -0.2, H)
+
+
+def test_camera_fitted_to_a_room_sees_it_all_and_no_lower_one_does():
+    from twin.camera import camera_for_room, in_view, marker_size_for, rect_outline
+
+    for w, h in ((8.0, 6.0), (14.0, 10.0), (14.0, 3.0)):
+        cam = camera_for_room(w, h, 0.45)
+        outline = rect_outline(0.45, 0.45, w - 0.45, h - 0.45)
+        assert in_view(cam, outline, 0.6).all()
+        lower = dataclasses.replace(cam, mount_height=cam.mount_height - 0.01)
+        assert not in_view(lower, outline, 0.6).all()
+        assert (cam.mount_x, cam.mount_y, cam.tilt, cam.yaw, cam.roll) == (w / 2, h / 2, 0.0, 0.0, 0.0)
+    # The twin's own camera (3 m) carries the 0.20 m marker; a higher one gets a bigger marker, capped.
+    assert marker_size_for(CameraModel()) == pytest.approx(0.20, abs=0.005)
+    assert marker_size_for(camera_for_room(14.0, 10.0, 0.45)) == pytest.approx(0.335, abs=0.01)
+    assert marker_size_for(camera_for_room(25.0, 25.0, 0.45)) == 0.45
+    with pytest.raises(CameraError):
+        camera_for_room(3.0, 3.0, 2.0)
+
+
+def test_fitted_camera_still_locates_to_a_centimetre():
+    from twin.camera import camera_for_room, marker_size_for
+
+    cam = camera_for_room(14.0, 10.0, 0.45)
+    size = marker_size_for(cam)
+    loc = Localiser(cam, size, H)
+    rng = np.random.default_rng(5)
+    errs = []
+    for _ in range(30):
+        pose = (rng.uniform(0.5, 13.5), rng.uniform(0.5, 9.5), rng.uniform(-math.pi, math.pi))
+        est = loc.locate(cam.render(None, pose, rng, marker_size=size))
+        assert est is not None
+        errs.append((math.hypot(est.x - pose[0], est.y - pose[1]),
+                     abs(math.remainder(est.theta - pose[2], 2 * math.pi))))
+    e = np.array(errs)
+    assert np.median(e[:, 0]) < 0.01 and math.degrees(np.median(e[:, 1])) < 0.5
