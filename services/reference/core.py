@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -117,13 +117,7 @@ def eq28_room(v: float = 0.1) -> PiecewisePath:
     v = 0.1 m/s, from (1.0, 0.8) m, so it spans x 1.0–5.5 m, y 0.8–5.5 m. At the paper's 0.5 m/s
     eq. (28) covers 22.6 × 23.3 m, which no single roof camera over a room sees (the marker would
     be ~6 px wide); the θ steps at the corners, which set |θ̇|, are unchanged."""
-    return PiecewisePath(
-        start=(1.0, 0.8),
-        headings=(math.pi / 4, 0.921, 0.701, 0.806),
-        durations=(24.0, 11.0, 10.0, 20.0),
-        v=v,
-        name="eq28-room",
-    )
+    return replace(eq28(v), start=(1.0, 0.8), name="eq28-room")
 
 
 def eq13_step(v: float = 0.5) -> PiecewisePath:
