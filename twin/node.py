@@ -157,10 +157,12 @@ class TwinNode:
             was_stale = self.report.cmd_stale if self.report else False
             self.report = c.step()
             if self.report.cmd_stale and not was_stale and c.cmd is not None:
-                self.node.event(f"command stale at t={c.t_ns / 1e9:.3f} s: applying zero force")
+                self.node.event(f"command stale at t={c.t_ns / 1e9:.3f} s: applying zero force, holding after "
+                                f"{c.params.hold_after_s:g} s")
             first_stale = -1.0 if c.first_stale_ns is None else (c.first_stale_ns - t_start) / 1e9
             self.node.extra.update(saturated_steps=c.saturated_steps, stale_steps=c.stale_steps,
-                                   lockstep_timeouts=self.lockstep_timeouts, first_stale_t_s=first_stale)
+                                   hold_steps=c.hold_steps, lockstep_timeouts=self.lockstep_timeouts,
+                                   first_stale_t_s=first_stale)
             if self.clock == "wall":
                 t0_wall += period
                 time.sleep(max(0.0, t0_wall - time.monotonic()))

@@ -42,7 +42,17 @@ class TwinParams:
     this often (s, wall), so a monitor can tell a waiting plant from a dead one;
     encoder_noise: std of the reported wheel rim speeds (m/s, white, per
     wheel; 0 = exact), encoder_seed: its generator's seed (drawn in tick order,
-    so a sim run stays repeatable).
+    so a sim run stays repeatable); hold_after_s: DESIGN §6 "zero force, then
+    hold": once the plant has applied zero force (stale command, or an e-stop
+    past its controlled-stop window) for this long (s, run clock; 0 = never),
+    it holds: each wheel brakes against its own rim speed, f = −brake_c · w
+    (N·s/m), clipped to f_max, as shorted motor windings do. Every wheel then
+    only absorbs energy, and since B(θ)B(θ)ᵀ = diag(3/2, 3/2, 3l²) the unclipped
+    brake decays ẋ, ẏ and θ̇ each exponentially (τ = (M+m)/(1.5·brake_c),
+    (I0+m r0²)/(3 l² brake_c)): |θ̇| never grows while the plant holds. The
+    frictionless twin would otherwise coast for ever. Under an e-stop the
+    controlled-stop commands are obeyed only where they brake (per wheel, f·w < 0);
+    a wheel whose command would not brake holds instead.
     """
 
     control_hz: float = float(dynamics.CONTROL_HZ)
@@ -56,6 +66,8 @@ class TwinParams:
     heartbeat_s: float = 0.5
     encoder_noise: float = 0.005
     encoder_seed: int = 0
+    hold_after_s: float = 0.5
+    brake_c: float = 60.0
 
     def validate(self) -> None:
         for name in ("control_hz", "physics_hz", "f_max", "cmd_timeout_s", "lockstep_timeout_s", "heartbeat_s"):
@@ -72,6 +84,10 @@ class TwinParams:
                              f"({self.control_hz})")
         if self.estop_stop_s < 0:
             raise ValueError(f"estop_stop_s must be >= 0, got {self.estop_stop_s}")
+        if not (math.isfinite(self.hold_after_s) and 0 <= self.hold_after_s <= 3600):
+            raise ValueError(f"hold_after_s must be in [0, 3600] s (0 = never hold), got {self.hold_after_s}")
+        if not (math.isfinite(self.brake_c) and self.brake_c > 0):
+            raise ValueError(f"brake_c must be a positive number (N·s/m), got {self.brake_c}")
         if not (math.isfinite(self.encoder_noise) and 0 <= self.encoder_noise <= 1):
             raise ValueError(f"encoder_noise must be in [0, 1] m/s, got {self.encoder_noise}")
 
@@ -104,6 +120,7 @@ class StepReport:
     saturated: bool
     cmd_stale: bool
     estop: bool
+    holding: bool = False
 
 
 @dataclass
@@ -119,6 +136,8 @@ class PlantCore:
     saturated_steps: int = 0
     stale_steps: int = 0
     first_stale_ns: int | None = None
+    zero_since_ns: int | None = None  # start of the current stretch of zero force (stale / e-stop)
+    hold_steps: int = 0
     _plant: PlantParams = field(init=False)
     _encoder_rng: np.random.Generator = field(init=False)
 
@@ -158,24 +177,45 @@ class PlantCore:
 
     def force(self) -> StepReport:
         """The force to apply from now for one period, and why (pure decision)."""
-        zero = np.zeros(3)
         stale = not self.cmd_is_fresh()
         estop = self.estop_since_ns is not None
         if stale:
-            return StepReport(zero, False, True, estop)
+            return self._zero_or_hold(True, estop)
         u = self.cmd.u
         if estop:
             within = (self.t_ns - self.estop_since_ns) <= self.params.estop_stop_s * 1e9
             if not (within and self.cmd.mode == "stop_estop"):
-                return StepReport(zero, False, False, True)
+                return self._zero_or_hold(False, True)
+        self.zero_since_ns = None
         u_sat, saturated = dynamics.saturate(u, self.params.f_max)
-        return StepReport(np.asarray(u_sat, dtype=float), bool(saturated), False, estop)
+        u_sat = np.asarray(u_sat, dtype=float)
+        if estop:
+            # Under an e-stop a wheel may only brake: a force that does not oppose its rim's motion (f·w ≥ 0,
+            # a wheel at rest included) would feed the robot energy, whatever the controller believes (a stop
+            # computed from a wrong estimate), so that wheel holds instead (f = −brake_c·w). The controlled
+            # stop can then only take energy out.
+            w = dynamics.wheel_speeds(float(self.X[2]), self.Xdot, self._plant.l)
+            brake, _ = dynamics.saturate(-self.params.brake_c * w, self.params.f_max)
+            u_sat = np.where(u_sat * w < 0.0, u_sat, np.asarray(brake, dtype=float))
+        return StepReport(u_sat, bool(saturated), False, estop)
+
+    def _zero_or_hold(self, stale: bool, estop: bool) -> StepReport:
+        """No command to obey: zero force, and after hold_after_s the wheel brake (see TwinParams)."""
+        if self.zero_since_ns is None:
+            self.zero_since_ns = self.t_ns
+        p = self.params
+        if p.hold_after_s > 0 and self.t_ns - self.zero_since_ns >= p.hold_after_s * 1e9:
+            w = dynamics.wheel_speeds(float(self.X[2]), self.Xdot, self._plant.l)  # the true rim speeds
+            u, saturated = dynamics.saturate(-p.brake_c * w, p.f_max)
+            return StepReport(np.asarray(u, dtype=float), bool(saturated), stale, estop, holding=True)
+        return StepReport(np.zeros(3), False, stale, estop)
 
     def step(self) -> StepReport:
         """Apply force() over one control period with RK4 at physics rate; advance time."""
         rep = self.force()
         if rep.saturated:
             self.saturated_steps += 1
+        self.hold_steps += rep.holding
         if rep.cmd_stale:
             self.stale_steps += 1
             if self.first_stale_ns is None:

@@ -13,7 +13,7 @@ from services.run import run
 pytestmark = pytest.mark.integration
 
 
-def test_killed_controller_makes_the_twin_zero_the_force_within_100ms(run_args):
+def test_killed_controller_makes_the_twin_zero_the_force_within_100ms_then_hold(run_args):
     seen = {}
 
     def kill_mid_run(stack, watch):
@@ -38,7 +38,15 @@ def test_killed_controller_makes_the_twin_zero_the_force_within_100ms(run_args):
     first_zero = next(st for st in states if st.stamp_ns > last_obeyed and st.cmd_stale)
     assert first_zero.u_applied == (0.0, 0.0, 0.0)
     assert (first_zero.stamp_ns - last_obeyed) / 1e9 <= 0.100
-    assert all(st.u_applied == (0.0, 0.0, 0.0) for st in states if st.stamp_ns >= first_zero.stamp_ns)
+    # Zero force for hold_after_s (0.5 s), then the plant holds: the wheels brake, and the robot comes to rest.
+    t0 = first_zero.stamp_ns
+    early = [(st.stamp_ns - t0, st.u_applied) for st in states
+             if t0 <= st.stamp_ns < t0 + 500_000_000 and st.u_applied != (0.0, 0.0, 0.0)]
+    assert not early, early[:3]
+    assert any(any(st.u_applied) for st in states if st.stamp_ns >= t0 + 500_000_000), "holding: braking"
+    assert max(abs(st.Xdot[2]) for st in states) <= math.pi / 6
+    last = states[-1]
+    assert math.hypot(last.Xdot[0], last.Xdot[1]) < 0.01 and abs(last.Xdot[2]) < 0.01, "held at rest"
 
 
 BAD_PAYLOADS = {

@@ -21,13 +21,36 @@ def test_fresh_command_is_applied_and_time_advances():
 
 
 def test_no_command_is_stale_and_zero_force_keeps_momentum():
-    c = core()
+    c = core(hold_after_s=0.0)  # never hold: the frictionless plant coasts
     for _ in range(200):
         rep = c.step()
         assert rep.cmd_stale and not rep.u_applied.any()
     np.testing.assert_allclose(c.Xdot, [0.5, 0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(c.X, [0.5, 0.0, 0.0], atol=1e-9)  # 1 s at 0.5 m/s
     assert c.stale_steps == 200 and c.first_stale_ns == 0
+
+
+def test_zero_force_then_hold_brakes_every_axis_without_ever_raising_theta_dot():
+    from twin.dynamics import wheel_speeds
+
+    c = PlantCore(TwinParams(hold_after_s=0.5), np.zeros(3), np.array([0.5, -0.3, 0.4]))
+    reps, speeds = [], []
+    for _ in range(int(6.0 * 200)):
+        w = wheel_speeds(float(c.X[2]), c.Xdot, 0.45)
+        reps.append((c.step(), w))
+        speeds.append(c.Xdot.copy())
+    zero = [r for r, _ in reps[:100]]
+    assert all(r.cmd_stale and not r.holding and not r.u_applied.any() for r in zero), "0.5 s of zero force first"
+    held = reps[100:]
+    assert all(r.holding for r, _ in held) and c.hold_steps == len(held)
+    assert all(np.all(r.u_applied * w <= 1e-12) for r, w in held), "every wheel only brakes"
+    thd = np.abs(np.array(speeds)[:, 2])
+    assert np.all(np.diff(thd) <= 1e-12), "|θ̇| never grows"
+    assert np.linalg.norm(c.Xdot[:2]) < 1e-3 and abs(c.Xdot[2]) < 1e-6, "held at rest"
+    # A fresh command ends the hold at once.
+    c.command(c.t_ns, [1.0, 2.0, 3.0])
+    rep = c.step()
+    assert not rep.holding and np.allclose(rep.u_applied, [1.0, 2.0, 3.0])
 
 
 def test_watchdog_zeroes_force_once_the_command_is_older_than_the_deadline():
