@@ -301,9 +301,7 @@ def check_args(args: argparse.Namespace):
         if args.feedback != "camera":
             raise ConfigError("--occlude needs --feedback camera")
         args.occlude_at = parse_occlude(args.occlude)
-    if args.feedback == "camera":
-        check_camera_view(args, resolve(args.scenario))
-    elif not args.odometry:
+    if args.feedback != "camera" and not args.odometry:
         raise ConfigError("--no-odometry needs --feedback camera")
     if not (args.timeout > 0):
         raise ConfigError("--timeout must be positive")
@@ -313,6 +311,8 @@ def check_args(args: argparse.Namespace):
         spec = resolve(args.scenario)
     except UnknownScenario as exc:
         raise ConfigError(str(exc)) from None
+    if args.feedback == "camera":
+        check_camera_view(args, spec)
     return spec, GAIN_PRESETS.get(args.gains)
 
 

@@ -64,6 +64,7 @@ def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):
     (["--scenario", "eq28-room", "--feedback", "camera", "--calibration", "/nonexistent.toml"], "--calibration"),
     (["--scenario", "eq28", "--feedback", "camera", "--camera-fit"], "0.45 m marker is 14 px wide"),
     (["--scenario", "paper-sim", "--camera-fit"], "--camera-fit needs --feedback camera"),
+    (["--scenario", "no-such-room", "--feedback", "camera"], "unknown scenario"),
 ])
 def test_camera_runs_refuse_what_cannot_work(run_args, argv, words):
     from services.errors import ConfigError
