@@ -228,6 +228,7 @@ class Estimator:
         self._x: np.ndarray | None = None
         self._P: np.ndarray | None = None
         self._rejects_in_row = 0
+        self._last_pose_ns: int | None = None
         if X0 is not None:
             if t_ns is None:
                 raise EstimatorInputError("t_ns is required together with X0.")
@@ -240,6 +241,11 @@ class Estimator:
     def ready(self) -> bool:
         """True once the filter holds a state (after `reset` or the first accepted pose)."""
         return self._x is not None
+
+    @property
+    def last_pose_ns(self) -> int | None:
+        """Stamp (ns, as the camera gave it) of the newest pose fused so far, or None."""
+        return self._last_pose_ns
 
     @property
     def t_ns(self) -> int | None:
@@ -301,10 +307,14 @@ class Estimator:
         zv, sd = _vec3(z, "pose z"), _vec3(std, "pose std", positive=True)
         if self._x is None:
             self._initialise_from_pose(s, zv, sd)
-            return True
-        if s > self._t or not self.params.compensate_latency:
-            s = self._t  # a stamp past the last predict is fused now; the naive filter fuses everything now
-        return self._insert(_Event(s, "pose", zv, sd))
+            ok = True
+        else:
+            at = self._t if (s > self._t or not self.params.compensate_latency) else s
+            # (a stamp past the last predict is fused now; the naive filter fuses everything now)
+            ok = self._insert(_Event(at, "pose", zv, sd))
+        if ok:
+            self._last_pose_ns = s if self._last_pose_ns is None else max(self._last_pose_ns, s)
+        return ok
 
     def update_velocity(self, stamp_ns: int, v_body, std) -> bool:
         """Fuse a wheel-odometry velocity (ẋ_b, ẏ_b, θ̇) in the body frame (m/s, m/s, rad/s) with std, taken at

@@ -90,7 +90,6 @@ class EstimatorNode:
         self.grid = FrameGrid(np_.fps)
         self.expected: deque[int] = deque()  # sim: frame stamps whose outcome has not been taken
         self.camera_lost = False
-        self.last_pose_ns: int | None = None
         self.last_t: int | None = None
         self.degraded = False
         self.last_lost = ""
@@ -164,7 +163,6 @@ class EstimatorNode:
                 continue
             if ok:
                 self.node.extra["poses_fused"] += 1
-                self.last_pose_ns = m.stamp_ns if self.last_pose_ns is None else max(self.last_pose_ns, m.stamp_ns)
             else:
                 self.node.extra["poses_rejected"] += 1
 
@@ -192,7 +190,8 @@ class EstimatorNode:
 
     def publish(self, t: int) -> None:
         e = self.est.estimate(max(t, self.est.t_ns))
-        age = (t - self.last_pose_ns) / 1e9 if self.last_pose_ns is not None else 1e6
+        last = self.est.last_pose_ns
+        age = (t - last) / 1e9 if last is not None else 1e6
         age = min(max(age, 0.0), 1e6)
         reasons = []
         if age > self.p.max_pose_age_s:

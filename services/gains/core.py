@@ -575,6 +575,18 @@ class _Point:
     lam: float = 0.0
 
 
+def _run(prob: cp.Problem, solver: str) -> str:
+    """Solve `prob` with `solver` (its options from _SOLVER_OPTS), solver warnings silenced; the status, or
+    "solver_error" when the solver itself fails (the caller then has no point)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            prob.solve(solver=solver, **_SOLVER_OPTS[solver])
+        except cp.error.SolverError:
+            return "solver_error"
+    return prob.status
+
+
 def _containment(corner, x0, W) -> cp.Constraint:
     """[[corner, x0ᵀ], [x0, W]] ⪰ 0, i.e. x0ᵀ W⁻¹ x0 ≤ corner (corner a 1×1 expression)."""
     return cp.bmat([[corner, cp.reshape(x0, (1, 2), order="C")], [cp.reshape(x0, (2, 1), order="C"), W]]) >> 0
@@ -627,13 +639,7 @@ class _SynthesisSDP:
         self.prob = cp.Problem(cp.Minimize(mu), cons)
 
     def solve(self, solver: str) -> _Point:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            try:
-                self.prob.solve(solver=solver, **_SOLVER_OPTS[solver])
-            except cp.error.SolverError:
-                return _Point("solver_error", math.inf)
-        st = self.prob.status
+        st = _run(self.prob, solver)
         if st in _ACCEPT and self.W.value is not None and self.Y.value is not None:
             return _Point(st, float(self.mu.value), (self.W.value.copy(), self.Y.value.copy()), float(self.lam.value))
         return _Point(st, math.inf)
@@ -672,13 +678,7 @@ class _AnalysisSDP:
         self.prob = cp.Problem(cp.Minimize(0 if feasibility else W[1, 1]), cons)
 
     def solve(self, solver: str) -> _Point:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            try:
-                self.prob.solve(solver=solver, **_SOLVER_OPTS[solver])
-            except cp.error.SolverError:
-                return _Point("solver_error", math.inf)
-        st = self.prob.status
+        st = _run(self.prob, solver)
         if st in _ACCEPT and self.W.value is not None:
             return _Point(st, float(self.W.value[1, 1]), (self.W.value.copy(),), float(self.lam.value))
         return _Point(st, math.inf)

@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import skfuzzy as fuzz  # a dev dependency: imported plainly so the oracle test cannot skip
+import skfuzzy  # noqa: F401  a dev dependency: imported plainly so the oracle test cannot skip
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from skfuzzy import control as ctrl
 
 from services.planner import fuzzy_cli
 from services.planner.fuzzy import (
@@ -25,8 +24,8 @@ from services.planner.fuzzy import (
     FuzzyConfigError,
     FuzzyInputError,
     FuzzySystem,
-    Variable,
 )
+from tests.bench.bench_fuzzy import build_skfuzzy, random_inputs
 
 EXAMPLE = (1.1, 2.3, 3.0, 15.0)
 EXAMPLE_A_D = 255.0 / 29.0  # 8.7931 deg, the exact centroid of the paper's worked example
@@ -78,7 +77,7 @@ def test_default_loads_the_package_file_via_importlib_resources():
     path = Path(fuzzy_cli.__file__).with_name("fuzzy_rules.toml")
     assert path.read_text(encoding="utf-8") == FuzzySystem.default_text()
     from_path = FuzzySystem.from_file(path)
-    x = _random_inputs(50, seed=3)
+    x = random_inputs(50, seed=3)
     np.testing.assert_array_equal(from_path.infer_many(x), SYSTEM.infer_many(x))
     assert FuzzySystem.default() is SYSTEM  # loaded once
 
@@ -86,43 +85,17 @@ def test_default_loads_the_package_file_via_importlib_resources():
 # -- (b) agreement with scikit-fuzzy ------------------------------------------------------------
 
 
-def _skfuzzy_universe(var: Variable, n: int = 101) -> np.ndarray:
-    # Every vertex is a sample, so skfuzzy's interpolated input memberships are exact.
-    lo, hi = var.universe
-    verts = [v for t in var.terms.values() for v in (t.left, t.peak, t.right) if lo <= v <= hi]
-    return np.union1d(np.linspace(lo, hi, n), verts)
-
-
-def _skfuzzy_sim(system: FuzzySystem) -> ctrl.ControlSystemSimulation:
-    """The same Mamdani system in scikit-fuzzy (fmin AND, clipping, fmax, centroid), cache off."""
-    ants = {}
-    for var in system.inputs:
-        ant = ctrl.Antecedent(_skfuzzy_universe(var), var.name)
-        for name, tri in var.terms.items():
-            ant[name] = fuzz.trimf(ant.universe, [tri.left, tri.peak, tri.right])
-        ants[var.name] = ant
-    out = ctrl.Consequent(np.array(system.grid), OUTPUT, defuzzify_method="centroid")  # same grid
-    for name, tri in system.output.terms.items():
-        out[name] = fuzz.trimf(out.universe, [tri.left, tri.peak, tri.right])
-    rules = []
-    for rule in system.rules:
-        ante = ants[INPUTS[0]][rule.conditions[0]]
-        for var_name, term in zip(INPUTS[1:], rule.conditions[1:], strict=True):
-            ante = ante & ants[var_name][term]
-        rules.append(ctrl.Rule(ante, out[rule.consequent]))
-    return ctrl.ControlSystemSimulation(ctrl.ControlSystem(rules), cache=False)
-
-
-def _random_inputs(n: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    return rng.uniform([0.0, 0.0, 0.0, -180.0], [5.0, 5.0, 5.0, 180.0], size=(n, 4))
+# The oracle is the benchmark's: the same Mamdani system built in scikit-fuzzy (every triangle vertex a sample,
+# so skfuzzy's interpolated input memberships are exact; fmin AND, clipping, fmax, centroid), here without cache.
+def _skfuzzy_sim(system: FuzzySystem):
+    return build_skfuzzy(system, cache=False)
 
 
 def _oracle_inputs() -> np.ndarray:
     # Random points, plus points on the vertices and clip corners where kinks pile up.
     special = [EXAMPLE, (0, 0, 0, -180), (5, 5, 5, 0), (2.2, 1.4, 2.2, 90), (1.8, 1.8, 1.8, -90),
                (0.3, 4.0, 0.3, 45), (4.0, 0.2, 4.0, 0), (1.4, 2.2, 5, -135), (5, 0, 0, 179.9)]
-    return np.vstack([_random_inputs(400, seed=20261212), np.array(special, dtype=float)])
+    return np.vstack([random_inputs(400, seed=20261212), np.array(special, dtype=float)])
 
 
 @pytest.fixture(scope="module")
@@ -329,7 +302,7 @@ def test_non_finite_input_is_rejected(bad):
 
 
 def test_infer_many_shape_and_chunks():
-    x = _random_inputs(9000, seed=5)  # more than one chunk
+    x = random_inputs(9000, seed=5)  # more than one chunk
     y = SYSTEM.infer_many(x)
     assert y.shape == (9000,)
     np.testing.assert_allclose(y[::500], [SYSTEM.infer(*r) for r in x[::500]], rtol=0, atol=1e-12)
