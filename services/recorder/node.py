@@ -43,10 +43,12 @@ SERVICE = "recorder"
 _STOP = object()
 FLUSH_EVERY_N = 50
 """The service flushes a chunk every 50 messages (McapRecorder's own default is 200): a SIGKILL
-then loses at most 50 messages plus those in flight, so the file holds >= 99 % of what was
-published once 5k messages have passed (2.5 s of a sim run, 12 s of a 200 Hz wall run),
-against 20k with 200. Cost: about 42 instead of 34 bytes a message, no measurable
-throughput change (tests/bench/bench_recorder.py)."""
+then loses at most 50 messages plus those in flight (queued, not yet written), so once the
+writer keeps up the file holds >= 99 % of what was published after 5k messages (2.5 s of a
+sim run, 12 s of a 200 Hz wall run), against 20k with 200. The in-flight part depends on the
+load: a loaded 2-core CI run had 282 queued at 6 kmsg/s (`backlog` in the diagnostics).
+Cost: about 42 instead of 34 bytes a message, no measurable throughput change
+(tests/bench/bench_recorder.py)."""
 
 
 class Recorder:
