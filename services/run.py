@@ -531,6 +531,9 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
         summary["navigation"] = nav
     if args.feedback == "camera":
         summary["estimator"] = estimator_summary(watch, args.occlude, args.odometry)
+        cam = watch.diags.get("camera")
+        summary["camera"] = {k: (int(cam.extra[k]) if k in cam.extra else None) if cam else None
+                             for k in ("frames", "dropped_frames", "occluded_frames")}
     return summary
 
 
@@ -609,6 +612,10 @@ def format_summary(s: dict) -> str:
                      f"{est['max_position_error_m'] * 1e3:.2f}), θ rms {math.degrees(est['rmse_theta_rad']):.3f}° (max "
                      f"{math.degrees(est['max_theta_error_rad']):.3f}°); {_f(est.get('poses_fused'), '.0f')} poses, "
                      f"{_f(est.get('frames_lost'), '.0f')} frames lost, {est['degraded_estimates']} degraded ticks")
+    cam = s.get("camera")
+    if cam and cam.get("frames") is not None:
+        lines.append(f"  camera            {cam['frames']} frames rendered, {cam['dropped_frames']} dropped (late), "
+                     f"{cam['occluded_frames']} with the marker hidden")
     rec = s.get("recording")
     if rec and rec.get("mcap"):
         lines.append(f"  recorded          {sum(rec['messages'].values())} messages to {rec['mcap']}"

@@ -132,8 +132,12 @@ def test_camera_feedback_on_the_wall_clock(run_args):
     code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--clock", "wall", "--duration", "8",
                            "--no-record", name="wall"))
     assert code == 0, s["failures"]
-    m, est = s["messages"], s["estimator"]
-    assert m["sense/camera"] >= 8 * 15, "the camera kept up at least 15 fps"
+    m, est, cam = s["messages"], s["estimator"], s["camera"]
+    # how many frames a loaded machine renders in 8 s is a benchmark (bench_camera_latency), not a test;
+    # here: the camera ran, the bus lost none of its frames, and it never held the twin up
+    print(f"wall clock: {cam['frames'] / 8:.1f} fps rendered, {cam['dropped_frames']} dropped late")
+    assert cam["frames"] >= 8, "the camera ran (at least 1 fps)"
+    assert abs(m["sense/camera"] - cam["frames"]) <= 1, "every frame arrived (one may be in flight)"
     assert m["sense/pose"] + m.get("sense/pose_lost", 0) >= 0.8 * m["sense/camera"]  # the rest: dropped when busy
     assert m["state/estimate"] >= 0.95 * m["state/plant"]
     assert est["rmse_position_m"] < 0.005 and est["max_position_error_m"] < 0.02
