@@ -191,6 +191,9 @@ def parser() -> argparse.ArgumentParser:
                         "<run dir>/camera.toml and both the camera and the localiser use it")
     p.add_argument("--no-odometry", dest="odometry", action="store_false",
                    help="camera feedback: the estimator does not fuse the wheel encoders (camera + force model only)")
+    p.add_argument("--estimate-load", action=argparse.BooleanOptionalAction, default=None,
+                   help="camera feedback: the estimator learns the user's load (kg) from the motion it sees (the "
+                        "default); --no-estimate-load trusts the nominal 60 kg")
     p.add_argument("--occlude", metavar="T:D", help="camera feedback: hide the marker for D s from T s (fault test)")
     p.add_argument("--calibration", default=str(DEFAULT_CALIBRATION),
                    help="camera feedback: the localiser's calibration file (default deploy/camera/roof_camera.toml)")
@@ -303,6 +306,8 @@ def check_args(args: argparse.Namespace):
         args.occlude_at = parse_occlude(args.occlude)
     if args.feedback != "camera" and not args.odometry:
         raise ConfigError("--no-odometry needs --feedback camera")
+    if args.feedback != "camera" and args.estimate_load is not None:
+        raise ConfigError("--estimate-load and --no-estimate-load need --feedback camera")
     if not (args.timeout > 0):
         raise ConfigError("--timeout must be positive")
     if args.duration is not None and not (0 < args.duration <= 3600):
@@ -345,7 +350,8 @@ def services_for(args, spec, out: Path) -> list[tuple[str, list[str]]]:
         if args.occlude_at is not None:
             cam += ["--occlude-from", str(args.occlude_at[0]), "--occlude-for", str(args.occlude_at[1])]
         loc = ["--clock", args.clock] + marker + (["--calibration", args.calibration] if args.calibration else [])
-        est = ["--clock", args.clock] + ([] if args.odometry else ["--no-odometry"])
+        est = (["--clock", args.clock] + ([] if args.odometry else ["--no-odometry"])
+               + ([] if estimate_load(args) else ["--no-estimate-load"]))
         sensing = [("camera", cam), ("localiser", loc), ("estimator", est)]
     if spec.kind == "path":
         return [*recorder, *monitor, *lmi, ctl, ("reference", common), *sensing]
@@ -531,10 +537,19 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
         summary["navigation"] = nav
     if args.feedback == "camera":
         summary["estimator"] = estimator_summary(watch, args.occlude, args.odometry)
+        summary["estimator"]["load_estimated"] = estimate_load(args)
         cam = watch.diags.get("camera")
         summary["camera"] = {k: (int(cam.extra[k]) if k in cam.extra else None) if cam else None
                              for k in ("frames", "dropped_frames", "occluded_frames")}
     return summary
+
+
+def estimate_load(args) -> bool:
+    """Whether the estimator learns the load (default yes). Trusting the assumed 60 kg, an empty cushion made
+    the loop unstable through the camera: with the encoders on clutter (|θ̇| 0.524 at 0.98 s), without them on
+    eq28-room too (0.53 within 2 s). The learned load is biased where the motion excites it little (eq28-room at
+    0.1 m/s with the encoders: 20 kg found for 60), which is why it stays inside the estimator."""
+    return True if args.estimate_load is None else bool(args.estimate_load)
 
 
 def estimator_summary(watch: BusWatch, occlude: str | None, odometry: bool = True) -> dict:
@@ -545,7 +560,8 @@ def estimator_summary(watch: BusWatch, occlude: str | None, odometry: bool = Tru
     d = watch.diags.get("estimator")
     if d is not None:
         out.update({k: d.extra.get(k) for k in ("poses_fused", "poses_rejected", "frames_lost", "degraded_episodes",
-                                               "degraded_ticks", "pose_age_max_s", "frame_waits_timed_out")})
+                                               "degraded_ticks", "pose_age_max_s", "frame_waits_timed_out",
+                                               "load_kg", "load_std_kg")})
     if common:
         X = np.array([watch.states[t].X for t in common])
         Xe = np.array([watch.estimates[t].X for t in common])

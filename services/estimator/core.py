@@ -27,6 +27,14 @@ Measurements:
 - `update_velocity`: a wheel-odometry velocity (ẋ_b, ẏ_b, θ̇) in the body frame (m/s, m/s, rad/s) with
   per-axis std; an EKF update through v_world = R(θ) v_body. Buffered and re-run like poses.
 
+Load (`estimate_load`): the user's weight m (kg) is a seventh state, a random walk (`load_psd`, kg²/s) started
+at the nominal `plant.m` with std `load_std0_kg`; it enters the force prediction through
+M0(m) = diag(M+m, M+m, I0+m r0²), and the poses and encoders observe it through the accelerations they see.
+It is kept within [0, `load_max_kg`]. Without it the seventh state is the nominal load with zero variance, and
+the filter is exactly the 6-state one. Why: a computed-torque loop on a model 5x too heavy (an empty cushion
+against 60 kg) has 5x its design gains, and with camera poses only (no encoders) the filter's velocity,
+predicted with the wrong mass, is the one thing between that loop and |θ̇| > a.
+
 Coasting: without poses the covariance grows with the process noise; `estimate` reports `degraded` when the
 position std (square root of the largest eigenvalue of the x-y covariance, m) exceeds `degraded_pos_std_m`
 or the heading std exceeds `degraded_theta_std_rad`, so the monitor can see a degraded source.
@@ -113,6 +121,10 @@ class EstimatorParams:
     max_consecutive_rejects: after this many gated poses in a row the next one re-initialises the pose (a reset).
     degraded_pos_std_m: position std (m) above which the estimate is flagged degraded.
     degraded_theta_std_rad: heading std (rad) above which the estimate is flagged degraded.
+    estimate_load: estimate the load m (kg) as a seventh state (see the module docstring).
+    load_std0_kg: std (kg) of the load's prior, centred on plant.m.
+    load_psd: random-walk PSD of the load (kg²/s): how fast the filter lets it drift.
+    load_max_kg: upper bound (kg) the estimate is clipped to (the lower bound is 0).
     """
 
     plant: PlantParams = field(default_factory=PlantParams)
@@ -124,6 +136,10 @@ class EstimatorParams:
     max_consecutive_rejects: int = 15
     degraded_pos_std_m: float = 0.025
     degraded_theta_std_rad: float = 0.1
+    estimate_load: bool = False
+    load_std0_kg: float = 30.0
+    load_psd: float = 1.0
+    load_max_kg: float = 200.0
 
     def validate(self) -> EstimatorParams:
         """Raise EstimatorParamsError (one sentence) for bad values; return self."""
@@ -141,7 +157,8 @@ class EstimatorParams:
                 or not all(_is_real(v) and math.isfinite(v) and v > 0 for v in value)
             ):
                 raise EstimatorParamsError(f"{name} must be 3 finite numbers > 0, got {value!r}.")
-        for name in ("buffer_s", "degraded_pos_std_m", "degraded_theta_std_rad"):
+        for name in ("buffer_s", "degraded_pos_std_m", "degraded_theta_std_rad", "load_std0_kg", "load_psd",
+                     "load_max_kg"):
             value = getattr(self, name)
             if not (_is_real(value) and math.isfinite(value) and value > 0):
                 raise EstimatorParamsError(f"{name} must be a finite number > 0, got {value!r}.")
@@ -152,19 +169,27 @@ class EstimatorParams:
             raise EstimatorParamsError(f"max_consecutive_rejects must be an int >= 1, got {n!r}.")
         if not isinstance(self.compensate_latency, bool):
             raise EstimatorParamsError(f"compensate_latency must be a bool, got {self.compensate_latency!r}.")
+        if not isinstance(self.estimate_load, bool):
+            raise EstimatorParamsError(f"estimate_load must be a bool, got {self.estimate_load!r}.")
+        if not self.plant.m <= self.load_max_kg:
+            raise EstimatorParamsError(f"load_max_kg ({self.load_max_kg} kg) must be >= the nominal load "
+                                       f"plant.m ({self.plant.m} kg).")
         return self
 
 
 @dataclass(frozen=True)
 class Estimate:
     """What the controller and the monitor read: X (m, m, rad; θ continuous), Ẋ (m/s, m/s, rad/s),
-    std of [x, y, θ, ẋ, ẏ, θ̇] (same units), degraded flag, and the time t_ns it refers to."""
+    std of [x, y, θ, ẋ, ẏ, θ̇] (same units), degraded flag, and the time t_ns it refers to; the load m (kg) and
+    its std (kg): the nominal load and 0 unless the filter estimates it."""
 
     t_ns: int
     X: np.ndarray
     Xdot: np.ndarray
     std: np.ndarray
     degraded: bool
+    load_kg: float = math.nan
+    load_std_kg: float = 0.0
 
     def __iter__(self):  # (X, Xdot, std, degraded) unpacking
         return iter((self.X, self.Xdot, self.std, self.degraded))
@@ -218,7 +243,10 @@ class Estimator:
         self.params = (params or EstimatorParams()).validate()
         self.stats = EstimatorStats()
         self._q = np.array(self.params.accel_psd, dtype=float)
-        self._inv_m = 1.0 / np.diag(self.params.plant.M0())
+        pl = self.params.plant
+        self._M, self._I0, self._r02 = pl.M, pl.I0, pl.r0**2
+        self._load_var0 = self.params.load_std0_kg**2 if self.params.estimate_load else 0.0
+        self._load_q = self.params.load_psd if self.params.estimate_load else 0.0
         self._events: list[_Event] = []
         self._times: list[int] = []
         self._anchor_t: int | None = None
@@ -256,14 +284,15 @@ class Estimator:
         """Set the state at t_ns: X (m, m, rad), Xdot (m/s, m/s, rad/s, default 0), std (6, default 1 cm,
         1°, init_vel_std); clears the buffer."""
         t = _stamp(t_ns, "t_ns")
-        x = np.concatenate([_vec3(X, "X"), _vec3(Xdot if Xdot is not None else np.zeros(3), "Xdot")])
+        x = np.concatenate([_vec3(X, "X"), _vec3(Xdot if Xdot is not None else np.zeros(3), "Xdot"),
+                            [self.params.plant.m]])
         if std is None:
             sd = np.array([0.01, 0.01, math.radians(1.0), *self.params.init_vel_std])
         else:
             sd = np.asarray(std, dtype=float)
             if sd.shape != (6,) or not np.all(np.isfinite(sd)) or not np.all(sd > 0):
                 raise EstimatorInputError(f"std must be 6 finite numbers > 0, got {np.asarray(std).tolist()}.")
-        self._x, self._P, self._t = x, np.diag(sd**2), t
+        self._x, self._P, self._t = x, np.diag(np.append(sd**2, self._load_var0)), t
         self._events.clear()
         self._times.clear()
         self._set_anchor(t, x, self._P)
@@ -344,7 +373,7 @@ class Estimator:
         std = np.sqrt(np.clip(np.diag(P), 0.0, None))
         pos_std = math.sqrt(max(float(np.linalg.eigvalsh(P[:2, :2])[-1]), 0.0))
         degraded = pos_std > self.params.degraded_pos_std_m or std[2] > self.params.degraded_theta_std_rad
-        return Estimate(t, x[:3].copy(), x[3:].copy(), std, bool(degraded))
+        return Estimate(t, x[:3].copy(), x[3:6].copy(), std[:6], bool(degraded), float(x[6]), float(std[6]))
 
     def position_std(self) -> float:
         """Position std (m): square root of the largest eigenvalue of the x-y covariance."""
@@ -353,17 +382,20 @@ class Estimator:
         return math.sqrt(max(float(np.linalg.eigvalsh(self._P[:2, :2])[-1]), 0.0))
 
     # ------------------------------------------------------------------ model
-    def _accel(self, theta: float, kind: str, data: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """(a, ∂a/∂θ) for the input held over a step, a in m/s², m/s², rad/s²."""
+    def _accel(self, theta: float, m: float, kind: str, data: np.ndarray | None):
+        """(a, ∂a/∂θ, ∂a/∂m) for the input held over a step with load m (kg), a in m/s², m/s², rad/s²."""
         if kind == "forces":
             u = data
-            a = (B(theta, self.params.plant.l) @ u) * self._inv_m
+            diag_m = np.array([self._M + m, self._M + m, self._I0 + m * self._r02])  # M0(m), eq. (1)
+            inv_m = 1.0 / diag_m
+            Bu = B(theta, self.params.plant.l) @ u
             phi = theta + np.array([0.0, 2.0 * _PI / 3.0, 4.0 * _PI / 3.0])
             dB = np.array([-np.cos(phi), -np.sin(phi), np.zeros(3)])
-            return a, (dB @ u) * self._inv_m
+            dm = -Bu * np.array([1.0, 1.0, self._r02]) * inv_m**2
+            return Bu * inv_m, (dB @ u) * inv_m, dm
         if kind == "accel":
-            return data, np.zeros(3)
-        return np.zeros(3), np.zeros(3)
+            return data, np.zeros(3), np.zeros(3)
+        return np.zeros(3), np.zeros(3), np.zeros(3)
 
     def _propagate(self, x, P, dt_ns: int, kind: str, data) -> tuple[np.ndarray, np.ndarray]:
         dt = dt_ns * _NS
@@ -371,30 +403,33 @@ class Estimator:
             return x, P
         # Midpoint heading for the force direction: second-order accurate for the rotating body force.
         th_mid = x[2] + 0.5 * dt * x[5]
-        a, da = self._accel(th_mid, kind, data)
-        xn = np.empty(6)
-        xn[:3] = x[:3] + dt * x[3:] + 0.5 * dt * dt * a
-        xn[3:] = x[3:] + dt * a
-        F = np.eye(6)
+        a, da, dm = self._accel(th_mid, x[6], kind, data)
+        xn = np.empty(7)
+        xn[:3] = x[:3] + dt * x[3:6] + 0.5 * dt * dt * a
+        xn[3:6] = x[3:6] + dt * a
+        xn[6] = x[6]
+        F = np.eye(7)
         F[0:3, 3:6] = np.eye(3) * dt
         if kind == "forces":
-            # ∂/∂θ and ∂/∂θ̇ (through th_mid) of the acceleration terms.
+            # ∂/∂θ and ∂/∂θ̇ (through th_mid) of the acceleration terms, and ∂/∂m through M0(m).
             g = np.concatenate([0.5 * dt * dt * da, dt * da])
-            F[:, 2] += g
-            F[:, 5] += g * 0.5 * dt
+            F[:6, 2] += g
+            F[:6, 5] += g * 0.5 * dt
+            F[:6, 6] = np.concatenate([0.5 * dt * dt * dm, dt * dm])
         q = self._q
-        Q = np.zeros((6, 6))
+        Q = np.zeros((7, 7))
         idx = np.arange(3)
         Q[idx, idx] = q * dt**3 / 3.0
         Q[idx, idx + 3] = Q[idx + 3, idx] = q * dt**2 / 2.0
         Q[idx + 3, idx + 3] = q * dt
+        Q[6, 6] = self._load_q * dt
         Pn = F @ P @ F.T + Q
         return xn, 0.5 * (Pn + Pn.T)
 
     def _fuse(self, x, P, ev: _Event, gate: bool) -> tuple[np.ndarray, np.ndarray, bool, float]:
         """Kalman update with a pose or body-velocity event; returns (x, P, accepted, d²)."""
         if ev.kind == "pose":
-            H = np.zeros((3, 6))
+            H = np.zeros((3, 7))
             H[0, 0] = H[1, 1] = H[2, 2] = 1.0
             nu = ev.data - x[:3]
             nu[2] = wrap_angle(nu[2])
@@ -402,7 +437,7 @@ class Estimator:
             c, s = math.cos(x[2]), math.sin(x[2])
             vx, vy = x[3], x[4]
             h = np.array([c * vx + s * vy, -s * vx + c * vy, x[5]])
-            H = np.zeros((3, 6))
+            H = np.zeros((3, 7))
             H[0, 2], H[0, 3], H[0, 4] = -s * vx + c * vy, c, s
             H[1, 2], H[1, 3], H[1, 4] = -c * vx - s * vy, -s, c
             H[2, 5] = 1.0
@@ -418,18 +453,19 @@ class Estimator:
             return x, P, False, d2
         K = np.linalg.solve(S, H @ P).T  # P Hᵀ S⁻¹ (S, P symmetric)
         xn = x + K @ nu
-        IKH = np.eye(6) - K @ H
+        xn[6] = min(max(xn[6], 0.0), self.params.load_max_kg)  # a load is >= 0 and bounded
+        IKH = np.eye(7) - K @ H
         Pn = IKH @ P @ IKH.T + K @ R @ K.T  # Joseph form
         return xn, 0.5 * (Pn + Pn.T), True, d2
 
     def _reinit(self, x, P, ev: _Event) -> tuple[np.ndarray, np.ndarray, bool, float]:
         """Re-initialise the pose from a pose event (the filter is lost): pose = z (θ kept continuous), pose
-        covariance = the camera's, velocity kept with its variance raised to at least init_vel_std²."""
+        covariance = the camera's, velocity kept with its variance raised to at least init_vel_std², load kept."""
         xn = x.copy()
         xn[:2] = ev.data[:2]
         xn[2] = x[2] + wrap_angle(ev.data[2] - x[2])
-        vel_var = np.maximum(np.diag(P)[3:], np.square(self.params.init_vel_std))
-        Pn = np.diag(np.concatenate([ev.std**2, vel_var]))
+        vel_var = np.maximum(np.diag(P)[3:6], np.square(self.params.init_vel_std))
+        Pn = np.diag(np.concatenate([ev.std**2, vel_var, [P[6, 6]]]))
         return xn, Pn, True, math.nan
 
     # ------------------------------------------------------------------ buffer
@@ -504,8 +540,8 @@ class Estimator:
         return ok
 
     def _initialise_from_pose(self, s: int, z: np.ndarray, sd: np.ndarray) -> None:
-        x = np.concatenate([z, np.zeros(3)])
-        P = np.diag(np.concatenate([sd**2, np.square(self.params.init_vel_std)]))
+        x = np.concatenate([z, np.zeros(3), [self.params.plant.m]])
+        P = np.diag(np.concatenate([sd**2, np.square(self.params.init_vel_std), [self._load_var0]]))
         later = [e for e in self._events if e.t_ns > s]
         self._events, self._times = [], []
         self._set_anchor(s, x, P)

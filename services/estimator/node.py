@@ -4,7 +4,9 @@ The filter is `services.estimator.core.Estimator`; this node moves messages. Per
 (`state/plant`, control rate) at tick t it
 
 1. predicts to t with the force the plant applied over the step that ended at t (`u_applied`,
-   through the nominal model of eq. 1);
+   through the model of eq. 1 with the load the filter learns from the motion it sees, starting
+   from `--m-nom` (its value and std go to the diagnostics, `load_kg`, `load_std_kg`), or with
+   `--no-estimate-load` through the nominal load itself);
 2. fuses the wheel encoders (`wheel_speeds`, rim speeds in m/s → body velocity, no heading needed)
    as a body-frame velocity measurement, unless `--no-odometry`;
 3. fuses the camera poses (`sense/pose`, stamped with the frame's time) that are due, with
@@ -40,6 +42,7 @@ twin publishes nothing, so a longer wait would read as a dead plant.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import math
 import queue
@@ -208,6 +211,8 @@ class EstimatorNode:
             else:
                 self.node.event(f"estimate good again at t={t / 1e9:.3f} s", logging.INFO)
         self.node.extra["degraded_ticks"] += degraded
+        if self.est.params.estimate_load:
+            self.node.extra["load_kg"], self.node.extra["load_std_kg"] = e.load_kg, e.load_std_kg
         if age < 1e6:
             self.node.extra["pose_age_max_s"] = max(self.node.extra["pose_age_max_s"], age)
         self.pub.put(StateEstimate(
@@ -241,6 +246,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--no-odometry", dest="odometry", action="store_false", help="do not fuse the wheel encoders")
     p.add_argument("--max-pose-age", type=float, default=0.2, help="degraded when the newest pose is older (s)")
     p.add_argument("--m-nom", type=float, default=60.0, help="load the model assumes (kg, default 60)")
+    p.add_argument("--estimate-load", action=argparse.BooleanOptionalAction, default=True,
+                   help="learn the load (kg) as a filter state, starting from --m-nom (default on); "
+                        "--no-estimate-load trusts --m-nom")
     p.add_argument("--accel-psd", type=float, default=None,
                    help="model-error acceleration PSD per axis ((m/s²)²/Hz, default the core's)")
     p.add_argument("--lockstep-timeout", type=float, default=0.5,
@@ -253,6 +261,7 @@ def main(argv: list[str]) -> int:
             raise ConfigError(f"--{name.replace('_', '-')} must be in ({max(lo, 0):g}, {hi:g}], got {v:g}")
     try:
         kw = {} if args.accel_psd is None else {"accel_psd": (args.accel_psd,) * 3}
+        kw["estimate_load"] = args.estimate_load
         params = EstimatorParams(plant=PlantParams().with_load(args.m_nom), **kw).validate()
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
@@ -263,8 +272,9 @@ def main(argv: list[str]) -> int:
     with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
         est = EstimatorNode(node, params, nparams, args.clock)
         node.ready()
-        log.info("clock %s, camera %g fps, latency %g s, odometry %s, m_nom %.1f kg", args.clock, args.fps,
-                 args.camera_latency, "on" if args.odometry else "off", args.m_nom)
+        log.info("clock %s, camera %g fps, latency %g s, odometry %s, m_nom %.1f kg%s", args.clock, args.fps,
+                 args.camera_latency, "on" if args.odometry else "off", args.m_nom,
+                 " (load estimated)" if args.estimate_load else "")
         est.run(stop)
     return 0
 

@@ -65,6 +65,7 @@ def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):
     (["--scenario", "eq28", "--feedback", "camera", "--camera-fit"], "0.45 m marker is 14 px wide"),
     (["--scenario", "paper-sim", "--camera-fit"], "--camera-fit needs --feedback camera"),
     (["--scenario", "no-such-room", "--feedback", "camera"], "unknown scenario"),
+    (["--scenario", "eq28-room", "--estimate-load"], "--estimate-load and --no-estimate-load need --feedback camera"),
 ])
 def test_camera_runs_refuse_what_cannot_work(run_args, argv, words):
     from services.errors import ConfigError
@@ -72,6 +73,32 @@ def test_camera_runs_refuse_what_cannot_work(run_args, argv, words):
 
     with pytest.raises(ConfigError, match=words.replace("(", r"\(")):
         check_args(run_args(*argv))
+
+
+@pytest.mark.parametrize("scenario, extra, duration", [
+    ("eq28-room", ["--no-odometry"], "8"),  # the camera only: trusting 60 kg, |θ̇| passes a within 2 s
+    ("clutter", [], "3"),  # with the encoders, the fuzzy planner's first turn: trusting 60 kg, 0.524 rad/s at 0.98 s
+], ids=["eq28-room-no-encoders", "clutter"])
+@pytest.mark.parametrize("learn", [True, False], ids=["load-learned", "load-trusted"])
+def test_empty_cushion_through_the_camera(run_args, scenario, extra, duration, learn):
+    """The model assumes 60 kg and the cushion is empty (0 kg): the computed-torque loop has 5x its design
+    gains, and the filter, predicting with the model's mass, lags the robot. Trusting the nominal load the
+    monitor has to stop it (the limit this guards); learning the load (the default) the run tracks safely
+    and the estimate finds the empty cushion."""
+    argv = ["--scenario", scenario, "--feedback", "camera", "--load-kg", "0", "--duration", duration, "--no-record",
+            *extra] + ([] if learn else ["--no-estimate-load"])
+    code, s = run(run_args(*argv, name=f"empty-{scenario}-{learn}"))
+    est = s["estimator"]
+    assert est["load_estimated"] is learn
+    if learn:
+        assert code == 0, s["failures"]
+        assert not s["safety"]["estop_engaged"] and s["theta_dot_violations"] == 0
+        assert s["max_abs_theta_dot"] <= A
+        assert est["load_kg"] < 10.0 and est["load_std_kg"] < 20.0, est
+        assert est["rmse_position_m"] < 0.003
+    else:
+        assert s["safety"]["estop_engaged"], "the fixed-load filter was expected to go unstable here"
+        assert est.get("load_kg") is None
 
 
 def test_killed_localiser_coasts_then_the_monitor_stops_the_robot(run_args):

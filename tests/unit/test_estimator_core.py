@@ -44,8 +44,11 @@ def simulate(
     outlier_at: float | None = None,
     wrap_camera: bool = True,
     seed: int = 1,
+    true_plant: PlantParams = PLANT,
 ):
-    """Run the truth and the estimator; return per-tick logs (t, true X, est X, est std, degraded) and the estimator."""
+    """Run the truth and the estimator; return per-tick logs (t, true X, est X, est std, degraded) and the estimator.
+
+    The forces are computed for the nominal PLANT (as the controller does); the truth moves as `true_plant`."""
     rng = np.random.default_rng(seed)
     X, Xd = np.zeros(3), np.array([0.0, -0.3, spin])
     est = Estimator(params or EstimatorParams())
@@ -54,7 +57,7 @@ def simulate(
     u = _forces(0.0, X, spin)
     n_ms = int(duration_s * 1000)
     for k in range(1, n_ms + 1):
-        X, Xd = integrate(X, Xd, u, 1e-3, 1, PLANT)  # truth over ((k−1) ms, k ms]
+        X, Xd = integrate(X, Xd, u, 1e-3, 1, true_plant)  # truth over ((k−1) ms, k ms]
         t_ns = k * MS
         if k % 33 == 0:  # camera frame taken now
             t_s = k * 1e-3
@@ -120,6 +123,39 @@ def test_latency_compensation_beats_naive_fusion():
     # At 0.3 m/s an 80 ms delay is 24 mm of lag; compensation must cut the error at least 2.5×.
     assert rms_comp < rms_naive / 2.5, (rms_comp, rms_naive)
     assert rms_comp < 0.6 * _rms_cam_pos()
+
+
+def test_load_is_estimated_from_the_motion_the_camera_sees():
+    """The nominal model carries 60 kg, the true cushion is empty (0 kg): with `estimate_load` the filter learns
+    the load from poses alone (no encoders) and its velocity error drops to that of a filter with the right
+    model; without it the load stays 60 kg and the velocity is worse."""
+    empty = PLANT.with_load(0.0)
+    t, true, est, _, _, e = simulate(duration_s=12.0, true_plant=empty, params=EstimatorParams(estimate_load=True))
+    t0, true0, est0, _, _, e0 = simulate(duration_s=12.0, true_plant=empty)
+    tr, truer, estr, _, _, _ = simulate(duration_s=12.0, true_plant=empty,
+                                        params=EstimatorParams(plant=empty))  # the filter given the truth
+
+    def rms_v(t, true, est):
+        m = t >= 6.0
+        return float(np.sqrt(np.mean(np.sum((true[m, 3:5] - est[m, 3:5]) ** 2, axis=1))))
+
+    final = e.estimate()
+    assert abs(final.load_kg - 0.0) < 10.0 and final.load_std_kg < 10.0, (final.load_kg, final.load_std_kg)
+    assert e0.estimate().load_kg == 60.0 and e0.estimate().load_std_kg == 0.0
+    v_est, v_fixed, v_right = rms_v(t, true, est), rms_v(t0, true0, est0), rms_v(tr, truer, estr)
+    assert v_est < 0.7 * v_fixed, (v_est, v_fixed)
+    assert v_est < 1.5 * v_right, (v_est, v_right)
+
+
+def test_load_estimate_stays_within_its_bounds():
+    """A load far outside [0, load_max_kg] is never reported: the estimate is clipped after each update."""
+    heavy = PLANT.with_load(400.0)
+    _, _, _, _, _, e = simulate(duration_s=6.0, true_plant=heavy,
+                                params=EstimatorParams(estimate_load=True, load_max_kg=120.0))
+    assert 0.0 <= e.estimate().load_kg <= 120.0
+    _, _, _, _, _, e = simulate(duration_s=6.0, true_plant=PLANT.with_load(0.0),
+                                params=EstimatorParams(plant=PLANT.with_load(5.0), estimate_load=True))
+    assert 0.0 <= e.estimate().load_kg < 6.0
 
 
 def test_theta_wrap_across_pi():
@@ -263,6 +299,10 @@ def test_bad_inputs_raise_value_error(call):
         {"degraded_pos_std_m": -1.0},
         {"max_consecutive_rejects": 0},
         {"plant": PlantParams(M=-1.0)},
+        {"estimate_load": 1},
+        {"load_std0_kg": 0.0},
+        {"load_psd": math.inf},
+        {"load_max_kg": 50.0},  # below the nominal 60 kg
     ],
 )
 def test_bad_params_raise(kwargs):
