@@ -192,8 +192,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-odometry", dest="odometry", action="store_false",
                    help="camera feedback: the estimator does not fuse the wheel encoders (camera + force model only)")
     p.add_argument("--estimate-load", action=argparse.BooleanOptionalAction, default=None,
-                   help="camera feedback: the estimator learns the user's load (kg) from the motion it sees (the "
-                        "default); --no-estimate-load trusts the nominal 60 kg")
+                   help="camera feedback: the estimator learns the user's load (kg) from the motion it sees "
+                        "(default: on with --no-odometry, off with the encoders)")
     p.add_argument("--occlude", metavar="T:D", help="camera feedback: hide the marker for D s from T s (fault test)")
     p.add_argument("--calibration", default=str(DEFAULT_CALIBRATION),
                    help="camera feedback: the localiser's calibration file (default deploy/camera/roof_camera.toml)")
@@ -351,7 +351,7 @@ def services_for(args, spec, out: Path) -> list[tuple[str, list[str]]]:
             cam += ["--occlude-from", str(args.occlude_at[0]), "--occlude-for", str(args.occlude_at[1])]
         loc = ["--clock", args.clock] + marker + (["--calibration", args.calibration] if args.calibration else [])
         est = (["--clock", args.clock] + ([] if args.odometry else ["--no-odometry"])
-               + ([] if estimate_load(args) else ["--no-estimate-load"]))
+               + (["--estimate-load"] if estimate_load(args) else ["--no-estimate-load"]))
         sensing = [("camera", cam), ("localiser", loc), ("estimator", est)]
     if spec.kind == "path":
         return [*recorder, *monitor, *lmi, ctl, ("reference", common), *sensing]
@@ -545,11 +545,11 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
 
 
 def estimate_load(args) -> bool:
-    """Whether the estimator learns the load (default yes). Trusting the assumed 60 kg, an empty cushion made
-    the loop unstable through the camera: with the encoders on clutter (|θ̇| 0.524 at 0.98 s), without them on
-    eq28-room too (0.53 within 2 s). The learned load is biased where the motion excites it little (eq28-room at
-    0.1 m/s with the encoders: 20 kg found for 60), which is why it stays inside the estimator."""
-    return True if args.estimate_load is None else bool(args.estimate_load)
+    """Whether the estimator learns the load: as asked, else exactly when it has no encoders. Without them the
+    velocity the controller sees is predicted through the model's mass, and an empty cushion against the
+    assumed 60 kg made the loop unstable (eq28-room: |θ̇| 0.53 within 2 s). With them the velocity is
+    measured, and the learned load is biased by the feedback (eq28-room at 60 kg: 0-20 kg found)."""
+    return (not args.odometry) if args.estimate_load is None else bool(args.estimate_load)
 
 
 def estimator_summary(watch: BusWatch, occlude: str | None, odometry: bool = True) -> dict:

@@ -4,11 +4,15 @@ The filter is `services.estimator.core.Estimator`; this node moves messages. Per
 (`state/plant`, control rate) at tick t it
 
 1. predicts to t with the force the plant applied over the step that ended at t (`u_applied`,
-   through the model of eq. 1 with the load the filter learns from the motion it sees, starting
-   from `--m-nom` (its value and std go to the diagnostics, `load_kg`, `load_std_kg`), or with
-   `--no-estimate-load` through the nominal load itself);
+   through the model of eq. 1 with the nominal load `--m-nom`, or with `--estimate-load` with the
+   load the filter learns from the motion it sees; its value and std go to the diagnostics,
+   `load_kg`, `load_std_kg`);
 2. fuses the wheel encoders (`wheel_speeds`, rim speeds in m/s → body velocity, no heading needed)
    as a body-frame velocity measurement, unless `--no-odometry`;
+
+The defaults follow what the encoders give (see ODOMETRY_ACCEL_PSD): with them the model error
+is taken as large and the measured velocity leads; without them the velocity is predicted through
+the model, so the model's load must be right, and the filter learns it (`--estimate-load`).
 3. fuses the camera poses (`sense/pose`, stamped with the frame's time) that are due, with
    latency compensation in the core (the filter re-runs from the frame's time);
 4. publishes `state/estimate` stamped t: X, Ẋ, their std, the age of the newest fused pose and a
@@ -56,6 +60,13 @@ from twin.dynamics import body_velocity_from_wheels
 from .core import Estimator, EstimatorError, EstimatorParams
 
 SERVICE = "estimator"
+ODOMETRY_ACCEL_PSD = 0.02
+"""Model-error PSD ((m/s²)²/Hz per axis) with the encoders, 10x the core's default. With the core's 0.002
+the filter trusts its force model over the encoders, so with the cushion empty (the model assumes 60 kg)
+its velocity lagged the robot by 0.12 rad/s on clutter's first turn and the monitor stopped the run at
+0.98 s; with 0.02 the run is as on the true state (|θ̇| 0.426) and eq28-room's estimate error is unchanged
+(0.171 mm rms). Learning the load instead is biased with the encoders (eq28-room at 60 kg: 0-20 kg found),
+so with them it is off by default."""
 LOST_POLL_S = 0.05
 """Sim, camera lost: how long each due frame is still waited for (wall s). Long enough for a camera that
 fell behind to catch up (the sim then runs at most ~20 frames a second), short enough that a dead one
@@ -246,11 +257,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--no-odometry", dest="odometry", action="store_false", help="do not fuse the wheel encoders")
     p.add_argument("--max-pose-age", type=float, default=0.2, help="degraded when the newest pose is older (s)")
     p.add_argument("--m-nom", type=float, default=60.0, help="load the model assumes (kg, default 60)")
-    p.add_argument("--estimate-load", action=argparse.BooleanOptionalAction, default=True,
-                   help="learn the load (kg) as a filter state, starting from --m-nom (default on); "
-                        "--no-estimate-load trusts --m-nom")
+    p.add_argument("--estimate-load", action=argparse.BooleanOptionalAction, default=None,
+                   help="learn the load (kg) as a filter state, starting from --m-nom (default: on with "
+                        "--no-odometry, off with the encoders)")
     p.add_argument("--accel-psd", type=float, default=None,
-                   help="model-error acceleration PSD per axis ((m/s²)²/Hz, default the core's)")
+                   help=f"model-error acceleration PSD per axis ((m/s²)²/Hz, default {ODOMETRY_ACCEL_PSD:g} "
+                        "with the encoders, the core's 0.002 without)")
     p.add_argument("--lockstep-timeout", type=float, default=0.5,
                    help="sim: wall bound on waiting for a frame's outcome (s)")
     args = p.parse_args(argv)
@@ -260,7 +272,10 @@ def main(argv: list[str]) -> int:
         if not (math.isfinite(v) and lo < v <= hi):
             raise ConfigError(f"--{name.replace('_', '-')} must be in ({max(lo, 0):g}, {hi:g}], got {v:g}")
     try:
-        kw = {} if args.accel_psd is None else {"accel_psd": (args.accel_psd,) * 3}
+        if args.estimate_load is None:
+            args.estimate_load = not args.odometry
+        psd = args.accel_psd if args.accel_psd is not None else (ODOMETRY_ACCEL_PSD if args.odometry else None)
+        kw = {} if psd is None else {"accel_psd": (psd,) * 3}
         kw["estimate_load"] = args.estimate_load
         params = EstimatorParams(plant=PlantParams().with_load(args.m_nom), **kw).validate()
     except ValueError as exc:

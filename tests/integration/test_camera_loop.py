@@ -75,30 +75,40 @@ def test_camera_runs_refuse_what_cannot_work(run_args, argv, words):
         check_args(run_args(*argv))
 
 
-@pytest.mark.parametrize("scenario, extra, duration", [
-    ("eq28-room", ["--no-odometry"], "8"),  # the camera only: trusting 60 kg, |θ̇| passes a within 2 s
-    ("clutter", [], "3"),  # with the encoders, the fuzzy planner's first turn: trusting 60 kg, 0.524 rad/s at 0.98 s
-], ids=["eq28-room-no-encoders", "clutter"])
 @pytest.mark.parametrize("learn", [True, False], ids=["load-learned", "load-trusted"])
-def test_empty_cushion_through_the_camera(run_args, scenario, extra, duration, learn):
-    """The model assumes 60 kg and the cushion is empty (0 kg): the computed-torque loop has 5x its design
-    gains, and the filter, predicting with the model's mass, lags the robot. Trusting the nominal load the
-    monitor has to stop it (the limit this guards); learning the load (the default) the run tracks safely
-    and the estimate finds the empty cushion."""
-    argv = ["--scenario", scenario, "--feedback", "camera", "--load-kg", "0", "--duration", duration, "--no-record",
-            *extra] + ([] if learn else ["--no-estimate-load"])
-    code, s = run(run_args(*argv, name=f"empty-{scenario}-{learn}"))
+def test_empty_cushion_without_encoders(run_args, learn):
+    """The model assumes 60 kg, the cushion is empty (0 kg) and the estimator has only the camera: the
+    computed-torque loop has 5x its design gains, and the filter predicts the velocity through the model's
+    mass. Trusting the nominal load, |θ̇| passes a within 2 s and the monitor has to stop it (the limit this
+    guards); learning the load (the default without encoders) the run tracks safely and finds the empty
+    cushion."""
+    argv = ["--scenario", "eq28-room", "--feedback", "camera", "--no-odometry", "--load-kg", "0", "--duration", "8",
+            "--no-record"] + ([] if learn else ["--no-estimate-load"])
+    code, s = run(run_args(*argv, name=f"empty-{learn}"))
     est = s["estimator"]
     assert est["load_estimated"] is learn
     if learn:
         assert code == 0, s["failures"]
         assert not s["safety"]["estop_engaged"] and s["theta_dot_violations"] == 0
         assert s["max_abs_theta_dot"] <= A
-        assert est["load_kg"] < 10.0 and est["load_std_kg"] < 20.0, est
+        assert est["load_kg"] < 10.0 and est["load_std_kg"] < 10.0, est
         assert est["rmse_position_m"] < 0.003
     else:
         assert s["safety"]["estop_engaged"], "the fixed-load filter was expected to go unstable here"
         assert est.get("load_kg") is None
+
+
+def test_empty_cushion_with_encoders_on_the_first_turn(run_args):
+    """With the encoders the velocity is measured and the load is trusted (60 kg, the cushion empty): the
+    filter must let the encoders lead (ODOMETRY_ACCEL_PSD). With the core's default PSD its velocity lagged
+    the robot on clutter's first turn and the monitor stopped the run at 0.98 s."""
+    code, s = run(run_args("--scenario", "clutter", "--feedback", "camera", "--load-kg", "0", "--duration", "3",
+                           "--no-record", name="empty-enc"))
+    assert code == 0, s["failures"]
+    assert s["estimator"]["load_estimated"] is False
+    assert not s["safety"]["estop_engaged"] and s["theta_dot_violations"] == 0
+    assert s["max_abs_theta_dot"] < 0.45  # the true-state run: 0.430
+    assert s["estimator"]["rmse_theta_dot"] < 0.01
 
 
 def test_killed_localiser_coasts_then_the_monitor_stops_the_robot(run_args):
