@@ -122,7 +122,8 @@ class EstimatorParams:
     degraded_pos_std_m: position std (m) above which the estimate is flagged degraded.
     degraded_theta_std_rad: heading std (rad) above which the estimate is flagged degraded.
     estimate_load: estimate the load m (kg) as a seventh state (see the module docstring).
-    load_std0_kg: std (kg) of the load's prior, centred on plant.m.
+    load_std0_kg: std (kg) of the load's prior, centred on plant.m (60 kg: with 30 kg an empty cushion on
+        clutter, camera only, passed a at 0.16 s, before the load was learned).
     load_psd: random-walk PSD of the load (kg²/s): how fast the filter lets it drift.
     load_max_kg: upper bound (kg) the estimate is clipped to (the lower bound is 0).
     """
@@ -137,7 +138,7 @@ class EstimatorParams:
     degraded_pos_std_m: float = 0.025
     degraded_theta_std_rad: float = 0.1
     estimate_load: bool = False
-    load_std0_kg: float = 30.0
+    load_std0_kg: float = 60.0
     load_psd: float = 1.0
     load_max_kg: float = 200.0
 
