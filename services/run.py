@@ -536,10 +536,9 @@ def summarize(args, spec, gains, watch: BusWatch, wall_s: float, codes, failures
         summary["planner"] = args.planner
         summary["navigation"] = nav
     if args.feedback == "camera":
-        summary["estimator"] = estimator_summary(watch, args.occlude, args.odometry)
-        summary["estimator"]["load_estimated"] = estimate_load(args)
-        cam = watch.diags.get("camera")
-        summary["camera"] = {k: (int(cam.extra[k]) if k in cam.extra else None) if cam else None
+        summary["estimator"] = estimator_summary(watch, args)
+        extra = watch.diags["camera"].extra if "camera" in watch.diags else {}
+        summary["camera"] = {k: int(extra[k]) if k in extra else None
                              for k in ("frames", "dropped_frames", "occluded_frames")}
     return summary
 
@@ -552,11 +551,13 @@ def estimate_load(args) -> bool:
     return (not args.odometry) if args.estimate_load is None else bool(args.estimate_load)
 
 
-def estimator_summary(watch: BusWatch, occlude: str | None, odometry: bool = True) -> dict:
+def estimator_summary(watch: BusWatch, args) -> dict:
     """How well the estimate (what the controller saw) matched the twin's true state, per stamp."""
+    from services.controller.core import wrap_angle
+
     common = sorted(set(watch.states) & set(watch.estimates))
-    out: dict = {"estimates": len(watch.estimates), "paired": len(common), "occlude": occlude,
-                 "odometry": odometry}
+    out: dict = {"estimates": len(watch.estimates), "paired": len(common), "occlude": args.occlude,
+                 "odometry": args.odometry, "load_estimated": estimate_load(args)}
     d = watch.diags.get("estimator")
     if d is not None:
         out.update({k: d.extra.get(k) for k in ("poses_fused", "poses_rejected", "frames_lost", "degraded_episodes",
@@ -568,7 +569,7 @@ def estimator_summary(watch: BusWatch, occlude: str | None, odometry: bool = Tru
         V = np.array([watch.states[t].Xdot for t in common])
         Ve = np.array([watch.estimates[t].Xdot for t in common])
         e = Xe - X
-        e[:, 2] = (e[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        e[:, 2] = wrap_angle(e[:, 2])
         pos = np.hypot(e[:, 0], e[:, 1])
         out.update({
             "rmse_position_m": float(np.sqrt(np.mean(pos**2))),

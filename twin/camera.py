@@ -71,7 +71,8 @@ FLOOR_GREY = 190.0
 OBSTACLE_GREY = 45.0
 OUTSIDE_GREY = 100.0
 ROBOT_GREY = 150.0
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+"""cv2.undistortPoints iteration bounds used wherever pixels are undistorted (camera, localiser, calibration)."""
 _TEXEL_PER_CELL = 16  # marker texture resolution (texels per marker cell)
 
 
@@ -225,7 +226,7 @@ class CameraModel:
     def rays(self, pixels) -> np.ndarray:
         """Unit-free ray directions (N, 3) in the floor frame through distorted pixels (N, 2) (px)."""
         px = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
-        n = cv2.undistortPoints(px, self.K(), self.dist(), criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+        n = cv2.undistortPoints(px, self.K(), self.dist(), criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
         d_cam = np.column_stack([n, np.ones(len(n))])
         return d_cam @ self.rotation_cam_to_floor().T
 
@@ -234,12 +235,7 @@ class CameraModel:
 
         A ray that does not come down to the plane (parallel or pointing up) gives NaN.
         """
-        d = self.rays(pixels)
-        c = self.center()
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = (z - c[2]) / d[:, 2]
-        s = np.where(s > 0, s, np.nan)
-        return c[:2] + s[:, None] * d[:, :2]
+        return ray_plane_points(self.rays(pixels), self.center(), z)
 
     # ------------------------------------------------------------------ rendering
 
@@ -356,6 +352,16 @@ def _marker_texture(dictionary: int, marker_id: int) -> np.ndarray:
     return cv2.copyMakeBorder(m, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=255).astype(np.float32)
 
 
+
+def ray_plane_points(d: np.ndarray, c: np.ndarray, z: float) -> np.ndarray:
+    """(N, 2) floor x, y (m) where rays d (N, 3, floor frame) from the camera centre c (3,) (m) meet the plane
+    at height z (m); a ray that does not come down to it (parallel or pointing up) gives NaN."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (z - c[2]) / d[:, 2]
+    s = np.where(s > 0, s, np.nan)
+    return c[:2] + s[:, None] * d[:, :2]
+
+
 def in_view(camera: CameraModel, points_xy, z: float, margin_px: float = 10.0) -> np.ndarray:
     """Boolean mask: which floor points (N, 2) (m) seen at height z (m) land inside the image, margin_px from
     its edges (a point behind the camera or off the lens model's range is out)."""
@@ -428,7 +434,7 @@ def _normalised_map(camera: CameraModel) -> np.ndarray:
     edge-padded by one pixel on each side."""
     uu, vv = np.meshgrid(np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float))
     px = np.column_stack([uu.ravel(), vv.ravel()]).reshape(-1, 1, 2)
-    n = cv2.undistortPoints(px, camera.K(), camera.dist(), criteria=_UNDISTORT_CRITERIA)
+    n = cv2.undistortPoints(px, camera.K(), camera.dist(), criteria=UNDISTORT_CRITERIA)
     return np.pad(n.reshape(camera.height, camera.width, 2), ((1, 1), (1, 1), (0, 0)), mode="edge")
 
 

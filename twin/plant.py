@@ -194,9 +194,8 @@ class PlantCore:
             # a wheel at rest included) would feed the robot energy, whatever the controller believes (a stop
             # computed from a wrong estimate), so that wheel holds instead (f = −brake_c·w). The controlled
             # stop can then only take energy out.
-            w = dynamics.wheel_speeds(float(self.X[2]), self.Xdot, self._plant.l)
-            brake, _ = dynamics.saturate(-self.params.brake_c * w, self.params.f_max)
-            u_sat = np.where(u_sat * w < 0.0, u_sat, np.asarray(brake, dtype=float))
+            brake, _, w = self._brake()
+            u_sat = np.where(u_sat * w < 0.0, u_sat, brake)
         return StepReport(u_sat, bool(saturated), False, estop)
 
     def _zero_or_hold(self, stale: bool, estop: bool) -> StepReport:
@@ -205,10 +204,15 @@ class PlantCore:
             self.zero_since_ns = self.t_ns
         p = self.params
         if p.hold_after_s > 0 and self.t_ns - self.zero_since_ns >= p.hold_after_s * 1e9:
-            w = dynamics.wheel_speeds(float(self.X[2]), self.Xdot, self._plant.l)  # the true rim speeds
-            u, saturated = dynamics.saturate(-p.brake_c * w, p.f_max)
-            return StepReport(np.asarray(u, dtype=float), bool(saturated), stale, estop, holding=True)
+            u, saturated, _ = self._brake()
+            return StepReport(u, saturated, stale, estop, holding=True)
         return StepReport(np.zeros(3), False, stale, estop)
+
+    def _brake(self) -> tuple[np.ndarray, bool, np.ndarray]:
+        """The hold brake f = −brake_c · w on the true rim speeds w, clipped to f_max: (f N, clipped, w m/s)."""
+        w = dynamics.wheel_speeds(float(self.X[2]), self.Xdot, self._plant.l)
+        u, saturated = dynamics.saturate(-self.params.brake_c * w, self.params.f_max)
+        return np.asarray(u, dtype=float), bool(saturated), w
 
     def step(self) -> StepReport:
         """Apply force() over one control period with RK4 at physics rate; advance time."""

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from services.config import DEPLOY_DIR, REPO_ROOT, _Parser
+from services.controller.core import wrap_angle
 from services.errors import ConfigError
 from services.localiser.calibration import (
     CalibrationError,
@@ -268,8 +269,7 @@ def _demo(args) -> int:
             pose = (rng.uniform(1.0, 7.0), rng.uniform(1.0, 5.0), rng.uniform(-math.pi, math.pi))
             est = loc.locate(true.render(None, pose, rng))
             if est is not None:
-                d = (est.theta - pose[2] + math.pi) % (2 * math.pi) - math.pi
-                errs.append((math.hypot(est.x - pose[0], est.y - pose[1]), abs(d)))
+                errs.append((math.hypot(est.x - pose[0], est.y - pose[1]), abs(wrap_angle(est.theta - pose[2]))))
         e = np.array(errs).reshape(-1, 2)
         if len(e):
             print(f"  localiser with the recovered calibration on {args.frames} frames rendered with the true "

@@ -43,7 +43,7 @@ import numpy as np
 
 from services.localiser.calibration import CalibrationError
 from twin.boards import BoardSpec, FloorLayout
-from twin.camera import CameraError, CameraModel
+from twin.camera import UNDISTORT_CRITERIA, CameraError, CameraModel
 
 __all__ = [
     "CalibrationError",
@@ -61,7 +61,6 @@ __all__ = [
 _CB_FLAGS = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
 _CALIB_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
 _COVERAGE_GRID = 8
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-4)
 
 
@@ -202,7 +201,7 @@ def invertible_fraction(K: np.ndarray, dist: np.ndarray, width: int, height: int
     `cv2.projectPoints` with (K, dist) bring back to within 0.01 px: where the model has a ray per pixel."""
     uu, vv = np.meshgrid(np.linspace(0, width - 1, 33), np.linspace(0, height - 1, 19))
     px = np.column_stack([uu.ravel(), vv.ravel()])
-    n = cv2.undistortPoints(px.reshape(-1, 1, 2), K, dist, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+    n = cv2.undistortPoints(px.reshape(-1, 1, 2), K, dist, criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
     back, _ = cv2.projectPoints(np.column_stack([n, np.ones(len(n))]), np.zeros(3), np.zeros(3), K, dist)
     err = np.linalg.norm(back.reshape(-1, 2) - px, axis=1)
     return float(np.mean(err < 0.01))
@@ -214,7 +213,7 @@ def intrinsics_difference_px(true_K, true_dist, K, dist, pixels) -> np.ndarray:
     models as a whole; fx, cx and the k's trade off against each other, so their raw differences do not."""
     px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
     n = cv2.undistortPoints(px.reshape(-1, 1, 2), np.asarray(true_K, float), np.asarray(true_dist, float),
-                            criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+                            criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
     q, _ = cv2.projectPoints(np.column_stack([n, np.ones(len(n))]), np.zeros(3), np.zeros(3),
                              np.asarray(K, float), np.asarray(dist, float))
     return np.linalg.norm(q.reshape(-1, 2) - px, axis=1)

@@ -53,10 +53,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twin.dynamics import B, PlantParams
+from services.controller.core import wrap_angle  # (−π, π]; re-exported: the estimator's callers use it too
+from twin.dynamics import WHEEL_OFFSETS, B, PlantParams
 
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi
+_ALPHA = np.array(WHEEL_OFFSETS)
 _NS = 1e-9
 #: χ² quantile with 3 degrees of freedom at p = 0.999 (innovation gate).
 CHI2_3DOF_999 = 16.266
@@ -76,12 +76,6 @@ class EstimatorInputError(EstimatorError):
 
 class EstimatorNotReady(RuntimeError):
     """`estimate` asked before the filter was initialised (no pose and no `reset` yet)."""
-
-
-def wrap_angle(a: float) -> float:
-    """Wrap an angle a (rad) to (−π, π]; −π maps to +π."""
-    r = math.remainder(float(a), _TWO_PI)
-    return r + _TWO_PI if r <= -_PI else r
 
 
 def _is_real(v) -> bool:
@@ -390,7 +384,7 @@ class Estimator:
             diag_m = np.array([self._M + m, self._M + m, self._I0 + m * self._r02])  # M0(m), eq. (1)
             inv_m = 1.0 / diag_m
             Bu = B(theta, self.params.plant.l) @ u
-            phi = theta + np.array([0.0, 2.0 * _PI / 3.0, 4.0 * _PI / 3.0])
+            phi = theta + _ALPHA  # the wheels' angles, as in B(θ)
             dB = np.array([-np.cos(phi), -np.sin(phi), np.zeros(3)])
             dm = -Bu * np.array([1.0, 1.0, self._r02]) * inv_m**2
             return Bu * inv_m, (dB @ u) * inv_m, dm

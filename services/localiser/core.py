@@ -43,12 +43,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from twin.camera import CameraModel, marker_corners_body
+from twin.camera import UNDISTORT_CRITERIA, CameraModel, marker_corners_body, ray_plane_points
 
 __all__ = ["LocaliserError", "Localiser", "PoseEstimate", "decode_jpeg", "STATUSES"]
 
 STATUSES = ("located", "not_found", "wrong_id", "partial", "implausible", "undecodable")
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 
 
 class LocaliserError(ValueError):
@@ -58,8 +57,7 @@ class LocaliserError(ValueError):
 @dataclass(frozen=True)
 class PoseEstimate:
     """Floor pose of the marker: x, y (m), theta (rad, in (-π, π]), their standard deviations (m, m, rad),
-    the marker id, the rigid fit's rms residual on the marker plane (m) and the refined corners (4, 2), as
-    distorted image pixels (px)."""
+    the marker id and the rigid fit's rms residual on the marker plane (m)."""
 
     x: float
     y: float
@@ -69,7 +67,6 @@ class PoseEstimate:
     std_theta: float
     marker_id: int
     residual: float
-    corners_px: np.ndarray
 
 
 def decode_jpeg(data) -> np.ndarray | None:
@@ -110,11 +107,15 @@ class Localiser:
         self.edge_margin_px = float(edge_margin_px)
         self.max_residual = float(max_residual) if max_residual is not None else 0.05 * marker_size
         self._K, self._dist = camera.K(), camera.dist()
+        # The camera is fixed: its floor rotation, centre and ground sample distance are built once, not per frame.
+        self._R_cf, self._C = camera.rotation_cam_to_floor(), camera.center()
+        self._gsd = (camera.mount_height - self.marker_height) / camera.fx  # m per px on the marker plane
         self._body = marker_corners_body(self.marker_size)
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(dictionary), params)
-        self._cells = cv2.aruco.getPredefinedDictionary(dictionary).markerSize + 2
+        aruco_dict = cv2.aruco.getPredefinedDictionary(dictionary)
+        self._detector = cv2.aruco.ArucoDetector(aruco_dict, params)
+        self._cells = aruco_dict.markerSize + 2
         self.counts: Counter[str] = Counter({s: 0 for s in STATUSES})
         self.last_status = ""
 
@@ -146,20 +147,18 @@ class Localiser:
         norm = self._refine(gray, px)
         if norm is None:
             norm = cv2.undistortPoints(px.reshape(-1, 1, 2), self._K, self._dist,
-                                       criteria=_UNDISTORT_CRITERIA).reshape(4, 2)
+                                       criteria=UNDISTORT_CRITERIA).reshape(4, 2)
         floor = self._plane_points(norm)
         if not np.all(np.isfinite(floor)):
             return self._fail("implausible")
         x, y, th, res = self._rigid_fit(floor)
         if res > self.max_residual:
             return self._fail("implausible")
-        gsd = (self.camera.mount_height - self.marker_height) / self.camera.fx
-        sigma = max(self.corner_std_px * gsd, res)
+        sigma = max(self.corner_std_px * self._gsd, res)
         self.counts["located"] += 1
         self.last_status = "located"
-        refined_px = self.camera.project(np.column_stack([floor, np.full(4, self.marker_height)]))
         return PoseEstimate(x, y, th, sigma / 2, sigma / 2, sigma / (self.marker_size * math.sqrt(2)),
-                            self.marker_id, res, refined_px)
+                            self.marker_id, res)
 
     # ------------------------------------------------------------------ steps
 
@@ -216,7 +215,7 @@ class Localiser:
             if len(found) < 6:
                 return None
             e = cv2.undistortPoints(np.array(found).reshape(-1, 1, 2), self._K, self._dist,
-                                    criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+                                    criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
             c = e.mean(axis=0)
             _, _, vt = np.linalg.svd(e - c)
             n = vt[1]
@@ -230,12 +229,9 @@ class Localiser:
         return out
 
     def _plane_points(self, norm: np.ndarray) -> np.ndarray:
-        d = np.column_stack([norm, np.ones(len(norm))]) @ self.camera.rotation_cam_to_floor().T
-        c = self.camera.center()
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = (self.marker_height - c[2]) / d[:, 2]
-        s = np.where(s > 0, s, np.nan)
-        return c[:2] + s[:, None] * d[:, :2]
+        """Floor x, y (m) on the marker plane of corners in normalised ideal coordinates (4, 2)."""
+        return ray_plane_points(np.column_stack([norm, np.ones(len(norm))]) @ self._R_cf.T, self._C,
+                                self.marker_height)
 
     def _rigid_fit(self, floor: np.ndarray) -> tuple[float, float, float, float]:
         """(x, y, θ, rms residual) of the rigid 2D fit of the model corners to the floor points (m, rad)."""

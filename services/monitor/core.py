@@ -289,7 +289,6 @@ class MonitorState:
     estimate_degraded_ns: int | None = None  # stamp where the current degraded episode began
     estimate_reason: str = ""
     estimate_episodes: int = 0
-    estimate_pose_age_s: float = 0.0
     next_status_ns: int | None = None
     status_wall_s: float | None = None
     signature: tuple | None = None
@@ -615,7 +614,7 @@ def on_estimate(st: MonitorState, msg: StateEstimate, p: MonitorParams, wall_s: 
         since = (msg.stamp_ns - (st.estimate_degraded_ns or msg.stamp_ns)) / 1e9
         events.append(f"estimate good again at stamp_ns={msg.stamp_ns} after {since:.3f} s degraded")
         st = _evolve(st, estimate_degraded=False, estimate_degraded_ns=None)
-    st = _evolve(st, estimate_reason=_clip(msg.reason), estimate_pose_age_s=msg.pose_age_s)
+    st = _evolve(st, estimate_reason=_clip(msg.reason))
     if not events:
         return st, out
     return _conclude(st, p, events)
