@@ -52,7 +52,6 @@ __all__ = [
 ]
 
 _TEXELS_PER_SQUARE = 64  # board texture resolution
-_PAPER_GREY = 255.0
 _BOARD_BACKGROUND = OUTSIDE_GREY  # what the camera sees around the board
 
 
@@ -212,11 +211,6 @@ def _offsets(supersample: int) -> np.ndarray:
     return (np.arange(ss) + 0.5) / ss - 0.5
 
 
-def _normalised_block(camera: CameraModel, u0: int, u1: int, v0: int, v1: int, offs: np.ndarray) -> np.ndarray:
-    """Ideal normalised coordinates of sub-pixel samples: the renderer's own (`twin.camera.normalised_block`)."""
-    return normalised_block(camera, u0, u1, v0, v1, offs)
-
-
 def _bounds(camera: CameraModel, px: np.ndarray, pad: int = 3) -> tuple[int, int, int, int] | None:
     """Pixel box [u0, u1] × [v0, v1] around projected points (N, 2), clipped to the image; None if empty."""
     px = px[np.all(np.isfinite(px), axis=1)]
@@ -284,7 +278,7 @@ def render_board(camera: CameraModel, board: BoardSpec, pose_R, pose_t, rng: np.
     if box is None:
         return _finish(img, rng, noise_std)
     u0, u1, v0, v1 = box
-    n = _normalised_block(camera, u0, u1, v0, v1, offs)
+    n = normalised_block(camera, u0, u1, v0, v1, offs)
     nx, ny = n[..., 0], n[..., 1]  # the ray through a sample is d = (nx, ny, 1) (camera frame)
     # the board plane R[:, 2] · (p - t) = 0 meets the ray at p = s d, s = (R[:, 2] · t) / (R[:, 2] · d);
     # board coordinates b = Rᵀ (p - t), so b_k = s (R[:, k] · d) - R[:, k] · t

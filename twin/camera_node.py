@@ -28,56 +28,30 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import replace
 
 import numpy as np
 
 from schemas import CameraFrame, PlantState
 from services.bus import LatestMailbox
+from twin.camera import FrameGrid, encode_jpeg
 
 SERVICE = "camera"
-
-
-class FrameGrid:
-    """The camera's frame times on the plant's clock: the first state at or after each grid point
-    t0 + round(k · 1e9 / fps) ns (t0 = the first stamp offered) is a frame; a repeated or older
-    stamp never is."""
-
-    def __init__(self, fps: float):
-        if not (math.isfinite(fps) and fps > 0):
-            raise ValueError(f"fps must be a finite number > 0, got {fps!r}")
-        self.fps = fps
-        self.t0: int | None = None
-        self.k = 0  # index of the next grid point
-        self.last: int | None = None
-
-    def _grid(self, k: int) -> int:
-        return self.t0 + round(k * 1e9 / self.fps)
-
-    def offer(self, t_ns: int) -> bool:
-        """True if the state stamped t_ns (ns) is a frame; advances the grid past it."""
-        if self.t0 is None:
-            self.t0 = t_ns
-        if (self.last is not None and t_ns <= self.last) or t_ns < self._grid(self.k):
-            return False
-        self.last = t_ns
-        while self._grid(self.k) <= t_ns:
-            self.k += 1
-        return True
 
 
 class TwinCamera:
     """Grid picking in the callback, render + encode + publish on a worker thread."""
 
-    def __init__(self, node, camera, world, seed: int, fps: float, noise: float,
+    def __init__(self, node, camera, world, seed: int, noise: float,
                  occlude: tuple[float, float] | None = None, quality: int = 90, keep_all: bool = False,
                  marker_size: float = 0.20):
         self.node, self.camera, self.world = node, camera, world
         self.marker_size = marker_size
         self.rng = np.random.default_rng(seed)
-        self.fps, self.noise, self.quality = fps, noise, quality
+        self.noise, self.quality = noise, quality
         self.occlude = occlude
-        self.grid = FrameGrid(fps)
+        self.grid = FrameGrid(camera.fps)
         self.lock = threading.Lock()
         self.pub = node.publisher("sense/camera")
         node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0)
@@ -101,10 +75,6 @@ class TwinCamera:
 
     def _render(self, st: PlantState) -> None:
         """Worker thread: render at the state's pose, encode, publish."""
-        import time
-
-        from twin.camera import encode_jpeg
-
         x, y, th = st.X
         show = True
         if self.occlude is not None:
@@ -182,7 +152,7 @@ def main(argv: list[str]) -> int:
         # Warm the renderer's caches (undistortion map, floor image: ~1 s) before declaring ready, with its own
         # generator so the frames' noise sequence does not depend on it.
         camera.render(world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0))
-        cam = TwinCamera(node, camera, world, seed, args.fps, args.noise, occlude, args.quality,
+        cam = TwinCamera(node, camera, world, seed, args.noise, occlude, args.quality,
                          keep_all=args.clock == "sim", marker_size=args.marker_size)
         node.ready()
         stop.wait()

@@ -249,9 +249,8 @@ def _demo(args) -> int:
     px = true.project(room)
     px = px[np.all((px >= 0) & (px <= [true.width - 1, true.height - 1]), axis=1)]  # the part in view
     e_room = core.intrinsics_difference_px(true.K(), true.dist(), rec.K(), rec.dist(), px)
-    uu, vv = np.meshgrid(np.linspace(0, true.width - 1, 33), np.linspace(0, true.height - 1, 19))
     e_img = core.intrinsics_difference_px(true.K(), true.dist(), rec.K(), rec.dist(),
-                                          np.column_stack([uu.ravel(), vv.ravel()]))
+                                          core.image_grid(true.width, true.height))
     print(f"  intrinsics as a whole (one ray, its pixel in the recovered model against the true one): over the "
           f"room's floor and robot tops in view max {e_room.max():.3f} px, rms {math.sqrt(np.mean(e_room ** 2)):.3f} "
           f"px; over the whole image max {e_img.max():.3f} px, rms {math.sqrt(np.mean(e_img ** 2)):.3f} px")

@@ -196,15 +196,16 @@ def _coverage(points: list[np.ndarray], width: int, height: int) -> float:
     return len(set(zip(gx.tolist(), gy.tolist(), strict=True))) / _COVERAGE_GRID ** 2
 
 
-def invertible_fraction(K: np.ndarray, dist: np.ndarray, width: int, height: int) -> float:
-    """Fraction of a 33 × 19 pixel grid over the image (borders included) that `cv2.undistortPoints` then
-    `cv2.projectPoints` with (K, dist) bring back to within 0.01 px: where the model has a ray per pixel."""
+def image_grid(width: int, height: int) -> np.ndarray:
+    """A 33 × 19 grid of pixels (N, 2) over the whole image, borders included."""
     uu, vv = np.meshgrid(np.linspace(0, width - 1, 33), np.linspace(0, height - 1, 19))
-    px = np.column_stack([uu.ravel(), vv.ravel()])
-    n = cv2.undistortPoints(px.reshape(-1, 1, 2), K, dist, criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
-    back, _ = cv2.projectPoints(np.column_stack([n, np.ones(len(n))]), np.zeros(3), np.zeros(3), K, dist)
-    err = np.linalg.norm(back.reshape(-1, 2) - px, axis=1)
-    return float(np.mean(err < 0.01))
+    return np.column_stack([uu.ravel(), vv.ravel()])
+
+
+def invertible_fraction(K: np.ndarray, dist: np.ndarray, width: int, height: int) -> float:
+    """Fraction of `image_grid` that `cv2.undistortPoints` then `cv2.projectPoints` with (K, dist) bring back
+    to within 0.01 px: where the model has a ray per pixel."""
+    return float(np.mean(intrinsics_difference_px(K, dist, K, dist, image_grid(width, height)) < 0.01))
 
 
 def intrinsics_difference_px(true_K, true_dist, K, dist, pixels) -> np.ndarray:

@@ -24,7 +24,7 @@ camera, the localiser and this filter.
 Clocks
 ------
 Sim lockstep: the camera renders the first state at or after each grid point
-(`twin.camera_node.FrameGrid`); this node runs the same grid, so it knows which frames exist.
+(`twin.camera.FrameGrid`); this node runs the same grid, so it knows which frames exist.
 A frame taken at t_f is fused at the first tick t ≥ t_f + `--camera-latency` (a modelled
 latency, default 50 ms): before answering that tick the node waits (bounded, `--lockstep-timeout`
 of wall time) for the frame's outcome, a Pose2D or a PoseLost, so the run does not depend on which
@@ -90,7 +90,7 @@ class NodeParams:
 
 class EstimatorNode:
     def __init__(self, node, params: EstimatorParams, np_: NodeParams, clock: str):
-        from twin.camera_node import FrameGrid
+        from twin.camera import FrameGrid
 
         self.node, self.p, self.clock = node, np_, clock
         self.est = Estimator(params)
