@@ -273,7 +273,10 @@ class CameraModel:
             raise CameraError("noise_std and blur must be non-negative, exposure positive and supersample ≥ 1")
         img = _floor_image(self, world).copy()
         radius = world.robot_radius if world is not None else DEFAULT_ROBOT_RADIUS
-        card = marker_size * 8 / 6 if show_marker else 0.0
+        # The card is the marker (markerSize + 2 border cells) plus a one-cell white zone each side, as
+        # _marker_texture draws it: 8/6 of the marker for 4x4 dictionaries, 9/7 for 5x5, ...
+        cells = cv2.aruco.getPredefinedDictionary(dictionary).markerSize + 2
+        card = marker_size * (cells + 2) / cells if show_marker else 0.0
         reach = max(radius, card / math.sqrt(2))
         self._draw_robot(img, (x, y, th), reach, radius, card, marker_height,
                          _marker_texture(dictionary, marker_id) if show_marker else None, int(supersample))

@@ -101,6 +101,17 @@ def test_rendered_marker_sits_at_its_projected_corners():
     np.testing.assert_allclose(corners[0].reshape(4, 2), marker_corners_px(pose), atol=1.0)
 
 
+@pytest.mark.parametrize("dictionary", [cv2.aruco.DICT_4X4_50, cv2.aruco.DICT_5X5_100])
+def test_rendered_marker_has_its_size_for_any_dictionary(dictionary):
+    """The card around the marker is markerSize + 2 cells plus a white cell each side: for a 5x5 dictionary a
+    card sized as for 4x4 drew the marker 3.7 % too large, which the rigid fit shows as a 4.6 mm residual."""
+    loc = Localiser(CAM, 0.2, 0.6, dictionary=dictionary)
+    rng = np.random.default_rng(0)
+    for k in range(5):
+        est = loc.locate(CAM.render(None, (4.0 + 0.1 * k, 3.0, 0.3 * k), rng, dictionary=dictionary, noise_std=0.0))
+        assert est is not None and est.residual < 1e-3, (k, est)
+
+
 def test_camera_rejects_bad_parameters():
     with pytest.raises(CameraError, match="focal lengths must be positive"):
         CameraModel(fx=0)
