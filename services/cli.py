@@ -9,18 +9,18 @@ from __future__ import annotations
 import importlib
 import sys
 
-from .config import service_main
+from services.runtime.config import service_main
 
 #: verb -> (module, one-line help)
 VERBS: dict[str, tuple[str, str]] = {
     "run": ("services.run", "run a scenario on the distributed stack (router + services as processes)"),
-    "router": ("services.router", "run a zenoh router (Python session in router mode)"),
+    "router": ("services.runtime.router", "run a zenoh router (Python session in router mode)"),
     "twin": ("twin.node", "the plant twin service"),
     "controller": ("services.controller.node", "the computed-torque controller service"),
     "reference": ("services.reference.node", "the fixed reference path source"),
     "planner": ("services.planner.node", "the obstacle-avoiding planner service (fuzzy or APF)"),
     "ultrasonics": ("services.ultrasonics.node", "the ultrasonic rangers service (twin ray casts or serial board)"),
-    "sweep": ("services.sweep", "run many scenarios in-process (no zenoh) and tabulate the outcomes"),
+    "sweep": ("services.sim.sweep", "run many scenarios in-process (no zenoh) and tabulate the outcomes"),
     "gains": ("services.gains.cli", "synthesise LMI gains with a checked certificate, or analyse a preset"),
     "gains-node": ("services.gains.node", "the gain manager service (latched gains, re-solved on control/load)"),
     "recorder": ("services.recorder.node", "the recorder service: every message to MCAP (and rerun)"),

@@ -39,18 +39,17 @@ from schemas import (
     relative,
     type_for,
 )
-
-from .bus import Node, build_config, wait_alive
-from .config import _Parser
-from .errors import ConfigError, RunError
-from .launch import Stack
+from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.config import _Parser
+from services.runtime.errors import ConfigError, RunError
+from services.runtime.launch import Stack
 
 A_DEFAULT = math.pi / 6
 CAMERA_MARKER_HEIGHT = 0.60  # m, the marker on top of the robot (localiser and camera defaults)
 CAMERA_MIN_MARKER_PX = 20  # px: the 4x4 ArUco marker's 6 cells need ~3 px each
 CAMERA_VIEW_MARGIN_PX = 10  # px: most of the marker's black square (27 px wide at 3 m) inside the image
 DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "deploy" / "camera" / "roof_camera.toml"
-REST_SPEED = 0.05  # m/s: "at rest" for arrival (twin.metrics.WorldMetrics uses the same default)
+REST_SPEED = 0.05  # m/s: "at rest" for arrival (services.sim.metrics.WorldMetrics uses the same default)
 
 
 @dataclass
@@ -133,8 +132,8 @@ def metrics_from(watch: BusWatch, a: float, scenario=None) -> tuple[dict, dict |
     it, as the controller paired them. A world run is cut at the first arrival, so how long
     the twin ran on before the supervisor stopped it does not change the result.
     """
-    from services.controller.core import RefSample, reference_at
-    from twin.metrics import RunMetrics, WorldMetrics
+    from services.common.reference import RefSample, reference_at
+    from services.sim.metrics import RunMetrics, WorldMetrics
 
     m = RunMetrics(a)
     w = WorldMetrics(scenario.goal, scenario.goal_tolerance, REST_SPEED) if scenario is not None else None
@@ -287,7 +286,7 @@ def check_camera_view(args, spec) -> None:
 
 def check_args(args: argparse.Namespace):
     """Validate arguments before anything starts (ConfigError = one line, exit 2)."""
-    from services.controller.core import GAIN_PRESETS
+    from services.common.gains import GAIN_PRESETS
     from twin.catalog import UnknownScenario, resolve
 
     if args.load_kg is not None and not (math.isfinite(args.load_kg) and 0 <= args.load_kg <= 200):
@@ -553,7 +552,7 @@ def estimate_load(args) -> bool:
 
 def estimator_summary(watch: BusWatch, args) -> dict:
     """How well the estimate (what the controller saw) matched the twin's true state, per stamp."""
-    from services.controller.core import wrap_angle
+    from services.common.reference import wrap_angle
 
     common = sorted(set(watch.states) & set(watch.estimates))
     out: dict = {"estimates": len(watch.estimates), "paired": len(common), "occlude": args.occlude,
@@ -652,7 +651,7 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from .config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)
     sys.exit(0)

@@ -6,7 +6,7 @@ Frames
 Floor frame: x, y on the floor (m, the room's frame of `twin.world`), z up, z = 0 the floor.
 Camera frame (OpenCV): x right in the image, y down, z along the optical axis. With tilt = yaw = 0
 the camera looks straight down, image right is floor +x and image up is floor +y, so the room is
-drawn the way `twin.figures` plots it (not mirrored).
+drawn the way `services.sim.figures` plots it (not mirrored).
 
 `extrinsics()` gives (R, t) with p_cam = R @ p_floor + t. The camera's orientation in the floor
 frame is R_wc = Rz(yaw) @ R0 @ Rx(tilt) @ Ry(roll), where R0 = diag(1, -1, -1) is the straight-down

@@ -34,7 +34,7 @@ from dataclasses import replace
 import numpy as np
 
 from schemas import CameraFrame, PlantState
-from services.bus import LatestMailbox
+from services.runtime.bus import LatestMailbox
 from twin.camera import FrameGrid, encode_jpeg
 
 SERVICE = "camera"
@@ -98,9 +98,9 @@ class TwinCamera:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node
-    from services.config import service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node
+    from services.runtime.config import service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
     from twin.camera import CameraModel
     from twin.catalog import UnknownScenario, resolve
 
@@ -161,6 +161,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

@@ -33,14 +33,14 @@ class ScenarioSpec:
 
 
 def fixed_paths() -> dict[str, Any]:
-    from services.reference.core import PATHS
+    from services.common.paths import PATHS
 
     return PATHS
 
 
 def resolve(name: str) -> ScenarioSpec:
     """Resolve a scenario name; raise UnknownScenario (a ValueError) naming the known ones."""
-    from services.reference.core import initial_state
+    from services.common.paths import initial_state
 
     paths = fixed_paths()
     if name in paths:

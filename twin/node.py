@@ -169,9 +169,9 @@ class TwinNode:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node, wait_alive
-    from services.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node, wait_alive
+    from services.runtime.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
 
     p = service_parser("cushion twin", "The plant twin: eq. (1) with RK4, watchdog, e-stop, saturation.")
     p.add_argument("--scenario", default="eq28", help="scenario name or file (start pose and duration)")
@@ -225,6 +225,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import dynamics
-from .dynamics import PlantParams
+from services.common import model as dynamics
+from services.common.model import PlantParams
 
 
 @dataclass(frozen=True)

@@ -30,9 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.config import DEPLOY_DIR, REPO_ROOT, _Parser
-from services.controller.core import wrap_angle
-from services.errors import ConfigError
+from services.common.reference import wrap_angle
 from services.localiser.calibration import (
     CalibrationError,
     load_floor_layout,
@@ -40,6 +38,8 @@ from services.localiser.calibration import (
     load_quality,
     save_calibration,
 )
+from services.runtime.config import DEPLOY_DIR, REPO_ROOT, _Parser
+from services.runtime.errors import ConfigError
 from twin.boards import BoardSpec
 from twin.camera import CameraError, CameraModel
 
@@ -298,6 +298,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

@@ -20,102 +20,24 @@ from typing import Literal
 
 import numpy as np
 
-from twin.dynamics import WHEEL_OFFSETS, PlantParams
+from services.common.gains import PAPER_SAFE, Gains
+from services.common.model import WHEEL_OFFSETS, PlantParams
+from services.common.reference import RefSample, reference_at, wrap_angle
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 _ALPHA = np.array(WHEEL_OFFSETS)
 
-Mode = Literal["track", "stop_stale_ref", "stop_stale_state", "stop_estop", "idle"]
-MODES: tuple[str, ...] = ("track", "stop_stale_ref", "stop_stale_state", "stop_estop", "idle")
-RefMode = Literal["track", "arrived", "hold", "stop"]
-REF_MODES: tuple[str, ...] = ("track", "arrived", "hold", "stop")
-
-
-def wrap_angle(a):
-    """Wrap angle(s) a (rad) to (−π, π]; −π maps to +π. Scalars give float, arrays give arrays."""
-    if np.ndim(a) == 0:
-        # IEEE remainder is exact and lands in [−π, π]; only −π needs moving.
-        r = math.remainder(float(a), _TWO_PI)
-        return r + _TWO_PI if r <= -_PI else r
-    a = np.asarray(a, dtype=float)
-    w = _PI - np.mod(_PI - a, _TWO_PI)
-    # np.mod can round up to exactly 2π for tiny negative arguments, which would give −π.
-    return np.where(w <= -_PI, w + _TWO_PI, w)
-
 
 def _is_positive_real(v) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) and v > 0
 
-
-def _vec3(name: str, value) -> tuple[float, float, float]:
-    try:
-        t = tuple(float(v) for v in value)
-    except TypeError as exc:
-        raise ValueError(f"{name} must be 3 numbers, got {value!r}.") from exc
-    if len(t) != 3:
-        raise ValueError(f"{name} must have 3 entries (x, y, θ), got {len(t)}.")
-    return t  # type: ignore[return-value]
-
-
-@dataclass(frozen=True)
-class Gains:
-    """Diagonal gains of eq. (6): kp (1/s²) and kd (1/s) per axis (x, y, θ), all < 0."""
-
-    kp: tuple[float, float, float]
-    kd: tuple[float, float, float]
-    source: str = ""
-
-    def validate(self) -> Gains:
-        """Raise ValueError unless kp, kd are 3 finite strictly negative numbers; return self."""
-        for name in ("kp", "kd"):
-            vals = _vec3(name, getattr(self, name))
-            if not all(math.isfinite(v) for v in vals):
-                raise ValueError(f"gain {name} must be finite, got {vals}.")
-            if not all(v < 0 for v in vals):
-                raise ValueError(f"gain {name} must be strictly negative on every axis (eq. 7), got {vals}.")
-        return self
-
-    @cached_property
-    def kp_vec(self) -> np.ndarray:
-        """kp as a read-only numpy 3-vector (the diagonal of Kp)."""
-        v = np.array(self.kp, dtype=float)
-        v.setflags(write=False)
-        return v
-
-    @cached_property
-    def kd_vec(self) -> np.ndarray:
-        """kd as a read-only numpy 3-vector (the diagonal of Kd)."""
-        v = np.array(self.kd, dtype=float)
-        v.setflags(write=False)
-        return v
-
-    @property
-    def Kp(self) -> np.ndarray:
-        """Kp = diag(kp) (1/s²)."""
-        return np.diag(self.kp_vec)
-
-    @property
-    def Kd(self) -> np.ndarray:
-        """Kd = diag(kd) (1/s)."""
-        return np.diag(self.kd_vec)
-
-
-PAPER_SAFE = Gains(
-    kp=(-20.59, -25.34, -4.59),
-    kd=(-5.18, -5.18, -10.02),
-    source="paper Sec. V: 'safe' gains, said to solve LMIs (14), (20) (they cannot, DESIGN 5a)",
-).validate()
-PAPER_UNCONSTRAINED = Gains(
-    kp=(-51.0, -55.0, -21.0),
-    kd=(-16.0, -28.0, -13.0),
-    source="paper Sec. V: 'unconstrained' gains, tuned by hand",
-).validate()
-GAIN_PRESETS: dict[str, Gains] = {"paper-safe": PAPER_SAFE, "paper-unconstrained": PAPER_UNCONSTRAINED}
+Mode = Literal["track", "stop_stale_ref", "stop_stale_state", "stop_estop", "idle"]
+MODES: tuple[str, ...] = ("track", "stop_stale_ref", "stop_stale_state", "stop_estop", "idle")
 
 
 def _generalised_to_wheels(F: np.ndarray, theta: float, l: float) -> np.ndarray:
-    """u = B⁻¹(θ) F with B⁻¹ = Bᵀ diag(2/3, 2/3, 1/(3l²)) (see twin.dynamics.B_inv)."""
+    """u = B⁻¹(θ) F with B⁻¹ = Bᵀ diag(2/3, 2/3, 1/(3l²)) (see services.common.model.B_inv)."""
     phi = theta + _ALPHA
     return (2.0 / 3.0) * (-np.sin(phi) * F[0] + np.cos(phi) * F[1]) + F[2] / (3.0 * l)
 
@@ -261,46 +183,6 @@ class ControllerParams:
     def l(self) -> float:  # noqa: E743 - the paper's name for the wheel distance (m)
         """Wheel distance l (m) of the nominal plant."""
         return self.nominal_plant.l
-
-
-@dataclass(frozen=True, eq=False)
-class RefSample:
-    """One reference sample as the planner/reference source publishes it.
-
-    stamp_ns: time (run clock, ns) the sample is valid at; Xd (m, m, rad), Xd_dot,
-    Xd_ddot its derivatives; next_ns: stamp at which the source promises the next sample
-    (0 = no promise); mode: "track" | "arrived" | "hold" | "stop".
-    """
-
-    stamp_ns: int
-    Xd: np.ndarray
-    Xd_dot: np.ndarray
-    Xd_ddot: np.ndarray
-    next_ns: int = 0
-    mode: str = "track"
-
-    def __post_init__(self) -> None:
-        for name in ("Xd", "Xd_dot", "Xd_ddot"):
-            v = np.array(getattr(self, name), dtype=float).reshape(-1)
-            if v.shape != (3,) or not np.all(np.isfinite(v)):
-                raise ValueError(f"reference {name} must be 3 finite numbers, got {getattr(self, name)!r}.")
-            v.setflags(write=False)
-            object.__setattr__(self, name, v)
-        if self.mode not in REF_MODES:
-            raise ValueError(f"reference mode must be one of {REF_MODES}, got {self.mode!r}.")
-        object.__setattr__(self, "stamp_ns", int(self.stamp_ns))
-        object.__setattr__(self, "next_ns", int(self.next_ns))
-
-
-def reference_at(ref: RefSample, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Evaluate the reference at t_ns by 2nd-order extrapolation from its stamp.
-
-    Δt = (t − stamp) in s; Xd + Ẋd Δt + ½ Ẍd Δt², Ẋd + Ẍd Δt, Ẍd. Exact for the piecewise
-    linear paths between corners; the θ component is not wrapped (e1 wraps it).
-    """
-    dt = (int(t_ns) - ref.stamp_ns) / 1e9
-    Xd = ref.Xd + ref.Xd_dot * dt + 0.5 * ref.Xd_ddot * (dt * dt)
-    return Xd, ref.Xd_dot + ref.Xd_ddot * dt, ref.Xd_ddot.copy()
 
 
 def ref_deadline_ns(ref: RefSample, ref_timeout_s: float) -> int:

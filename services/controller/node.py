@@ -24,6 +24,9 @@ from dataclasses import replace
 import numpy as np
 
 from schemas import EStop, Gains, PlantState, Reference, WheelForces
+from services.common.gains import GAIN_PRESETS
+from services.common.gains import Gains as GainSet
+from services.common.reference import RefSample
 
 from . import core
 
@@ -32,8 +35,8 @@ RESET_SOURCES = ("user", "monitor")
 """EStop sources whose reset the controller obeys (anyone may engage it)."""
 
 
-def ref_sample(msg: Reference) -> core.RefSample:
-    return core.RefSample(msg.stamp_ns, msg.Xd, msg.Xd_dot, msg.Xd_ddot, msg.next_ns, msg.mode)
+def ref_sample(msg: Reference) -> RefSample:
+    return RefSample(msg.stamp_ns, msg.Xd, msg.Xd_dot, msg.Xd_ddot, msg.next_ns, msg.mode)
 
 
 class ControllerNode:
@@ -46,7 +49,7 @@ class ControllerNode:
         self.state = core.ControllerState()
         self.states: queue.Queue[PlantState] = queue.Queue()
         self.cond = threading.Condition()
-        self.ref: core.RefSample | None = None
+        self.ref: RefSample | None = None
         self.ref_lost = False
         self.estop = False
         self.answered: dict[int, WheelForces] = {}
@@ -64,7 +67,7 @@ class ControllerNode:
     def adopt(self, msg: Gains, t_ns: int) -> None:
         """Switch to published gains, blended over blend_s (bumpless); refuse gains that do not validate."""
         try:
-            g = core.Gains(kp=msg.kp, kd=msg.kd, source=msg.source)
+            g = GainSet(kp=msg.kp, kd=msg.kd, source=msg.source)
             self.state = core.switch_gains(self.state, g, t_ns, self.params, self.blend_s)
         except ValueError as exc:
             self.node.reject("control/gains", f"gains refused: {exc}")
@@ -94,7 +97,7 @@ class ControllerNode:
                 self.state = core.reset_estop(self.state)
         self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
 
-    def reference_for(self, t_ns: int) -> core.RefSample | None:
+    def reference_for(self, t_ns: int) -> RefSample | None:
         """Sim lockstep: the reference valid at t_ns, waiting (bounded) for a promised sample."""
         def due() -> bool:
             r = self.ref
@@ -153,12 +156,12 @@ class ControllerNode:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node
-    from services.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node
+    from services.runtime.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
 
     p = service_parser("cushion controller", "Computed-torque controller, eq. (6) of Sun & Yu.")
-    p.add_argument("--gains", help="gain preset (" + ", ".join(core.GAIN_PRESETS) + ") or `lmi`: wait for the "
+    p.add_argument("--gains", help="gain preset (" + ", ".join(GAIN_PRESETS) + ") or `lmi`: wait for the "
                    "gain manager's latched control/gains and follow its updates")
     p.add_argument("--gains-timeout", type=float, default=60.0, help="lmi: bound on waiting for the first gains (s)")
     p.add_argument("--blend", type=float, default=0.5, help="gain switch blend time (s), bumpless transfer")
@@ -170,9 +173,9 @@ def main(argv: list[str]) -> int:
     args = p.parse_args(argv)
     params = load_params(core.ControllerParams, args.params, {"m_nom": args.m_nom})
     if args.gains is not None and args.gains != "lmi":
-        if args.gains not in core.GAIN_PRESETS:
-            raise ConfigError(f"unknown gain preset {args.gains!r} (known: {', '.join(core.GAIN_PRESETS)}, lmi)")
-        params = replace(params, gains=core.GAIN_PRESETS[args.gains])
+        if args.gains not in GAIN_PRESETS:
+            raise ConfigError(f"unknown gain preset {args.gains!r} (known: {', '.join(GAIN_PRESETS)}, lmi)")
+        params = replace(params, gains=GAIN_PRESETS[args.gains])
     if not (0 <= args.blend <= 10):
         raise ConfigError(f"--blend must be in [0, 10] s, got {args.blend:g}")
     if not (args.lockstep_timeout > 0):
@@ -191,7 +194,7 @@ def main(argv: list[str]) -> int:
                 return 1
             g = first[-1]
             try:
-                params = replace(params, gains=core.Gains(kp=g.kp, kd=g.kd, source=g.source).validate())
+                params = replace(params, gains=GainSet(kp=g.kp, kd=g.kd, source=g.source).validate())
             except ValueError as exc:
                 raise ConfigError(f"latched gains refused: {exc}") from None
             ctl.params = params
@@ -207,6 +210,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

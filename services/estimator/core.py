@@ -4,7 +4,7 @@ State s = [x, y, θ, ẋ, ẏ, θ̇] (m, m, rad, m/s, m/s, rad/s) in the world f
 like the plant's, so the controller sees no jump when the robot turns past ±π.
 
 Prediction (`Estimator.predict`), at control rate, one of:
-- ``forces=u`` (N): the nominal plant of eq. (1), Ẍ = M0⁻¹ B(θ) u (twin.dynamics), an EKF linearised in θ
+- ``forces=u`` (N): the nominal plant of eq. (1), Ẍ = M0⁻¹ B(θ) u (services.common.model), an EKF linearised in θ
   (∂Ẍ/∂θ = M0⁻¹ ∂B/∂θ u enters the transition Jacobian);
 - ``accel=a`` (m/s², m/s², rad/s²): a known generalised acceleration in the world frame (linear KF);
 - neither: constant velocity (a = 0).
@@ -53,8 +53,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.controller.core import wrap_angle  # (−π, π]; re-exported: the estimator's callers use it too
-from twin.dynamics import WHEEL_OFFSETS, B, PlantParams
+from services.common.model import WHEEL_OFFSETS, B, PlantParams
+from services.common.reference import wrap_angle  # (−π, π]; re-exported: the estimator's callers use it too
 
 _ALPHA = np.array(WHEEL_OFFSETS)
 _NS = 1e-9

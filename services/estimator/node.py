@@ -55,7 +55,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from schemas import PlantState, Pose2D, PoseLost, StateEstimate
-from twin.dynamics import body_velocity_from_wheels
+from services.common.model import body_velocity_from_wheels
 
 from .core import Estimator, EstimatorError, EstimatorParams
 
@@ -244,10 +244,10 @@ class EstimatorNode:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node
-    from services.config import service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
-    from twin.dynamics import PlantParams
+    from services.common.model import PlantParams
+    from services.runtime.bus import Node
+    from services.runtime.config import service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
 
     p = service_parser("cushion estimator", "Kalman filter: camera poses + wheel odometry -> state/estimate.")
     p.add_argument("--clock", choices=["sim", "wall"], default="sim")
@@ -295,6 +295,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

@@ -20,9 +20,9 @@ import json
 import math
 import sys
 
-from services.config import _Parser
-from services.controller.core import GAIN_PRESETS
-from services.errors import ConfigError
+from services.common.gains import GAIN_PRESETS
+from services.runtime.config import _Parser
+from services.runtime.errors import ConfigError
 
 from . import core
 

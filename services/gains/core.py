@@ -91,8 +91,8 @@ from dataclasses import dataclass, field, replace
 import cvxpy as cp
 import numpy as np
 
-from services.controller.core import GAIN_PRESETS, Gains
-from twin.dynamics import CONTROL_HZ, DEFAULT_F_MAX, PlantParams
+from services.common.gains import GAIN_PRESETS, Gains
+from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PlantParams
 
 #: Safe angular velocity a (rad/s), DESIGN §1.
 SAFE_RATE = math.pi / 6
@@ -1355,7 +1355,7 @@ class RateLimitedPath:
     """A reference in the rate-limited class: heading θ0 → θ1 with |θ̇_d| ≤ a_plan, |θ̈_d| ≤ alpha_plan.
 
     Duck-compatible with services.reference.core.PiecewisePath (`sample(t)`, `duration`,
-    `name`), so twin.batch.simulate and ReferenceSource can run it. The reference holds for
+    `name`), so services.sim.batch.simulate and ReferenceSource can run it. The reference holds for
     t_hold (s); then the heading follows a trapezoidal (for short moves triangular) rate
     profile while, if v > 0, the position moves from `start` along the fixed direction
     `travel` (rad; the robot is holonomic) with the speed ramping 0 → v (m/s) → 0 at acc

@@ -131,9 +131,9 @@ class GainsNode:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node
-    from services.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node
+    from services.runtime.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
 
     p = service_parser("cushion gains-node", "LMI gain manager: latched control/gains, re-solved on control/load.")
     p.add_argument("--load-range", help="LO,HI true loads covered at start (kg), default 0,75")
@@ -163,6 +163,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

@@ -29,7 +29,7 @@ import threading
 import time
 
 from schemas import CameraFrame, Pose2D, PoseLost
-from services.bus import LatestMailbox
+from services.runtime.bus import LatestMailbox
 
 SERVICE = "localiser"
 
@@ -133,9 +133,9 @@ def capture_loop(node, worker: PoseWorker, device: str, fps: float, loop: bool, 
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node
-    from services.config import service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node
+    from services.runtime.config import service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
     from twin.camera import CameraModel
 
     from .core import Localiser
@@ -181,6 +181,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

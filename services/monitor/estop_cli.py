@@ -89,9 +89,9 @@ def _same(a: EStop, b: EStop) -> bool:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node
-    from services.config import service_parser, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node
+    from services.runtime.config import service_parser, zenoh_config
+    from services.runtime.errors import ConfigError
 
     p = service_parser("cushion estop", "Engage (default) or --reset the latched e-stop on safety/estop.")
     p.add_argument("--reset", action="store_true", help="reset the e-stop instead of engaging it")
@@ -158,6 +158,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

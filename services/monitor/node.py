@@ -142,8 +142,8 @@ def _is_warning(text: str) -> bool:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node, build_config
-    from services.config import _Parser, load_params, service_parser, setup_logging, stop_event
+    from services.runtime.bus import Node, build_config
+    from services.runtime.config import _Parser, load_params, service_parser, setup_logging, stop_event
 
     prog, about = "cushion monitor", ("Live safety monitor: |θ̇| ≤ a, collisions, lost or stale critical services; "
                                       "latches safety/estop in enforce mode.")
@@ -193,6 +193,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

@@ -110,9 +110,9 @@ class PlannerNode:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node
-    from services.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node
+    from services.runtime.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
     from twin.catalog import UnknownScenario, resolve
 
     p = service_parser("cushion planner", "Obstacle-avoiding planner (fuzzy, Sec. III; or the APF baseline).")
@@ -185,6 +185,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

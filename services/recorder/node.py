@@ -190,9 +190,9 @@ class Recorder:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node
-    from services.config import service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node
+    from services.runtime.config import service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
 
     p = service_parser("cushion recorder", "Record every message of a robot to MCAP (and optionally rerun).")
     p.add_argument("--mcap", default="run.mcap", help="MCAP file to write (default run.mcap)")
@@ -274,6 +274,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

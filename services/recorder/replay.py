@@ -94,9 +94,9 @@ def replay(node, path: Path, rate: float, stop: threading.Event, rerun=None) -> 
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node, wait_alive
-    from services.config import service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node, wait_alive
+    from services.runtime.config import service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
 
     p = service_parser("cushion replay", "Republish a recorded MCAP file on the bus, paced by its log times.")
     p.add_argument("file", help="MCAP file (finished, or cut off by a killed recorder)")
@@ -161,6 +161,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

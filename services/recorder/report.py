@@ -152,7 +152,7 @@ class Series:
 
 
 def series(rec: Recording) -> Series:
-    from services.controller.core import RefSample, reference_at, wrap_angle
+    from services.common.reference import RefSample, reference_at, wrap_angle
 
     stamps = sorted(rec.states)
     t0 = stamps[0] if stamps else (min(rec.cmds) if rec.cmds else 0)
@@ -488,7 +488,7 @@ def index_md(summary: dict) -> str:
 
 def resolve_input(target: str) -> Path:
     """RUN_DIR (its run.mcap, or its only .mcap) or a FILE.mcap; ConfigError when there is none."""
-    from services.errors import ConfigError
+    from services.runtime.errors import ConfigError
 
     p = Path(target)
     if p.is_dir():
@@ -525,8 +525,8 @@ def report(path: Path, out: Path) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    from services.config import _Parser
-    from services.errors import ConfigError
+    from services.runtime.config import _Parser
+    from services.runtime.errors import ConfigError
 
     p = _Parser(prog="cushion report", description="Paper-style figures and a summary table from a recorded run.")
     p.add_argument("target", help="a run directory (with run.mcap) or an .mcap file")
@@ -550,6 +550,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

@@ -75,7 +75,7 @@ from schemas import (
     ServiceStatus,
     WheelForces,
 )
-from services.controller.core import wrap_angle
+from services.common.reference import wrap_angle
 
 from .mcap_writer import split_key
 

@@ -39,9 +39,9 @@ class ReferenceNode:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node
-    from services.config import service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node
+    from services.runtime.config import service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
     from twin.catalog import UnknownScenario, resolve
 
     p = service_parser("cushion reference", "Fixed reference paths of the paper (eq. 28, eq. 13 first corner).")
@@ -67,6 +67,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

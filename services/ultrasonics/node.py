@@ -89,9 +89,9 @@ def serial_loop(node, port: str, baud: int, stop: threading.Event) -> int:
 
 
 def main(argv: list[str]) -> int:
-    from services.bus import Node
-    from services.config import service_parser, setup_logging, stop_event, zenoh_config
-    from services.errors import ConfigError
+    from services.runtime.bus import Node
+    from services.runtime.config import service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
     from twin.catalog import UnknownScenario, rangers_for, resolve
 
     p = service_parser("cushion ultrasonics", "Ultrasonic rangers: twin ray casts or the robot's serial board.")
@@ -128,6 +128,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from services.config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

@@ -2,7 +2,7 @@
 
 An embedded router and the `camera` (twin.camera_node) and `localiser` (services.localiser.node, `--source topic`)
 services run as separate processes, both with `--clock wall` (one-slot mailboxes: the newest frame wins), as
-`cushion run` and the integration tests start them (`services.launch.Stack`). A pose keeps its frame's stamp,
+`cushion run` and the integration tests start them (`services.runtime.launch.Stack`). A pose keeps its frame's stamp,
 which is the state's. This process is a probe client: a thread publishes `state/plant` at 200 Hz on the wall clock
 (stamps `time.time_ns()`, deadline-paced), the robot going round a circle in the room (heading along the
 tangent), and it subscribes `sense/camera`, `sense/pose` (and `sense/pose_lost` where the schema has it) on raw
@@ -46,8 +46,8 @@ import numpy as np
 import zenoh
 
 from schemas import TOPICS, CameraFrame, PlantState, Pose2D, ServiceStatus, codec
-from services.bus import Node, build_config, wait_alive
-from services.launch import Stack
+from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.launch import Stack
 
 SERVICES = ("camera", "localiser")
 

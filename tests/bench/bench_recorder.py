@@ -84,8 +84,8 @@ def run_once(n: int, rerun: bool, workdir: Path, recorder_args: tuple[str, ...] 
     import zenoh
 
     from schemas import ServiceStatus
-    from services.bus import Node, build_config, wait_alive
-    from services.launch import Stack
+    from services.runtime.bus import Node, build_config, wait_alive
+    from services.runtime.launch import Stack
 
     with Stack(workdir / "logs") as st:
         ep = st.start_router()

@@ -18,7 +18,7 @@ import time
 
 def main(argv: list[str]) -> int:
     from services.run import parser, run
-    from twin.batch import simulate
+    from services.sim.batch import simulate
     from twin.catalog import SETTLE_S
 
     p = argparse.ArgumentParser(prog="bench_run")

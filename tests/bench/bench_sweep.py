@@ -15,7 +15,7 @@ import time
 
 
 def _sweep(scenarios, planners, options, jobs):
-    from services.sweep import run_sweep
+    from services.sim.sweep import run_sweep
 
     t0 = time.perf_counter()
     rows = run_sweep(scenarios, planners, options, jobs)

@@ -6,8 +6,8 @@ import time
 import pytest
 
 from schemas import EStop, Gains, WheelForces
-from services.bus import Node, build_config, wait_alive
-from services.launch import Stack
+from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.launch import Stack
 
 pytestmark = pytest.mark.integration
 

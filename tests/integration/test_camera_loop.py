@@ -8,9 +8,9 @@ import math
 
 import pytest
 
-from services.controller.core import Gains
+from services.common.gains import Gains
 from services.run import run
-from twin.batch import simulate
+from services.sim.batch import simulate
 
 pytestmark = pytest.mark.integration
 
@@ -68,8 +68,8 @@ def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):
     (["--scenario", "eq28-room", "--estimate-load"], "--estimate-load and --no-estimate-load need --feedback camera"),
 ])
 def test_camera_runs_refuse_what_cannot_work(run_args, argv, words):
-    from services.errors import ConfigError
     from services.run import check_args
+    from services.runtime.errors import ConfigError
 
     with pytest.raises(ConfigError, match=words.replace("(", r"\(")):
         check_args(run_args(*argv))

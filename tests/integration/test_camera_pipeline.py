@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from schemas import CameraFrame, PlantState, Pose2D, ServiceStatus
-from services.bus import Node, build_config, wait_alive
-from services.launch import Stack
+from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.launch import Stack
 from twin.camera import CameraModel
 
 pytestmark = pytest.mark.integration

@@ -5,6 +5,8 @@ import math
 import numpy as np
 import pytest
 
+from services.common.gains import Gains
+from services.common.reference import RefSample, reference_at
 from services.controller import core as ctl
 from services.run import run
 
@@ -38,10 +40,10 @@ def test_load_change_resolves_and_the_controller_adopts_without_a_bump(run_args)
     u = np.array([st.u_applied for st in states])
     k = int(np.searchsorted(t, t_adopt))
     ref = watch.refs[max(r for r in watch.refs if r <= states[k].stamp_ns)]
-    Xd, Xd_dot, _ = ctl.reference_at(ctl.RefSample(ref.stamp_ns, ref.Xd, ref.Xd_dot, ref.Xd_ddot, ref.next_ns),
+    Xd, Xd_dot, _ = reference_at(RefSample(ref.stamp_ns, ref.Xd, ref.Xd_dot, ref.Xd_ddot, ref.next_ns),
                                      states[k].stamp_ns)
     e1, e2 = np.array(states[k].X) - Xd, np.array(states[k].Xdot) - Xd_dot
-    old, new = (ctl.Gains(tuple(g["kp"]), tuple(g["kd"]), g["source"]) for g in published)
+    old, new = (Gains(tuple(g["kp"]), tuple(g["kd"]), g["source"]) for g in published)
     p = ctl.ControllerParams()
     hard = ctl.gain_bump_bound(old, new, e1, e2, p.M0_nom, p.l, 1.0, 1.0)
     assert hard > 0.2, f"the switch came when there was nothing to bump (hard-switch jump {hard:.3f} N)"

@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 import pytest
 
 from schemas import EStop, PlantState, SafetyStatus, ServiceStatus
-from services.bus import Node, build_config, wait_alive
 from services.monitor.core import REASSERT_PREFIX
 from services.run import run
+from services.runtime.bus import Node, build_config, wait_alive
 
 pytestmark = pytest.mark.integration
 
@@ -251,7 +251,7 @@ def test_cushion_estop_without_a_router_says_so_and_exits_1():
 
 
 def test_cushion_estop_with_no_monitor_proves_delivery_through_the_router(tmp_path):
-    from services.launch import Stack
+    from services.runtime.launch import Stack
 
     with Stack(tmp_path / "logs") as stack:
         endpoint = stack.start_router()

@@ -21,10 +21,10 @@ import zenoh
 from mcap.reader import make_reader
 
 from schemas import EStop, PlantState, Ranges, Reference, ServiceStatus, WheelForces, codec
-from services.bus import Node, build_config, wait_alive
-from services.launch import Stack
 from services.recorder.mcap_writer import McapRecorder, is_finished, mcap_counts, read_mcap
 from services.recorder.node import FLUSH_EVERY_N
+from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.launch import Stack
 
 pytestmark = pytest.mark.integration
 

@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from services.run import run
-from twin.batch import simulate
+from services.sim.batch import simulate
 
 pytestmark = pytest.mark.integration
 

@@ -6,8 +6,8 @@ import threading
 import pytest
 
 from schemas import Ranges, ServiceStatus
-from services.bus import Node, build_config, wait_alive
-from services.launch import Stack
+from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.launch import Stack
 from services.ultrasonics.serial_protocol import encode_line
 
 pytestmark = pytest.mark.integration

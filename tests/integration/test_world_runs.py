@@ -43,9 +43,9 @@ def test_distributed_and_in_process_runs_agree(run_args, planner):
     """The same scenario on the bus (5 processes) and in-process on the same cores: same outcome, same path."""
     import numpy as np
 
-    from services.controller.core import Gains
+    from services.common.gains import Gains
+    from services.sim.worldsim import simulate_world
     from twin.scenario import get_scenario
-    from twin.worldsim import simulate_world
 
     seen = {}
     code, s = run(run_args("--scenario", "doorway", "--planner", planner, name=f"dist-{planner}"),

@@ -18,12 +18,12 @@ import math
 import numpy as np
 import pytest
 
-from services.controller.core import RefSample
-from services.reference.core import PiecewisePath
-from twin.batch import simulate
-from twin.dynamics import DEFAULT_F_MAX
-from twin.figures import gain_table
-from twin.metrics import RunMetrics
+from services.common.model import DEFAULT_F_MAX
+from services.common.paths import PiecewisePath
+from services.common.reference import RefSample
+from services.sim.batch import simulate
+from services.sim.figures import gain_table
+from services.sim.metrics import RunMetrics
 
 A = math.pi / 6
 LOADS = (60.0, 50.0, 0.0, 75.0)

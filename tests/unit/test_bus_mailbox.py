@@ -2,7 +2,7 @@
 
 import threading
 
-from services.bus import LatestMailbox
+from services.runtime.bus import LatestMailbox
 
 
 def test_newest_item_wins_and_replacements_are_reported():

@@ -24,7 +24,6 @@ from services.calibrate.core import (
     perturbed_camera,
 )
 from services.cli import VERBS
-from services.config import DEPLOY_DIR, service_main
 from services.localiser import Localiser
 from services.localiser.calibration import (
     format_calibration,
@@ -34,6 +33,7 @@ from services.localiser.calibration import (
     load_quality,
     save_calibration,
 )
+from services.runtime.config import DEPLOY_DIR, service_main
 from twin.boards import BoardSpec, FloorLayout, FloorMarker, board_poses, render_board, render_floor_markers
 from twin.camera import CameraError, CameraModel, _rot_x, _rot_y, _rot_z, marker_corners_body
 from twin.world import Box, Circle, World

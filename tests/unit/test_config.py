@@ -5,9 +5,9 @@ import sys
 
 import pytest
 
-from services.bus import build_config
-from services.config import DEPLOY_DIR, ConfigError, load_params
 from services.controller.core import ControllerParams
+from services.runtime.bus import build_config
+from services.runtime.config import DEPLOY_DIR, ConfigError, load_params
 from twin.plant import TwinParams
 
 

@@ -9,26 +9,21 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from services.common.gains import GAIN_PRESETS, PAPER_SAFE, PAPER_UNCONSTRAINED, Gains
+from services.common.model import B, PlantParams, accel, integrate
+from services.common.reference import RefSample, reference_at, wrap_angle
 from services.controller.core import (
-    GAIN_PRESETS,
-    PAPER_SAFE,
-    PAPER_UNCONSTRAINED,
     ControllerParams,
     ControllerState,
-    Gains,
-    RefSample,
     StopParams,
     computed_torque,
     controlled_stop,
     controlled_stop_accel,
-    reference_at,
     reset_estop,
     stale_state_step,
     state_is_stale,
     step,
-    wrap_angle,
 )
-from twin.dynamics import B, PlantParams, accel, integrate
 
 MS = 1_000_000
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
@@ -325,20 +320,20 @@ def test_gain_switch_is_bumpless_within_the_stated_bound():
     from services.controller import core as c
 
     params = c.ControllerParams()
-    new = c.PAPER_UNCONSTRAINED
-    ref = c.RefSample(0, np.zeros(3), np.array([0.5, 0.0, 0.0]), np.zeros(3), next_ns=10**12)
+    new = PAPER_UNCONSTRAINED
+    ref = RefSample(0, np.zeros(3), np.array([0.5, 0.0, 0.0]), np.zeros(3), next_ns=10**12)
     X, Xdot = np.array([0.05, -0.03, 0.02]), np.array([0.45, 0.02, -0.01])  # a tracking error
     dt_ns, blend_s = 5_000_000, 0.5
     st = c.ControllerState(mode="track")  # already tracking: no resume re-anchoring in the way
     st, u_prev, _ = c.step(st, 0, X, Xdot, ref, False, params)
     st = c.switch_gains(st, new, 0, params, blend_s=blend_s)
-    Xd, Xd_dot, _ = c.reference_at(ref, 0)
+    Xd, Xd_dot, _ = reference_at(ref, 0)
     e1, e2 = X - Xd, Xdot - Xd_dot
     bound = c.gain_bump_bound(params.gains, new, e1, e2, params.M0_nom, params.l, dt_ns / 1e9, blend_s)
     steps = []
     for k in range(1, 150):
         # Hold the state fixed so only the gains change: every force change is the blend's.
-        ref_k = c.RefSample(k * dt_ns, Xd + Xd_dot * k * dt_ns / 1e9, Xd_dot, np.zeros(3), next_ns=10**12)
+        ref_k = RefSample(k * dt_ns, Xd + Xd_dot * k * dt_ns / 1e9, Xd_dot, np.zeros(3), next_ns=10**12)
         X_k = X + Xd_dot * k * dt_ns / 1e9
         st, u, _ = c.step(st, k * dt_ns, X_k, Xdot, ref_k, False, params)
         steps.append(float(np.max(np.abs(u - u_prev))))
@@ -353,11 +348,11 @@ def test_gain_switch_is_bumpless_within_the_stated_bound():
 
 def test_resuming_after_an_estop_reset_re_anchors_instead_of_a_step_response():
     """The reference moved on while the robot stood still: resuming closes the gap within the budgets."""
+    from services.common.model import PlantParams, integrate
     from services.controller import core as c
-    from twin.dynamics import PlantParams, integrate
 
     # Unconstrained gains: without re-anchoring this 0.65 rad gap is the eq13 step, 0.86 rad/s > a.
-    params = c.ControllerParams(gains=c.PAPER_UNCONSTRAINED)
+    params = c.ControllerParams(gains=PAPER_UNCONSTRAINED)
     plant = PlantParams()
     a = math.pi / 6
     dt_ns = 5_000_000
@@ -367,7 +362,7 @@ def test_resuming_after_an_estop_reset_re_anchors_instead_of_a_step_response():
     peak = 0.0
     for k in range(0, 2000):
         t = k * dt_ns
-        ref = c.RefSample(t, np.array([0.4 + 0.5 * t / 1e9, 0.0, 0.65]), np.array([0.5, 0.0, 0.0]), np.zeros(3),
+        ref = RefSample(t, np.array([0.4 + 0.5 * t / 1e9, 0.0, 0.65]), np.array([0.5, 0.0, 0.0]), np.zeros(3),
                           next_ns=t + dt_ns)
         st, u, mode = c.step(st, t, X, Xdot, ref, False, params)
         assert mode == "track"

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from twin.dynamics import (
+from services.common.model import (
     CONTROL_HZ,
     DEFAULT_F_MAX,
     PHYSICS_HZ,

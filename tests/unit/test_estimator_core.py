@@ -1,6 +1,6 @@
 """Estimator core (issue 6 part 3): convergence, latency compensation, θ wrap, coasting, gating, bad inputs.
 
-The truth is twin.dynamics.integrate at 1 kHz with known wheel forces (changed at the 200 Hz control rate);
+The truth is services.common.model.integrate at 1 kHz with known wheel forces (changed at the 200 Hz control rate);
 the camera takes a frame every 33 ms (on the 1 ms grid, so stamps fall between control ticks) with Gaussian
 noise, and each frame reaches the estimator `latency` later, at the next control tick.
 """
@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from services.common.model import B_inv, PlantParams, integrate
 from services.estimator.core import (
     Estimator,
     EstimatorInputError,
@@ -20,7 +21,6 @@ from services.estimator.core import (
     EstimatorParamsError,
     wrap_angle,
 )
-from twin.dynamics import B_inv, PlantParams, integrate
 
 MS = 1_000_000  # ns
 PLANT = PlantParams()

@@ -11,9 +11,9 @@ import math
 import numpy as np
 
 from schemas import PlantState, Pose2D, PoseLost
+from services.common.model import PlantParams, wheel_speeds
 from services.estimator.core import EstimatorParams
 from services.estimator.node import EstimatorNode, NodeParams
-from twin.dynamics import PlantParams, wheel_speeds
 
 MS = 1_000_000
 

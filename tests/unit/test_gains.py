@@ -24,13 +24,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from services.controller.core import GAIN_PRESETS, Gains
-from services.errors import ConfigError
+from services.common.gains import GAIN_PRESETS, Gains
+from services.common.model import B_inv, PlantParams
+from services.common.paths import PiecewisePath
 from services.gains import cli
 from services.gains import core as gc
-from services.reference.core import PiecewisePath
-from twin.batch import simulate
-from twin.dynamics import B_inv, PlantParams
+from services.runtime.errors import ConfigError
+from services.sim.batch import simulate
 
 A = gc.SAFE_RATE
 LOADS = (0.0, 15.0, 37.5, 60.0, 75.0)

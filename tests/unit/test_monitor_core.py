@@ -10,8 +10,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from schemas import EStop, PlantState, Reference, SafetyStatus, StateEstimate, WheelForces, codec
-from services.config import load_params
-from services.errors import ConfigError
 from services.monitor import core
 from services.monitor.core import (
     Action,
@@ -31,6 +29,8 @@ from services.monitor.core import (
     step_state,
     tick_wall,
 )
+from services.runtime.config import load_params
+from services.runtime.errors import ConfigError
 
 A = math.pi / 6
 MS = 1_000_000
@@ -583,7 +583,7 @@ def test_estop_cli_reads_the_monitors_answer():
 
 
 def test_the_shipped_parameter_file_is_the_defaults():
-    from services.config import DEPLOY_DIR
+    from services.runtime.config import DEPLOY_DIR
 
     assert load_params(MonitorParams, DEPLOY_DIR / "params" / "monitor.toml") == MonitorParams()
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from services.config import ConfigError, from_mapping
+from services.runtime.config import ConfigError, from_mapping
 from twin.plant import PlantCore, TwinParams
 
 
@@ -31,7 +31,7 @@ def test_no_command_is_stale_and_zero_force_keeps_momentum():
 
 
 def test_zero_force_then_hold_brakes_every_axis_without_ever_raising_theta_dot():
-    from twin.dynamics import wheel_speeds
+    from services.common.model import wheel_speeds
 
     c = PlantCore(TwinParams(hold_after_s=0.5), np.zeros(3), np.array([0.5, -0.3, 0.4]))
     reps, speeds = [], []

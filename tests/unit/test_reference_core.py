@@ -9,16 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.controller.core import reference_at
-from services.reference.core import (
-    PATHS,
-    PiecewisePath,
-    ReferenceSource,
-    eq13_step,
-    eq28,
-    get_path,
-    initial_state,
-)
+from services.common.paths import PATHS, PiecewisePath, eq13_step, eq28, get_path, initial_state
+from services.common.reference import reference_at
+from services.reference.core import ReferenceSource
 
 MS = 1_000_000
 
@@ -125,7 +118,7 @@ def test_source_with_offset_and_extrapolation_is_exact_between_samples():
 
 
 def test_eq28_room_is_eq28_scaled_into_the_camera_room():
-    from services.reference.core import eq28, eq28_room
+    from services.common.paths import eq28, eq28_room
 
     big, room = eq28(), eq28_room()
     assert room.headings == big.headings and room.durations == big.durations and room.v == 0.1

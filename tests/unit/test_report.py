@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from schemas import EStop, Gains, PlantState, Reference, ServiceStatus, WheelForces, codec
-from services.errors import ConfigError
 from services.recorder.mcap_writer import RUN_METADATA, McapRecorder
 from services.recorder.report import FIGURES, main, report
+from services.runtime.errors import ConfigError
 
 A = math.pi / 6
 OFFSET = (0.01, -0.02, 0.05)  # X − X_d on every state, so the RMSE is exactly |OFFSET| per axis
@@ -91,7 +91,7 @@ def test_world_scenario_and_path_scenario(tmp_path):
     assert "navigation" in (tmp_path / "w" / "index.md").read_text()
     write(tmp_path / "p.mcap", scenario="eq28", n=200)
     s = report(tmp_path / "p.mcap", tmp_path / "p")
-    from services.reference.core import eq28
+    from services.common.paths import eq28
 
     end = eq28().sample(eq28().duration)[0]
     last = (0.5 * 199 * 5e-3 + OFFSET[0], 0.2 * 199 * 5e-3 + OFFSET[1])

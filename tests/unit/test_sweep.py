@@ -10,8 +10,8 @@ import os
 
 import pytest
 
-from services.errors import ConfigError
-from services.sweep import main
+from services.runtime.errors import ConfigError
+from services.sim.sweep import main
 
 SMALL = ["--generate", "2", "--seed", "3", "--time-limit", "15", "--planner", "both", "--json"]
 METRICS = ("reached_goal", "time_s", "path_length_m", "collisions", "collision_ticks", "min_clearance_m",
@@ -113,16 +113,16 @@ def test_bad_scenario_file_is_one_line(tmp_path):
 
 
 def test_a_crashed_simulation_is_reported_and_exits_1(monkeypatch, capsys):
-    import twin.worldsim
+    import services.sim.worldsim
 
-    real = twin.worldsim.simulate_world
+    real = services.sim.worldsim.simulate_world
 
     def boom(scenario, planner, **kw):
         if planner == "apf":
             raise RuntimeError("planner exploded")
         return real(scenario, planner, **kw)
 
-    monkeypatch.setattr(twin.worldsim, "simulate_world", boom)
+    monkeypatch.setattr(services.sim.worldsim, "simulate_world", boom)
     code = main(["--scenarios", "doorway", "--planner", "both", "--time-limit", "1", "--jobs", "1", "--json"])
     cap = capsys.readouterr()
     doc = json.loads(cap.out)
@@ -137,9 +137,9 @@ def _die(index, scenario, planner, options):
 
 
 def test_a_dead_worker_is_a_crash_not_a_traceback(monkeypatch, capsys):
-    import services.sweep
+    import services.sim.sweep
 
-    monkeypatch.setattr(services.sweep, "run_one", _die)
+    monkeypatch.setattr(services.sim.sweep, "run_one", _die)
     code = main(["--scenarios", "doorway", "corridor", "--time-limit", "1", "--jobs", "2", "--json"])
     doc = json.loads(capsys.readouterr().out)
     assert code == 1

@@ -12,10 +12,10 @@ import math
 import numpy as np
 import pytest
 
+from services.sim.worldsim import REST_SPEED, WorldSimError, check_settings, simulate_world
 from twin.scenario import Scenario
 from twin.ultrasonic import RangerArray, RangerConfig
 from twin.world import Box, Circle
-from twin.worldsim import REST_SPEED, WorldSimError, check_settings, simulate_world
 
 A = math.pi / 6
 

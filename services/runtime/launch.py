@@ -19,7 +19,7 @@ from pathlib import Path
 
 #: Service name -> Python module that runs it.
 MODULES = {
-    "router": "services.router",
+    "router": "services.runtime.router",
     "twin": "twin.node",
     "controller": "services.controller.node",
     "reference": "services.reference.node",

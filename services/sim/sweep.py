@@ -6,7 +6,7 @@
 Scenarios come from scenario files or directories (twin.scenario.load_scenarios), built-in
 names (`paper-sim`, …, or `builtin` for all of them), and/or `--generate N --seed S`
 (twin.rooms.generate_rooms: N random solvable 8 × 6 m rooms). Each (scenario, planner) pair
-is one `twin.worldsim.simulate_world` run; with --jobs > 1 they run in a
+is one `services.sim.worldsim.simulate_world` run; with --jobs > 1 they run in a
 ProcessPoolExecutor (default: one worker per CPU). The report gives, per scenario and in
 total for each planner: reached, time, path length, collisions, minimum clearance,
 max |θ̇_d|, max |θ̇|, and the violations of |θ̇| ≤ a — a table, or JSON with --json:
@@ -31,8 +31,8 @@ import traceback
 from pathlib import Path
 from typing import Any, TextIO
 
-from .config import _Parser
-from .errors import ConfigError
+from services.runtime.config import _Parser
+from services.runtime.errors import ConfigError
 
 PLANNER_CHOICES = ("fuzzy", "apf", "both")
 BAR_WIDTH = 30
@@ -103,7 +103,7 @@ def load(specs: list[str], generate: int | None, seed: int) -> list:
 
 def run_one(index: int, scenario, planner: str, options: dict[str, Any]) -> tuple[int, str, dict]:
     """One simulation (in a worker or in-process): (index, planner, metrics | {"error"}), metrics['wall_s']."""
-    from twin.worldsim import simulate_world
+    from services.sim.worldsim import simulate_world
 
     t0 = time.perf_counter()
     try:
@@ -152,7 +152,7 @@ def run_sweep(scenarios: list, planners: list[str], options: dict[str, Any], job
     # Import the cores before the workers start, so forked workers all run the same code.
     import services.planner.apf  # noqa: F401
     import services.planner.core  # noqa: F401
-    import twin.worldsim  # noqa: F401
+    import services.sim.worldsim  # noqa: F401
 
     with cf.ProcessPoolExecutor(max_workers=min(jobs, len(tasks))) as pool:
         futures = {pool.submit(run_one, i, s, p, options): (i, p) for i, s, p in tasks}
@@ -279,7 +279,7 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"--decision-period must be a positive number of seconds, got {args.decision_period}")
     if args.time_limit is not None and not (math.isfinite(args.time_limit) and args.time_limit > 0):
         raise ConfigError(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
-    from services.controller.core import GAIN_PRESETS
+    from services.common.gains import GAIN_PRESETS
 
     if args.gains not in GAIN_PRESETS and args.gains != "lmi":
         raise ConfigError(f"unknown gain preset {args.gains!r} (known: lmi, {', '.join(sorted(GAIN_PRESETS))})")
@@ -297,7 +297,7 @@ def main(argv: list[str]) -> int:
     if args.time_limit is not None:
         options["time_limit"] = args.time_limit
     # Check the settings once here, so a bad rate is a ConfigError and not N crashed runs.
-    from twin.worldsim import WorldSimError, check_settings
+    from services.sim.worldsim import WorldSimError, check_settings
 
     try:
         check_settings(planner_period_s=args.planner_period)
@@ -331,6 +331,6 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    from .config import service_main
+    from services.runtime.config import service_main
 
     service_main(main)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from services.controller.core import GAIN_PRESETS
-from twin.batch import simulate
+from services.common.gains import GAIN_PRESETS
+from services.sim.batch import simulate
 
 
 def gain_table(
@@ -18,7 +18,8 @@ def gain_table(
     """One row per (path, gain preset, true load): the controller always assumes
     nominal_load_kg. Row keys: path, gains, true_load_kg, max_abs_theta_dot (rad/s),
     theta_dot_violations, rmse_x, rmse_y (m), rmse_theta (rad), max_wheel_force (N) and
-    when it occurred t_max_wheel_force_s (s), saturated_steps. Extra keyword arguments go to `twin.batch.simulate`."""
+    when it occurred t_max_wheel_force_s (s), saturated_steps. Extra keyword arguments go to
+    `services.sim.batch.simulate`."""
     rows = []
     for path in paths:
         for preset in presets:

@@ -27,7 +27,7 @@ from .errors import ConfigError
 
 P = TypeVar("P")
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 DEPLOY_DIR = REPO_ROOT / "deploy"
 
 

@@ -24,7 +24,7 @@ The same cores as the services, in the order the sim-lockstep stack runs them. P
 The run ends at the first tick at which the planner's latest mode is "arrived", the robot is
 within the goal tolerance and nearly at rest (linear speed < `REST_SPEED`), or at
 scenario.time_limit. That final tick is recorded and its command computed (what the stack
-would publish) but not integrated, as in `twin.batch`. Collisions are counted, not
+would publish) but not integrated, as in `services.sim.batch`. Collisions are counted, not
 simulated: the footprint passes through obstacles (no contact model), so a run with a
 collision continues and reports it.
 """
@@ -38,10 +38,11 @@ from typing import Any
 
 import numpy as np
 
-from services.controller.core import ControllerParams, ControllerState, RefSample, reference_at, step
-from twin.batch import _resolve_gains
-from twin.dynamics import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams, integrate, saturate
-from twin.metrics import RunMetrics, WorldMetrics
+from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams, integrate, saturate
+from services.common.reference import RefSample, reference_at
+from services.controller.core import ControllerParams, ControllerState, step
+from services.sim.batch import _resolve_gains
+from services.sim.metrics import RunMetrics, WorldMetrics
 from twin.scenario import Scenario
 from twin.ultrasonic import RangerArray, Reading
 

@@ -20,17 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.controller.core import (
-    GAIN_PRESETS,
-    ControllerParams,
-    ControllerState,
-    Gains,
-    reference_at,
-    step,
-)
-from services.reference.core import REF_PERIOD_S, PiecewisePath, ReferenceSource, get_path, initial_state
-from twin.dynamics import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams, integrate, saturate
-from twin.metrics import RunMetrics
+from services.common.gains import GAIN_PRESETS, Gains
+from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams, integrate, saturate
+from services.common.paths import PiecewisePath, get_path, initial_state
+from services.common.reference import reference_at
+from services.controller.core import ControllerParams, ControllerState, step
+from services.reference.core import REF_PERIOD_S, ReferenceSource
+from services.sim.metrics import RunMetrics
 
 
 @dataclass(frozen=True, eq=False)

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from services.controller.core import RefSample, reference_at, wrap_angle
+from services.common.reference import RefSample, reference_at, wrap_angle
 
 
 class RunMetrics:
