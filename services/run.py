@@ -39,17 +39,17 @@ from schemas import (
     relative,
     type_for,
 )
+from services.common.limits import A_SAFE, MARKER_HEIGHT, REST_SPEED
 from services.runtime.bus import Node, build_config, wait_alive
 from services.runtime.config import _Parser
 from services.runtime.errors import ConfigError, RunError
 from services.runtime.launch import Stack
 
-A_DEFAULT = math.pi / 6
-CAMERA_MARKER_HEIGHT = 0.60  # m, the marker on top of the robot (localiser and camera defaults)
+A_DEFAULT = A_SAFE
+CAMERA_MARKER_HEIGHT = MARKER_HEIGHT  # m, the marker on top of the robot
 CAMERA_MIN_MARKER_PX = 20  # px: the 4x4 ArUco marker's 6 cells need ~3 px each
 CAMERA_VIEW_MARGIN_PX = 10  # px: most of the marker's black square (27 px wide at 3 m) inside the image
 DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "deploy" / "camera" / "roof_camera.toml"
-REST_SPEED = 0.05  # m/s: "at rest" for arrival (services.sim.metrics.WorldMetrics uses the same default)
 
 
 @dataclass

@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from services.common.limits import MARKER_HEIGHT
 from twin.sensor import shared_sensor
 from twin.world import DEFAULT_ROBOT_RADIUS, Box, Circle, World
 
@@ -248,7 +249,7 @@ class CameraModel:
         marker_id: int = 7,
         marker_size: float = 0.20,
         dictionary: int = cv2.aruco.DICT_4X4_50,
-        marker_height: float = 0.60,
+        marker_height: float = MARKER_HEIGHT,
         noise_std: float = 2.0,
         blur: float = 0.0,
         blur_angle: float = 0.0,
@@ -407,7 +408,7 @@ def rect_outline(x0: float, y0: float, x1: float, y1: float, n: int = 41) -> np.
                      + [np.column_stack([np.full_like(s, x), y0 + s * (y1 - y0)]) for x in (x0, x1)])
 
 
-def camera_for_room(width: float, height: float, inset: float, marker_height: float = 0.60,
+def camera_for_room(width: float, height: float, inset: float, marker_height: float = MARKER_HEIGHT,
                     base: CameraModel | None = None, margin_px: float = 10.0,
                     origin: tuple[float, float] = (0.0, 0.0)) -> CameraModel:
     """The base camera's lens (default the twin's) mounted over the centre of a width × height room (m,
@@ -432,7 +433,7 @@ def camera_for_room(width: float, height: float, inset: float, marker_height: fl
     return at(math.ceil(hi * 1000.0) / 1000.0)  # up to the next mm: still in view
 
 
-def marker_size_for(camera: CameraModel, marker_height: float = 0.60, px: float = 27.0,
+def marker_size_for(camera: CameraModel, marker_height: float = MARKER_HEIGHT, px: float = 27.0,
                     lo: float = 0.20, hi: float = 0.45) -> float:
     """Marker side (m) that spans `px` pixels under the camera's centre at marker_height (the twin's default
     camera gives its 0.20 m marker 27 px), within [lo, hi] m (the robot's top carries at most ~0.45 m)."""

@@ -30,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from services.common.limits import MARKER_HEIGHT
 from services.common.reference import wrap_angle
 from services.localiser.calibration import (
     CalibrationError,
@@ -262,7 +263,7 @@ def _demo(args) -> int:
         print(f"  {what} points in view, back through the recovered calibration: max {err.max() * 1e3:.2f} mm, "
               f"rms {math.sqrt(np.mean(err ** 2)) * 1e3:.2f} mm")
     if args.frames:
-        loc = Localiser(rec, 0.20, 0.60)
+        loc = Localiser(rec, 0.20, MARKER_HEIGHT)
         errs = []
         for _ in range(args.frames):
             pose = (rng.uniform(1.0, 7.0), rng.uniform(1.0, 5.0), rng.uniform(-math.pi, math.pi))

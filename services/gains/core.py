@@ -92,10 +92,11 @@ import cvxpy as cp
 import numpy as np
 
 from services.common.gains import GAIN_PRESETS, Gains
+from services.common.limits import A_SAFE
 from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PlantParams
 
 #: Safe angular velocity a (rad/s), DESIGN §1.
-SAFE_RATE = math.pi / 6
+SAFE_RATE = A_SAFE
 AXES = ("x", "y", "theta")
 #: Constraint groups of the synthesis SDP, as named in InfeasibleError.
 GROUPS = ("decay", "initial-set", "output-peak", "wheel-force", "invariance", "pole-region")

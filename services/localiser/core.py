@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from services.common.limits import MARKER_HEIGHT
 from twin.camera import UNDISTORT_CRITERIA, CameraModel, marker_corners_body, ray_plane_points
 
 __all__ = ["LocaliserError", "Localiser", "PoseEstimate", "decode_jpeg", "STATUSES"]
@@ -90,7 +91,7 @@ class Localiser:
     edge_margin_px : a corner closer than this to the image border is "partial" (the marker leaves the view).
     """
 
-    def __init__(self, camera: CameraModel, marker_size: float = 0.20, marker_height: float = 0.60,
+    def __init__(self, camera: CameraModel, marker_size: float = 0.20, marker_height: float = MARKER_HEIGHT,
                  dictionary: int = cv2.aruco.DICT_4X4_50, marker_id: int = 7, *, corner_std_px: float = 0.1,
                  edge_margin_px: float = 3.0, max_residual: float | None = None):
         if not isinstance(camera, CameraModel):

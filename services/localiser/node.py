@@ -29,6 +29,7 @@ import threading
 import time
 
 from schemas import CameraFrame, Pose2D, PoseLost
+from services.common.limits import MARKER_HEIGHT
 from services.runtime.bus import LatestMailbox
 
 SERVICE = "localiser"
@@ -151,7 +152,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--loop", action="store_true", help="capture source: rewind a video file at its end")
     p.add_argument("--marker-id", type=int, default=7)
     p.add_argument("--marker-size", type=float, default=0.20, help="marker side (m)")
-    p.add_argument("--marker-height", type=float, default=0.60, help="marker above the floor (m)")
+    p.add_argument("--marker-height", type=float, default=MARKER_HEIGHT, help="marker above the floor (m)")
     args = p.parse_args(argv)
     if args.source == "capture" and not args.device:
         raise ConfigError("--source capture needs --device (index, file or URL)")

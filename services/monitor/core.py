@@ -67,8 +67,9 @@ from functools import cached_property
 from typing import Literal
 
 from schemas import EStop, Message, PlantState, SafetyStatus, StateEstimate
+from services.common.limits import A_SAFE
 
-SAFE_RATE = math.pi / 6  # a, rad/s (paper)
+SAFE_RATE = A_SAFE  # a, rad/s (paper)
 
 #: Which services produce which input key (a key is critical if any producer is).
 PRODUCERS: dict[str, tuple[str, ...]] = {

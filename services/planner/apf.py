@@ -51,11 +51,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
+from services.common.limits import A_SAFE
 from services.planner.types import GoalIn, Pose, RangesIn, RefOut
 
 __all__ = ["ApfParams", "ApfParamsError", "ApfState", "force", "step"]
 
-SAFE_RATE = math.pi / 6  # rad/s, the paper's a
+SAFE_RATE = A_SAFE  # rad/s, the paper's a
 
 
 class ApfParamsError(ValueError):

@@ -73,6 +73,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+from services.common.limits import A_SAFE
+
 from .fuzzy import FuzzySystem
 
 Mode = str  # "track" | "arrived" | "stop" | "hold"
@@ -118,7 +120,7 @@ class PlannerParams:
 
     speed: float = 0.5
     v_max: float = 0.6
-    a_plan: float = 0.8 * math.pi / 6
+    a_plan: float = 0.8 * A_SAFE
     alpha_plan: float = 1.0
     accel_max: float = 0.5
     brake: float = 0.3

@@ -45,10 +45,11 @@ from schemas import (
     WheelForces,
     codec,
 )
+from services.common.limits import A_SAFE
 
 from .mcap_writer import MAGIC, RUN_METADATA, is_finished, read_mcap, read_metadata, split_key, type_of_key
 
-A_DEFAULT = math.pi / 6
+A_DEFAULT = A_SAFE
 
 FIGURES = {
     "x_tracking.png": "x tracking (Fig. 14)",

@@ -75,11 +75,12 @@ from schemas import (
     ServiceStatus,
     WheelForces,
 )
+from services.common.limits import A_SAFE
 from services.common.reference import wrap_angle
 
 from .mcap_writer import split_key
 
-A_DEFAULT = math.pi / 6
+A_DEFAULT = A_SAFE
 """Safe angular velocity a (rad/s) until a Gains or SafetyStatus message says otherwise."""
 FOOTPRINT_RADIUS = 0.35  # m (twin.world.DEFAULT_ROBOT_RADIUS)
 RANGER_ANGLES = (math.pi / 4, 0.0, -math.pi / 4)  # rad from the heading: left, front, right (twin.ultrasonic)

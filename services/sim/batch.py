@@ -15,12 +15,12 @@ summary.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from services.common.gains import GAIN_PRESETS, Gains
+from services.common.limits import A_SAFE
 from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams, integrate, saturate
 from services.common.paths import PiecewisePath, get_path, initial_state
 from services.common.reference import reference_at
@@ -68,7 +68,7 @@ def simulate(
     physics_hz: int = PHYSICS_HZ,
     f_max: float | None = None,
     t_end: float | None = None,
-    a: float = math.pi / 6,
+    a: float = A_SAFE,
     ref_period_s: float = REF_PERIOD_S,
     X0: np.ndarray | None = None,
     Xdot0: np.ndarray | None = None,

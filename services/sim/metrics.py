@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from services.common.limits import A_SAFE
 from services.common.reference import RefSample, reference_at, wrap_angle
 
 
@@ -19,7 +20,7 @@ class RunMetrics:
     """Accumulates |θ̇| peaks and violations of |θ̇| ≤ a (a in rad/s), tracking RMSE,
     wheel-force peak, saturation and command-staleness counts."""
 
-    def __init__(self, a: float = math.pi / 6) -> None:
+    def __init__(self, a: float = A_SAFE) -> None:
         if not (math.isfinite(a) and a > 0):
             raise ValueError(f"safe angular velocity a must be finite and > 0 rad/s, got {a!r}.")
         self.a = float(a)

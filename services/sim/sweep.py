@@ -31,6 +31,7 @@ import traceback
 from pathlib import Path
 from typing import Any, TextIO
 
+from services.common.limits import A_SAFE
 from services.runtime.config import _Parser
 from services.runtime.errors import ConfigError
 
@@ -247,7 +248,7 @@ def table(doc: dict) -> str:
             row += " | " + "  ".join(f"{c:>{w}}" for c, (_, w) in zip(_cells(s[p]), _COLS, strict=True))
         lines.append(row)
     lines.append("")
-    a = doc.get("a", math.pi / 6)
+    a = doc.get("a", A_SAFE)
     lines.append(f"totals (a = {a:.4f} rad/s; coll = collision events; viol = ticks with |θ̇| > a):")
     for p in planners:
         t = doc["totals"][p]
@@ -312,7 +313,7 @@ def main(argv: list[str]) -> int:
     finally:
         bar.close()
     meta = {"jobs": jobs, "gains": args.gains, "nominal_load_kg": args.nominal_load,
-            "planner_period_s": args.planner_period, "decision_period_s": args.decision_period, "a": math.pi / 6,
+            "planner_period_s": args.planner_period, "decision_period_s": args.decision_period, "a": A_SAFE,
             "wall_time_s": time.perf_counter() - t0}
     doc = document(scenarios, planners, rows, meta)
     text = json.dumps(doc, indent=1, allow_nan=False)

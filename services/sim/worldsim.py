@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from services.common.limits import A_SAFE, REST_SPEED
 from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams, integrate, saturate
 from services.common.reference import RefSample, reference_at
 from services.controller.core import ControllerParams, ControllerState, step
@@ -47,12 +48,11 @@ from twin.scenario import Scenario
 from twin.ultrasonic import RangerArray, Reading
 
 __all__ = [
-    "PLANNERS", "REST_SPEED", "WorldResult", "WorldSimError",
+    "PLANNERS", "WorldResult", "WorldSimError",
     "check_settings", "default_planner_params", "make_planner", "simulate_world",
 ]
 
 PLANNERS = ("fuzzy", "apf")
-REST_SPEED = 0.05  # m/s: "nearly at rest" for the arrival criterion
 
 
 class WorldSimError(ValueError):
@@ -172,7 +172,7 @@ def simulate_world(
     ranger_hz: float = 20,
     planner_period_s: float = 0.2,
     record: bool = True,
-    a: float = math.pi / 6,
+    a: float = A_SAFE,
     *,
     physics_hz: int = PHYSICS_HZ,
     f_max: float | None = None,

@@ -9,12 +9,13 @@ import math
 import pytest
 
 from services.common.gains import Gains
+from services.common.limits import A_SAFE
 from services.run import run
 from services.sim.batch import simulate
 
 pytestmark = pytest.mark.integration
 
-A = math.pi / 6
+A = A_SAFE
 
 
 def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):

@@ -8,6 +8,7 @@ import pytest
 import zenoh
 
 from schemas import Keys
+from services.common.limits import A_SAFE
 from services.run import run
 
 pytestmark = pytest.mark.integration
@@ -44,7 +45,7 @@ def test_killed_controller_makes_the_twin_zero_the_force_within_100ms_then_hold(
              if t0 <= st.stamp_ns < t0 + 500_000_000 and st.u_applied != (0.0, 0.0, 0.0)]
     assert not early, early[:3]
     assert any(any(st.u_applied) for st in states if st.stamp_ns >= t0 + 500_000_000), "holding: braking"
-    assert max(abs(st.Xdot[2]) for st in states) <= math.pi / 6
+    assert max(abs(st.Xdot[2]) for st in states) <= A_SAFE
     last = states[-1]
     assert math.hypot(last.Xdot[0], last.Xdot[1]) < 0.01 and abs(last.Xdot[2]) < 0.01, "held at rest"
 
@@ -96,7 +97,7 @@ def test_killed_reference_makes_the_controller_stop_the_robot_safely(run_args):
     assert "reference source lost" in events and "track -> stop_stale_ref" in events
     watch = seen["watch"]
     states = [watch.states[t] for t in sorted(watch.states)]
-    assert max(abs(st.Xdot[2]) for st in states) <= math.pi / 6
+    assert max(abs(st.Xdot[2]) for st in states) <= A_SAFE
     # The sim runs several times faster than real time, so the kill lands some way after 5 s:
     # judge from the last reference that was published, not from the wall clock.
     last_ref_s = max(watch.refs) / 1e9

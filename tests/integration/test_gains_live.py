@@ -1,11 +1,11 @@
 """The gain manager live: LMI gains latched at start, re-solved when the load changes, adopted bumplessly."""
 
-import math
 
 import numpy as np
 import pytest
 
 from services.common.gains import Gains
+from services.common.limits import A_SAFE
 from services.common.reference import RefSample, reference_at
 from services.controller import core as ctl
 from services.run import run
@@ -22,14 +22,14 @@ def test_load_change_resolves_and_the_controller_adopts_without_a_bump(run_args)
     assert code == 0, s["failures"]
     published = s["gains"]["published"]
     assert [g["source"] for g in published] == ["lmi:0-75kg", "lmi:5-25kg"]
-    assert all(g["certified_bound"] <= math.pi / 6 for g in published)
+    assert all(g["certified_bound"] <= A_SAFE for g in published)
     assert published[0]["kp"] != published[1]["kp"], "a narrower interval gives other gains"
     adopted = [e for e in s["events"]["controller"] if e.startswith("gains from lmi:5-25kg")]
     assert len(adopted) == 1, s["events"]["controller"]
     t_adopt = float(adopted[0].split("t=")[1].split(" s")[0])
     assert 10.05 <= t_adopt < 14.0, "adopted after the report, once the re-solve (~0.1-0.3 s wall) is done"
     # |θ̇| ≤ a throughout, and the twin really carried 15 kg from t = 10.05 s.
-    assert s["theta_dot_violations"] == 0 and s["max_abs_theta_dot"] <= math.pi / 6
+    assert s["theta_dot_violations"] == 0 and s["max_abs_theta_dot"] <= A_SAFE
     assert any("true load 15 kg" in e for e in s["events"]["twin"])
 
     # Bumpless: a hard switch at t_adopt would have stepped the wheel forces by `hard` (from the

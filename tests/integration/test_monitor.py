@@ -19,13 +19,14 @@ from dataclasses import dataclass, field
 import pytest
 
 from schemas import EStop, PlantState, SafetyStatus, ServiceStatus
+from services.common.limits import A_SAFE
 from services.monitor.core import REASSERT_PREFIX
 from services.run import run
 from services.runtime.bus import Node, build_config, wait_alive
 
 pytestmark = pytest.mark.integration
 
-A = math.pi / 6
+A = A_SAFE
 DT_NS = 5_000_000  # one state sample at 200 Hz
 MONITOR = "services.monitor.node"
 

@@ -1,12 +1,12 @@
 """The whole eq. (28) run on the sim clock, distributed, and its repeatability."""
 
 import json
-import math
 import subprocess
 import sys
 
 import pytest
 
+from services.common.limits import A_SAFE
 from services.run import run
 from services.sim.batch import simulate
 
@@ -98,5 +98,5 @@ def test_wall_clock_run_tracks(run_args):
     code, s = run(args)
     assert code == 0, s["failures"]
     assert 2.5 <= s["sim_time_s"] <= 3.5
-    assert s["max_abs_theta_dot"] < math.pi / 6
+    assert s["max_abs_theta_dot"] < A_SAFE
     assert s["rmse"]["x"] < 0.01

@@ -5,6 +5,7 @@ import signal
 
 import pytest
 
+from services.common.limits import A_SAFE
 from services.run import run
 
 pytestmark = pytest.mark.integration
@@ -34,7 +35,7 @@ def test_killed_ultrasonics_make_the_planner_stop_the_robot(run_args):
     settled = [st for t, st in sorted(watch.states.items()) if t / 1e9 >= t_stale + 4.0]
     assert settled, f"the kill landed too late (stale at {t_stale:.1f} s of 25 s)"
     assert all(math.hypot(st.Xdot[0], st.Xdot[1]) < 0.02 for st in settled), "the robot is at rest"
-    assert max(abs(st.Xdot[2]) for st in watch.states.values()) <= math.pi / 6
+    assert max(abs(st.Xdot[2]) for st in watch.states.values()) <= A_SAFE
     assert s["navigation"]["collisions"] == 0
 
 
@@ -66,7 +67,7 @@ def test_distributed_and_in_process_runs_agree(run_args, planner):
     assert nav["arrival_t_s"] == pytest.approx(m["time_s"], abs=0.0051)
     assert nav["path_length_m"] == pytest.approx(m["path_length_m"], abs=1e-3)
     assert s["max_abs_theta_dot"] == pytest.approx(m["max_abs_theta_dot"], abs=1e-6)
-    assert s["max_abs_theta_dot"] <= math.pi / 6
+    assert s["max_abs_theta_dot"] <= A_SAFE
 
 
 def test_bad_scenario_file_is_one_line_and_exit_2(tmp_path):

@@ -18,6 +18,7 @@ import math
 import numpy as np
 import pytest
 
+from services.common.limits import A_SAFE
 from services.common.model import DEFAULT_F_MAX
 from services.common.paths import PiecewisePath
 from services.common.reference import RefSample
@@ -25,7 +26,7 @@ from services.sim.batch import simulate
 from services.sim.figures import gain_table
 from services.sim.metrics import RunMetrics
 
-A = math.pi / 6
+A = A_SAFE
 LOADS = (60.0, 50.0, 0.0, 75.0)
 
 

@@ -24,6 +24,7 @@ from services.calibrate.core import (
     perturbed_camera,
 )
 from services.cli import VERBS
+from services.common.limits import MARKER_HEIGHT
 from services.localiser import Localiser
 from services.localiser.calibration import (
     format_calibration,
@@ -219,14 +220,14 @@ def test_floor_pose_is_recovered(calibrated):
 
 def test_localiser_meets_its_bound_with_the_recovered_calibration(calibrated):
     true, _, _, _, floor = calibrated
-    loc = Localiser(floor.camera, 0.20, 0.60)
+    loc = Localiser(floor.camera, 0.20, MARKER_HEIGHT)
     rng = np.random.default_rng(77)
     errs = []
     while len(errs) < 20:
         pose = (rng.uniform(1.0, 7.0), rng.uniform(1.0, 5.0), rng.uniform(-np.pi, np.pi))
         corners = marker_corners_body(0.20) @ np.array([[math.cos(pose[2]), math.sin(pose[2])],
                                                         [-math.sin(pose[2]), math.cos(pose[2])]]) + pose[:2]
-        px = true.project(np.column_stack([corners, np.full(4, 0.60)]))
+        px = true.project(np.column_stack([corners, np.full(4, MARKER_HEIGHT)]))
         if np.any(px < 10) or np.any(px > [true.width - 11, true.height - 11]):
             continue  # the marker leaves the view (the perturbed camera is lower and sees less): not the test
         est = loc.locate(true.render(None, pose, rng))

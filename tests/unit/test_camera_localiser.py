@@ -9,13 +9,14 @@ import cv2
 import numpy as np
 import pytest
 
+from services.common.limits import MARKER_HEIGHT
 from services.localiser import Localiser, LocaliserError, decode_jpeg
 from twin.camera import CameraError, CameraModel, encode_jpeg, marker_corners_body
 from twin.world import Box, Circle, World
 
 CAM = CameraModel()
 WORLD = World(8.0, 6.0, (Box((2.0, 4.5), (1.2, 0.6)), Box((6.0, 1.5), (0.8, 0.8)), Circle((5.0, 4.0), 0.4)))
-H = 0.60  # marker height (m)
+H = MARKER_HEIGHT  # marker height (m)
 L = 0.20  # marker size (m)
 
 

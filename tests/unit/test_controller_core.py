@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.common.gains import GAIN_PRESETS, PAPER_SAFE, PAPER_UNCONSTRAINED, Gains
+from services.common.limits import A_SAFE
 from services.common.model import B, PlantParams, accel, integrate
 from services.common.reference import RefSample, reference_at, wrap_angle
 from services.controller.core import (
@@ -354,7 +355,7 @@ def test_resuming_after_an_estop_reset_re_anchors_instead_of_a_step_response():
     # Unconstrained gains: without re-anchoring this 0.65 rad gap is the eq13 step, 0.86 rad/s > a.
     params = c.ControllerParams(gains=PAPER_UNCONSTRAINED)
     plant = PlantParams()
-    a = math.pi / 6
+    a = A_SAFE
     dt_ns = 5_000_000
     X, Xdot = np.zeros(3), np.zeros(3)
     st = c.ControllerState(mode="stop_estop", estop_latched=False)  # just reset, robot at rest

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from schemas import EStop, PlantState, Reference, SafetyStatus, StateEstimate, WheelForces, codec
+from services.common.limits import A_SAFE
 from services.monitor import core
 from services.monitor.core import (
     Action,
@@ -32,7 +33,7 @@ from services.monitor.core import (
 from services.runtime.config import load_params
 from services.runtime.errors import ConfigError
 
-A = math.pi / 6
+A = A_SAFE
 MS = 1_000_000
 DT = 5 * MS  # 200 Hz control
 

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 from schemas import EStop, Gains, PlantState, Reference, ServiceStatus, WheelForces, codec
+from services.common.limits import A_SAFE
 from services.recorder.mcap_writer import RUN_METADATA, McapRecorder
 from services.recorder.report import FIGURES, main, report
 from services.runtime.errors import ConfigError
 
-A = math.pi / 6
+A = A_SAFE
 OFFSET = (0.01, -0.02, 0.05)  # X − X_d on every state, so the RMSE is exactly |OFFSET| per axis
 N = 801  # 4 s at 200 Hz
 T0 = 1_700_000_000_000_000_000

@@ -13,6 +13,7 @@ import pytest
 import rerun as rr
 
 from schemas import EStop, PlantState, Ranges, Reference, SafetyStatus, codec
+from services.common.limits import A_SAFE
 from services.recorder.rerun_log import (
     FOOTPRINT_RADIUS,
     RUN_TIMELINE,
@@ -50,7 +51,7 @@ def test_state_gives_theta_dot_band_errors_and_decimated_pose():
     m = RerunMapper("r1", map_period_s=0.025, path_period_s=0.1)
     when, items = m.map("cushion/r1/state/plant", state(0, wdot=0.2))
     rows = {it.path: it.values for it in items if isinstance(it, ScalarRow)}
-    assert rows["/cushion/r1/state/plant/theta_dot"] == (0.2, math.pi / 6, -math.pi / 6)
+    assert rows["/cushion/r1/state/plant/theta_dot"] == (0.2, A_SAFE, -A_SAFE)
     assert "/cushion/r1/state/plant/error" not in rows  # no reference yet
     assert when.run_ns == 0 and when.wall_ns is None
     # a reference moving at 1 m/s in x, 0.1 s old: X_d is extrapolated to the state's stamp

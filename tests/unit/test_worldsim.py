@@ -12,12 +12,13 @@ import math
 import numpy as np
 import pytest
 
-from services.sim.worldsim import REST_SPEED, WorldSimError, check_settings, simulate_world
+from services.common.limits import A_SAFE, REST_SPEED
+from services.sim.worldsim import WorldSimError, check_settings, simulate_world
 from twin.scenario import Scenario
 from twin.ultrasonic import RangerArray, RangerConfig
 from twin.world import Box, Circle
 
-A = math.pi / 6
+A = A_SAFE
 
 FREE = Scenario("free", (12.0, 10.0), (3.0, 3.0, 0.0), (8.0, 6.0), (), time_limit=40.0)
 # One box square on the straight line from start to goal; the goal is far from every wall.
