@@ -21,10 +21,23 @@ import math
 import sys
 
 from services.common.gains import GAIN_PRESETS
+from services.common.limits import A_SAFE
+from services.common.model import DEFAULT_F_MAX
 from services.runtime.config import _Parser
 from services.runtime.errors import ConfigError
 
-from . import core
+from .bounds import (
+    DEFAULT_ACC_PLAN,
+    DEFAULT_ALPHA_PLAN,
+    DEFAULT_DECAY,
+    DEFAULT_DECAY_LIN,
+    DEFAULT_INIT_ERROR,
+    DEFAULT_LOAD_RANGE,
+    DEFAULT_M_NOM,
+    EQ13_STEP,
+)
+from .certificate import Certificate, GainsError, InfeasibleError
+from .synthesizer import Analysis, GainSynthesizer
 
 
 def _parser() -> _Parser:
@@ -33,25 +46,25 @@ def _parser() -> _Parser:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--load-kg", type=float, metavar="M", help="one true load M (kg): the interval [M, M]")
     g.add_argument("--load-range", metavar="LO,HI", help="true loads LO..HI (kg) (default 0,75)")
-    p.add_argument("--nominal-kg", type=float, default=core.DEFAULT_M_NOM, metavar="N",
+    p.add_argument("--nominal-kg", type=float, default=DEFAULT_M_NOM, metavar="N",
                    help="load the controller's nominal M0 assumes (kg, default 60)")
-    p.add_argument("--a", type=float, default=core.SAFE_RATE, help="safe |θ̇| a (rad/s, default π/6)")
+    p.add_argument("--a", type=float, default=A_SAFE, help="safe |θ̇| a (rad/s, default π/6)")
     p.add_argument("--a-plan", type=float, metavar="X", help="planned |θ̇_d| bound (rad/s, default 0.8 a)")
-    p.add_argument("--alpha-plan", type=float, default=core.DEFAULT_ALPHA_PLAN, metavar="Y",
+    p.add_argument("--alpha-plan", type=float, default=DEFAULT_ALPHA_PLAN, metavar="Y",
                    help="planned |θ̈_d| bound (rad/s², default 1)")
-    p.add_argument("--acc-plan", type=float, default=core.DEFAULT_ACC_PLAN, metavar="Z",
+    p.add_argument("--acc-plan", type=float, default=DEFAULT_ACC_PLAN, metavar="Z",
                    help="planned |ẍ_d|, |ÿ_d| bound (m/s², default 0.6)")
-    p.add_argument("--init-error", type=float, default=core.DEFAULT_INIT_ERROR[0], metavar="E",
+    p.add_argument("--init-error", type=float, default=DEFAULT_INIT_ERROR[0], metavar="E",
                    help="initial heading error covered (rad, default 0.05); also the x/y error in m")
-    p.add_argument("--decay", type=float, default=core.DEFAULT_DECAY, metavar="D",
+    p.add_argument("--decay", type=float, default=DEFAULT_DECAY, metavar="D",
                    help="decay rate α imposed on θ (1/s, default 0.35)")
-    p.add_argument("--decay-lin", type=float, default=core.DEFAULT_DECAY_LIN, metavar="D",
+    p.add_argument("--decay-lin", type=float, default=DEFAULT_DECAY_LIN, metavar="D",
                    help="decay rate α imposed on x and y (1/s, default 1)")
     f = p.add_mutually_exclusive_group()
-    f.add_argument("--f-max", type=float, default=core.DEFAULT_F_MAX, metavar="F",
-                   help=f"per-wheel force limit the certificate respects (N, default {core.DEFAULT_F_MAX:g})")
+    f.add_argument("--f-max", type=float, default=DEFAULT_F_MAX, metavar="F",
+                   help=f"per-wheel force limit the certificate respects (N, default {DEFAULT_F_MAX:g})")
     f.add_argument("--no-force-bound", action="store_true", help="impose no wheel-force bound (still reported)")
-    p.add_argument("--step", type=float, default=core.EQ13_STEP, metavar="S",
+    p.add_argument("--step", type=float, default=EQ13_STEP, metavar="S",
                    help="heading step analysed with --check (rad, default eq. 13's 0.649)")
     p.add_argument("--solver", choices=["clarabel", "scs"], default="clarabel", help="SDP solver (default clarabel)")
     p.add_argument("--check", choices=sorted(GAIN_PRESETS), help="analyse this preset instead of synthesising")
@@ -63,7 +76,7 @@ def _load_range(args) -> tuple[float, float]:
     if args.load_kg is not None:
         return (args.load_kg, args.load_kg)
     if args.load_range is None:
-        return core.DEFAULT_LOAD_RANGE
+        return DEFAULT_LOAD_RANGE
     parts = args.load_range.split(",")
     try:
         lo, hi = (float(x) for x in parts)
@@ -72,7 +85,7 @@ def _load_range(args) -> tuple[float, float]:
     return (lo, hi)
 
 
-def _fmt_synthesis(c: core.Certificate) -> str:
+def _fmt_synthesis(c: Certificate) -> str:
     r = c.reference
     lines = [f"LMI gains (DESIGN §5a) for true loads {r.load_range[0]:g}–{r.load_range[1]:g} kg, controller "
              f"nominal {r.m_nom:g} kg",
@@ -95,7 +108,7 @@ def _fmt_synthesis(c: core.Certificate) -> str:
     return "\n".join(lines)
 
 
-def _fmt_analysis(an: core.Analysis) -> str:
+def _fmt_analysis(an: Analysis) -> str:
     g, r, s, rl = an.gains, an.reference, an.step, an.rate_limited
     ok = lambda flag: "certified" if flag else "NOT certified"  # noqa: E731
     ys = ", ".join(f"{k} {v.y_bound:.4f} {'rad' if k == 'theta' else 'm'}/s" for k, v in rl.axes.items())
@@ -124,7 +137,7 @@ def main(argv: list[str]) -> int:
         if not math.isfinite(v):
             raise ConfigError(f"cushion gains: --{name.replace('_', '-')} must be finite, got {v}")
     try:
-        synth = core.GainSynthesizer(m_nom=args.nominal_kg, solver=args.solver)
+        synth = GainSynthesizer(m_nom=args.nominal_kg, solver=args.solver)
         if args.check:
             an = synth.analyse(args.check, load_range, a=args.a, step=args.step, a_plan=args.a_plan,
                                alpha_plan=args.alpha_plan, init_error=(args.init_error, 0.0), acc_plan=args.acc_plan,
@@ -135,18 +148,18 @@ def main(argv: list[str]) -> int:
                            init_error=(args.init_error, 0.0), decay=args.decay, decay_lin=args.decay_lin,
                            acc_plan=args.acc_plan,
                            init_error_lin=(args.init_error, 0.0), f_max=None if args.no_force_bound else args.f_max)
-    except core.InfeasibleError as exc:
+    except InfeasibleError as exc:
         if args.json:
             print(json.dumps({"status": "infeasible", "axis": exc.axis, "binding": list(exc.binding),
                               "relax": list(exc.relax), "message": str(exc)}))
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    except core.GainsError as exc:
+    except GainsError as exc:
         if args.json:
             print(json.dumps({"status": "failed", "message": str(exc)}))
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    except ValueError as exc:  # a request the core refuses (one sentence)
+    except ValueError as exc:  # a request the synthesizer refuses (one sentence)
         raise ConfigError(f"cushion gains: {exc}") from None
     print(json.dumps(cert.to_dict(), indent=2) if args.json else _fmt_synthesis(cert))
     return 0

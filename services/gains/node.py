@@ -1,6 +1,6 @@
 """Gain manager node: solves the LMI gains, serves them latched on `control/gains`, re-solves on `control/load`.
 
-The algorithm is services/gains/core.py; this node only schedules it. On
+The algorithm is services/gains/synthesizer.py; this node only schedules it. On
 start it solves for the configured load interval and latches the result;
 each `control/load` narrows the interval (the reported load ± a band, or
 the message's own [m_min, m_max]) and re-solves on a worker thread (never
@@ -17,8 +17,12 @@ import threading
 from dataclasses import dataclass
 
 from schemas import Gains, Load
+from services.common.limits import A_SAFE
 
-from . import core
+from .bounds import DEFAULT_ALPHA_PLAN, DEFAULT_LOAD_RANGE, DEFAULT_M_NOM
+from .certificate import Certificate, GainsError
+from .sdp import solver_name
+from .synthesizer import GainSynthesizer
 
 SERVICE = "gains"
 
@@ -29,12 +33,12 @@ class GainsParams:
     reported load (kg); m_nom: the controller's nominal load (kg); a: safe |θ̇| (rad/s); a_plan:
     planned |θ̇_d| bound (rad/s, 0 = 0.8 a); alpha_plan: planned |θ̈_d| bound (rad/s²); solver."""
 
-    load_range: tuple[float, float] = core.DEFAULT_LOAD_RANGE
+    load_range: tuple[float, float] = DEFAULT_LOAD_RANGE
     band_kg: float = 10.0
-    m_nom: float = core.DEFAULT_M_NOM
-    a: float = core.SAFE_RATE
+    m_nom: float = DEFAULT_M_NOM
+    a: float = A_SAFE
     a_plan: float = 0.0
-    alpha_plan: float = core.DEFAULT_ALPHA_PLAN
+    alpha_plan: float = DEFAULT_ALPHA_PLAN
     solver: str = "clarabel"
 
     def validate(self) -> None:
@@ -49,7 +53,7 @@ class GainsParams:
             raise ValueError(f"a_plan must be in [0, a), got {self.a_plan}")
         if not (self.alpha_plan > 0):
             raise ValueError(f"alpha_plan must be positive, got {self.alpha_plan}")
-        core.solver_name(self.solver)
+        solver_name(self.solver)
 
     def interval_for(self, msg: Load) -> tuple[float, float]:
         """The load interval a `control/load` message asks to be robust over (kg), within load_range."""
@@ -63,7 +67,7 @@ class GainsParams:
         return lo, hi
 
 
-def gains_message(cert: core.Certificate, status: str) -> Gains:
+def gains_message(cert: Certificate, status: str) -> Gains:
     lo, hi = cert.reference.load_range
     g = cert.gains
     return Gains(stamp_ns=0, kp=tuple(map(float, g.kp)), kd=tuple(map(float, g.kd)), a=float(cert.a),
@@ -74,19 +78,19 @@ def gains_message(cert: core.Certificate, status: str) -> Gains:
 class GainsNode:
     def __init__(self, node, params: GainsParams):
         self.node, self.params = node, params
-        self.synth = core.GainSynthesizer(m_nom=params.m_nom, solver=params.solver)
+        self.synth = GainSynthesizer(m_nom=params.m_nom, solver=params.solver)
         self.current: Gains | None = None
         self.pending: Load | None = None
         self.cond = threading.Condition()
         self.pub = node.publisher("control/gains")
         node.subscribe("control/load", self.on_load)
 
-    def solve(self, load_range: tuple[float, float]) -> core.Certificate:
+    def solve(self, load_range: tuple[float, float]) -> Certificate:
         p = self.params
         return self.synth.solve(load_range=load_range, m_nom=p.m_nom, a=p.a, a_plan=p.a_plan or None,
                                 alpha_plan=p.alpha_plan)
 
-    def publish(self, cert: core.Certificate, status: str) -> None:
+    def publish(self, cert: Certificate, status: str) -> None:
         self.current = self.node.latch("control/gains", gains_message(cert, status), self.pub)
         self.node.extra.update(solve_time_s=cert.solve_time_s, certified_bound=cert.theta_rate_bound)
 
@@ -115,7 +119,7 @@ class GainsNode:
         try:
             lo, hi = self.params.interval_for(msg)
             cert = self.solve((lo, hi))
-        except (ValueError, core.GainsError) as exc:
+        except (ValueError, GainsError) as exc:
             self.node.extra["failed_resolves"] = self.node.extra.get("failed_resolves", 0) + 1
             self.node.event(f"re-solve for load {msg.m:g} kg failed, keeping previous gains: {exc}")
             if self.current is not None:
@@ -153,7 +157,7 @@ def main(argv: list[str]) -> int:
         gn = GainsNode(node, params)
         try:
             gn.start()
-        except (ValueError, core.GainsError) as exc:
+        except (ValueError, GainsError) as exc:
             node.state = "fault"
             node.event(f"no certified gains for {params.load_range}: {exc}")
             return 1

@@ -290,7 +290,7 @@ def main(argv: list[str]) -> int:
     scenarios = load(args.scenarios, args.generate, args.seed)
     gains: Any = args.gains
     if args.gains == "lmi":  # solved once here, the same problem the gain manager solves at start
-        from services.gains.core import GainSynthesizer
+        from services.gains.synthesizer import GainSynthesizer
 
         gains = GainSynthesizer(m_nom=args.nominal_load).solve(load_range=(0.0, 75.0)).gains
     options: dict[str, Any] = {"gains": gains, "nominal_load_kg": args.nominal_load,

@@ -27,7 +27,8 @@ import cvxpy as cp
 import numpy as np
 import scs
 
-from services.gains.core import GainsError, GainSynthesizer
+from services.gains.certificate import GainsError
+from services.gains.synthesizer import GainSynthesizer
 
 LOAD_CYCLE = ((0.0, 75.0), (55.0, 65.0), (10.0, 20.0), (15.0, 15.0))
 GOAL_MS = 100.0
