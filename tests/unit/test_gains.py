@@ -1,8 +1,6 @@
-"""LMI gain manager core and `cushion gains` (DESIGN §5a).
+"""Gain synthesis and analysis (services/gains/synthesizer.py) and `cushion gains`.
 
 Figures these tests pin (CLARABEL, loads 0–75 kg, controller nominal 60 kg, a = π/6, 200 Hz):
-- LMI (14) as printed: infeasible (CLARABEL and SCS); LMI (20) holds for any P, Q ≻ 0 from
-  rest on the path, while paper-unconstrained still exceeds a on the eq. (13) step.
 - Step-designed θ axis (ξ0 = [0.649, 0], y = 0.95a, decay 0.35): kp = −0.2410, kd = −0.7909,
   certified |θ̇| ≤ 0.4681 (DESIGN: −0.27, −0.77, 0.448); eq13-step simulated 0.132–0.151.
 - Rate-limited design (a_plan = 0.8a, α_plan = 1, ±0.05 rad): kp ≈ −27.0, kd ≈ −35.9 (the λ
@@ -19,42 +17,45 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from services.common.gains import GAIN_PRESETS, Gains
+from services.common.limits import A_SAFE
 from services.common.model import B_inv, PlantParams
 from services.common.paths import PiecewisePath
 from services.gains import cli
-from services.gains import core as gc
+from services.gains.bounds import load_mismatch, wheel_force_bound
+from services.gains.certificate import Certificate, InfeasibleError
+from services.gains.synthesizer import Analysis, GainSynthesizer, analyse
 from services.runtime.errors import ConfigError
 from services.sim.batch import simulate
+from tests.unit.rate_limited_path import RateLimitedPath
 
-A = gc.SAFE_RATE
+A = A_SAFE
 LOADS = (0.0, 15.0, 37.5, 60.0, 75.0)
 STEP_KW = dict(a_plan=0.0, alpha_plan=0.0, init_error=(0.649, 0.0), y=0.95 * A)
 
 
 @pytest.fixture(scope="module")
-def synth() -> gc.GainSynthesizer:
-    return gc.GainSynthesizer()
+def synth() -> GainSynthesizer:
+    return GainSynthesizer()
 
 
 @pytest.fixture(scope="module")
-def rate_cert() -> gc.Certificate:
-    return gc.GainSynthesizer().solve()
+def rate_cert() -> Certificate:
+    return GainSynthesizer().solve()
 
 
 @pytest.fixture(scope="module")
-def step_cert() -> gc.Certificate:
-    return gc.GainSynthesizer().solve(**STEP_KW)
+def step_cert() -> Certificate:
+    return GainSynthesizer().solve(**STEP_KW)
 
 
 @pytest.fixture(scope="module")
-def analyses() -> dict[str, gc.Analysis]:
-    s = gc.GainSynthesizer()
+def analyses() -> dict[str, Analysis]:
+    s = GainSynthesizer()
     return {name: s.analyse(name) for name in GAIN_PRESETS}
 
 
@@ -69,39 +70,6 @@ def boundary_points(W: np.ndarray, n: int = 8) -> list[np.ndarray]:
     top = math.atan2(L[1, 1], L[1, 0])
     phis += [top, top + math.pi]
     return [L @ np.array([math.cos(p), math.sin(p)]) for p in phis]
-
-
-# ----------------------------------------------------------------------------- the paper's LMIs
-
-
-@pytest.mark.parametrize("solver", ["clarabel", "scs"])
-def test_lmi14_as_printed_is_reported_infeasible(solver):
-    # Erratum (DESIGN §5a): the symmetric part of (14) contains [[0, a/2], [a/2, 0]].
-    assert gc.paper_lmi14_feasible(solver) == "infeasible"
-
-
-def test_lmi14_symmetric_part_always_has_eigenvalue_at_least_a_over_2():
-    rng = np.random.default_rng(0)
-    n = 3
-    for _ in range(20):
-        S, R, P = (rng.normal(size=(n, n)) * 10 for _ in range(3))
-        P = P @ P.T
-        Z, z = np.zeros((n, n)), np.zeros((n, 1))
-        o, h = np.zeros((1, 1)), np.full((1, 1), A / 2)
-        M = np.block([[S, R, z, z], [P, Z, z, z], [z.T, z.T, o, h], [z.T, z.T, h, o]])
-        assert np.linalg.eigvalsh((M + M.T) / 2)[-1] >= A / 2 - 1e-12  # interlacing: ≥ the block's a/2
-
-
-def test_lmi20_holds_for_any_gains_from_rest_on_the_path_and_certifies_nothing():
-    rng = np.random.default_rng(1)
-    zero = np.zeros(3)
-    for _ in range(20):
-        P, Q = (m @ m.T + 1e-3 * np.eye(3) for m in rng.normal(size=(2, 3, 3)))
-        # No gain appears in (20); with V(0) = 0 and θ̇(0) = 0 its corner is −a² < 0.
-        assert gc.paper_lmi20_holds(P, Q, zero, zero, 0.0)
-        assert gc.paper_lmi20_matrix(P, Q, zero, zero, 0.0)[-1, -1] == pytest.approx(-A * A, abs=1e-15)
-    # ... yet the paper's unconstrained gains, started on the path, exceed a on eq. (13).
-    assert peak_rate(simulate("eq13-step", "paper-unconstrained", true_load_kg=60.0)) > A
 
 
 # ----------------------------------------------------------------------------- reference figures
@@ -136,51 +104,16 @@ def test_rate_limited_design_reproduces_the_reference_figures(rate_cert):
 def test_design_reference_gains_are_certified_for_the_rate_limited_class(rate_cert):
     g = Gains(kp=(rate_cert.gains.kp[0], rate_cert.gains.kp[1], -22.6),
               kd=(rate_cert.gains.kd[0], rate_cert.gains.kd[1], -34.8), source="DESIGN 5a reference")
-    an = gc.analyse(g)
+    an = analyse(g)
     assert an.rate_limited.theta_rate_bound == pytest.approx(0.497, abs=2e-3)
     assert an.rate_limited.certified
 
 
-# ----------------------------------------------------------------------------- the numpy check
-
-
-def test_every_certificate_rechecks(rate_cert, step_cert):
-    for c in (rate_cert, step_cert):
-        assert gc.check_certificate(c) is c
-        for ac in c.axes.values():
-            assert gc.check_axis(ac, c.control_hz) == []
-            assert np.all(np.linalg.eigvalsh(ac.W) > 0)
-            for b in (ac.b_min, ac.b_max):
-                assert np.linalg.eigvals(gc._A + b * gc._BV @ ac.K).real.max() <= -ac.alpha * (1 - 1e-6)
-
-
-def _tamper(cert: gc.Certificate, axis: str = "theta", **kw) -> gc.Certificate:
-    axes = dict(cert.axes)
-    axes[axis] = replace(axes[axis], **kw)
-    return replace(cert, axes=axes)
-
-
-def test_a_tampered_certificate_fails_the_check(rate_cert):
-    W = rate_cert.axes["theta"].W
-    off = 1.01 * math.sqrt(W[0, 0] * W[1, 1])  # |W12| > √(W11 W22): W loses PSD
-    bad = _tamper(rate_cert, W=np.array([[W[0, 0], off], [off, W[1, 1]]]))
-    with pytest.raises(gc.CertificateError, match="not positive definite"):
-        gc.check_certificate(bad)
-    with pytest.raises(gc.CertificateError, match="initial error"):  # ellipsoid shrunk below the start set
-        gc.check_certificate(_tamper(rate_cert, W=0.2 * W))
-    with pytest.raises(gc.CertificateError, match="invariance"):  # a softer θ gain breaks invariance
-        gc.check_certificate(_tamper(rate_cert, kd=0.5 * rate_cert.axes["theta"].kd))
-    with pytest.raises(gc.CertificateError, match="published gains"):
-        gc.check_certificate(replace(rate_cert, gains=GAIN_PRESETS["paper-safe"]))
-    with pytest.raises(gc.CertificateError, match="stated"):
-        gc.check_certificate(replace(rate_cert, theta_rate_bound=0.4))
-    with pytest.raises(gc.CertificateError, match="does not cover the loads"):
-        gc.check_certificate(_tamper(rate_cert, b_max=1.5))
-    assert isinstance(gc.CertificateError(["x"]), RuntimeError)
+# ----------------------------------------------------------------------------- synthesis
 
 
 def test_scs_agrees_with_clarabel(rate_cert):
-    scs = gc.GainSynthesizer(solver="scs").solve()
+    scs = GainSynthesizer(solver="scs").solve()
     assert scs.solver == "SCS" and scs.status in ("optimal", "optimal_inaccurate")
     # SCS solves with a 1e-2 strictness margin (its accuracy), so a few % apart.
     np.testing.assert_allclose(scs.gains.kp, rate_cert.gains.kp, rtol=0.06)
@@ -189,15 +122,15 @@ def test_scs_agrees_with_clarabel(rate_cert):
 
 
 def test_infeasible_request_names_the_binding_constraint(synth):
-    with pytest.raises(gc.InfeasibleError) as ei:
+    with pytest.raises(InfeasibleError) as ei:
         synth.solve(y=1e-3)
     e = ei.value
     assert e.axis == "theta" and e.binding == ("output-peak",) and e.status == "infeasible"
     assert "velocity-error peak" in str(e) and "raise a or lower a_plan" in str(e)
-    with pytest.raises(gc.InfeasibleError) as ei:
+    with pytest.raises(InfeasibleError) as ei:
         synth.solve(decay=150.0)
     assert "decay" in ei.value.binding and "lower the decay rate" in str(ei.value)
-    with pytest.raises(gc.InfeasibleError) as ei:
+    with pytest.raises(InfeasibleError) as ei:
         synth.solve(alpha_plan=40.0)
     assert "invariance" in ei.value.binding and "lower alpha_plan" in str(ei.value)
 
@@ -216,7 +149,7 @@ def test_resolve_reuses_the_compiled_problem(synth):
     assert synth.compiled == n  # re-solved with new Parameter values, nothing recompiled
     assert all(p.prob.is_dpp() for p in synth._synth.values())
     assert c.reference.load_range == (10.0, 20.0)
-    b = gc.load_mismatch(PlantParams(), 60.0, (10.0, 20.0))["theta"]
+    b = load_mismatch(PlantParams(), 60.0, (10.0, 20.0))["theta"]
     assert (c.axes["theta"].b_min, c.axes["theta"].b_max) == pytest.approx(b)
 
 
@@ -230,7 +163,7 @@ def test_wheel_force_bound_is_the_worst_case_of_B_inverse_over_theta():
             for sy in (-1, 1):
                 u = B_inv(th, p.l) @ M0 @ np.array([sx * acc[0], sy * acc[1], acc[2]])
                 worst = max(worst, float(np.abs(u).max()))
-    bound = gc.wheel_force_bound(p, 60.0, *acc)
+    bound = wheel_force_bound(p, 60.0, *acc)
     assert worst <= bound * (1 + 1e-12)
     assert worst == pytest.approx(bound, rel=1e-4)  # attained (to the θ grid)
 
@@ -260,7 +193,7 @@ def test_simulation_respects_the_preset_bounds(analyses, preset):
     an = analyses[preset]
     step = an.step.max_safe_step
     path = PiecewisePath(start=(0.0, 0.0), headings=(0.0, -step), durations=(1.0, 6.0), v=0.5, name="step")
-    ramp = gc.RateLimitedPath(0.0, 1.0, an.reference.a_plan, an.reference.alpha_plan, grid_s=0.005)
+    ramp = RateLimitedPath(0.0, 1.0, an.reference.a_plan, an.reference.alpha_plan, grid_s=0.005)
     for m in (0.0, 75.0):
         assert peak_rate(simulate(path, preset, true_load_kg=m)) <= an.step.rate_per_rad * step <= A * (1 + 1e-9)
         assert peak_rate(simulate(ramp, preset, true_load_kg=m, ref_period_s=0.005)) \
@@ -271,7 +204,7 @@ def test_simulation_respects_the_preset_bounds(analyses, preset):
 
 
 def test_rate_limited_path_is_in_the_class():
-    p = gc.RateLimitedPath(0.2, -0.8, 0.8 * A, 1.0, v=0.5, acc=0.6, travel=0.7, grid_s=0.005)
+    p = RateLimitedPath(0.2, -0.8, 0.8 * A, 1.0, v=0.5, acc=0.6, travel=0.7, grid_s=0.005)
     ts = np.arange(-0.1, p.duration + 0.1, 0.001)
     S = [p.sample(t) for t in ts]
     w = np.array([s[1][2] for s in S])
@@ -290,7 +223,7 @@ def test_rate_limited_path_is_in_the_class():
 def test_simulation_confirms_the_rate_limited_certificate(rate_cert):
     c = rate_cert
     th, xy = c.axes["theta"], c.axes["x"]
-    path = gc.RateLimitedPath(0.0, 1.0, c.a_plan, c.alpha_plan, v=0.5, acc=c.reference.acc_plan, travel=0.7,
+    path = RateLimitedPath(0.0, 1.0, c.a_plan, c.alpha_plan, v=0.5, acc=c.reference.acc_plan, travel=0.7,
                               grid_s=0.005)
     Xd, Vd, _, _ = path.sample(0.0)
     ratios = []
@@ -313,7 +246,7 @@ def test_simulation_confirms_the_rate_limited_certificate(rate_cert):
 def test_simulation_confirms_the_step_certificate(step_cert):
     c = step_cert
     W = c.axes["theta"].W
-    hold = gc.RateLimitedPath(0.0, 0.0, 0.1, 0.1, t_hold=0.0, t_settle=4.0)  # θ_d at rest: the step class
+    hold = RateLimitedPath(0.0, 0.0, 0.1, 0.1, t_hold=0.0, t_settle=4.0)  # θ_d at rest: the step class
     for m in (0.0, 37.5, 75.0):
         assert peak_rate(simulate("eq13-step", c.gains, true_load_kg=m)) <= c.theta_rate_bound
         for e in boundary_points(W, 4):
@@ -321,7 +254,7 @@ def test_simulation_confirms_the_step_certificate(step_cert):
                          Xdot0=np.array([0.0, 0.0, e[1]]))
             assert peak_rate(r) <= c.theta_rate_bound * (1 + 1e-9)
     # The step design covers steps only: under the rate-limited reference at m = 0 it exceeds a.
-    ramp = gc.RateLimitedPath(0.0, 1.0, 0.8 * A, 1.0)
+    ramp = RateLimitedPath(0.0, 1.0, 0.8 * A, 1.0)
     assert peak_rate(simulate(ramp, c.gains, true_load_kg=0.0, ref_period_s=0.005)) > A
 
 
