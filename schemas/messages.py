@@ -1,17 +1,19 @@
-"""Typed messages of the cushion robot bus (DESIGN §3).
+"""Typed messages of the cushion robot bus (the key expressions are in `schemas/keys.py`).
 
 Every payload is a msgspec Struct encoded as JSON (`application/json`), with
-`stamp_ns` on the run's clock (sim or wall, DESIGN §4) and a per-publisher
-`seq`. Every physical float carries both a lower and an upper bound: msgspec
-rejects NaN and infinity only through such bounds (TECH-NOTES §4), and a
-bound on both sides rejects both. Vectors are fixed-length tuples, so a
-wrong length is a decode error.
+`stamp_ns` on the run's clock (sim or wall, see `services/run.py --clock`) and a
+per-publisher `seq`. Every physical float carries both a lower and an upper bound:
+msgspec rejects NaN and infinity only through such bounds (`schemas/codec.py`), and a
+bound on both sides rejects both. Every integer stamp and sequence number is at most
+2^64 − 1 (u64): JSON integers have no size, and msgspec decodes any of them into a
+Python int. Vectors are fixed-length tuples, so a wrong length is a decode error.
 
 Symbols follow the paper: X = [x, y, θ], Ẋ, Ẍ; wheel forces u = [f1, f2, f3].
 """
 
 from __future__ import annotations
 
+import typing
 from typing import Annotated, Literal
 
 import msgspec
@@ -27,8 +29,13 @@ Seconds = Annotated[float, Meta(ge=0.0, le=1e9, description="s, >= 0")]
 Newtons = Annotated[float, Meta(ge=-1e6, le=1e6, description="N")]
 Kilograms = Annotated[float, Meta(ge=0.0, le=1e4, description="kg, >= 0")]
 Probability = Annotated[float, Meta(ge=0.0, le=1.0)]
-Stamp = Annotated[int, Meta(ge=0, description="ns on the run's clock (sim or wall)")]
-Seq = Annotated[int, Meta(ge=0, description="per-publisher sequence number")]
+#: Largest unsigned 64-bit integer: the upper bound of every stamp (ns) and sequence number.
+#: msgspec's `Meta(le=...)` only takes int64 bounds, so `Message.__post_init__` enforces it
+#: (on decode, on `codec.validate` and in constructors) and `extra_json_schema` exports it.
+U64_MAX = 2**64 - 1
+_U64 = {"maximum": U64_MAX}
+Stamp = Annotated[int, Meta(ge=0, description="ns on the run's clock (sim or wall), u64", extra_json_schema=_U64)]
+Seq = Annotated[int, Meta(ge=0, description="per-publisher sequence number, u64", extra_json_schema=_U64)]
 Count = Annotated[int, Meta(ge=0)]
 Name = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:/-]+$")]
 Text = Annotated[str, Meta(max_length=512)]
@@ -37,11 +44,31 @@ Vec3 = tuple[Finite, Finite, Finite]
 """A 3-vector [x, y, θ] (or its derivatives); units given per field."""
 
 
+_U64_FIELDS: dict[type, tuple[str, ...]] = {}
+
+
+def _u64_fields(tp: type) -> tuple[str, ...]:
+    """Names of the fields of `tp` typed Stamp or Seq (cached per type)."""
+    names = _U64_FIELDS.get(tp)
+    if names is None:
+        hints = typing.get_type_hints(tp, include_extras=True)
+        names = tuple(f.name for f in msgspec.structs.fields(tp) if hints[f.name] in (Stamp, Seq))
+        _U64_FIELDS[tp] = names
+    return names
+
+
 class Message(Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """Fields every message carries."""
+    """Fields every message carries: stamp_ns (ns, u64) and seq (u64)."""
 
     stamp_ns: Stamp
     seq: Seq = 0
+
+    def __post_init__(self) -> None:
+        # Every Stamp/Seq field (stamp_ns, seq, next_ns, worst_stamp_ns) fits a u64; msgspec turns
+        # this ValueError into a ValidationError when decoding or converting.
+        for name in _u64_fields(type(self)):
+            if getattr(self, name) > U64_MAX:
+                raise ValueError(f"`{name}` must be <= 2^64 - 1 (u64)")
 
 
 class Pose2D(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -300,6 +327,7 @@ __all__ = [
     "SafetyStatus",
     "ServiceStatus",
     "StateEstimate",
+    "U64_MAX",
     "WheelForces",
     "msgspec",
 ]

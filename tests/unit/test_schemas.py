@@ -139,3 +139,27 @@ def _sample(tp):
                 "reason": "not_found", "std": (0.01,) * 6,
             }[f.name]
     return tp(**values)
+
+
+U64_FIELDS = [("WheelForces", "stamp_ns"), ("WheelForces", "seq"), ("PlantState", "stamp_ns"),
+              ("Reference", "stamp_ns"), ("Reference", "next_ns"), ("SafetyStatus", "worst_stamp_ns")]
+
+
+@pytest.mark.parametrize(("name", "field"), U64_FIELDS)
+def test_stamps_and_seq_are_u64(name, field):
+    # JSON integers have no size and msgspec decodes any of them: 2^64 - 1 is the largest stamp.
+    from schemas.messages import U64_MAX
+
+    tp = MESSAGE_TYPES[name]
+    schema = json.loads((schema_export.JSON_DIR / f"{name}.json").read_text())
+    base = json.loads(encode(_sample(tp)))
+    ok = decode(tp, json.dumps({**base, field: U64_MAX}).encode())
+    assert getattr(ok, field) == U64_MAX == 2**64 - 1
+    jsonschema.validate({**base, field: U64_MAX}, schema)
+    for bad in (2**64, 2**64 + 1, 10**30):
+        with pytest.raises(SchemaError, match=f"`{field}` must be <= 2"):
+            decode(tp, json.dumps({**base, field: bad}).encode())
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate({**base, field: bad}, schema)
+    with pytest.raises(ValueError, match="u64"):  # refused at the sender too
+        tp(**{**msgspec.structs.asdict(_sample(tp)), field: 2**64})
