@@ -94,6 +94,13 @@ class Stack:
         self.stop_all()
 
     def start_router(self, timeout: float = 15.0) -> str:
+        """Start the embedded router on a free loopback port; return its endpoint.
+
+        The router loads `deploy/zenoh/router.json5` (its 1 s lease: clients notice a frozen
+        router within about that; no scouting) and `--listen` only replaces the file's endpoint.
+        A frozen *client* is noticed after the lease that client advertises (its own config).
+        timeout: wall s for the port to accept connections.
+        """
         port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
         proc = self.start("router", ["--listen", self.endpoint], connect=False)

@@ -1,7 +1,11 @@
 """`cushion router`: a zenoh session in router mode (the zenohd binary is not installable here).
 
 The config is zenoh's own JSON5 (`deploy/zenoh/router.json5` by default), so
-the same file works with a stock `zenohd -c FILE`. Runs until SIGTERM/SIGINT.
+the same file works with a stock `zenohd -c FILE`. The file is loaded whether or not
+endpoints are given: `--listen`/`--connect` only replace its endpoint lists (and `--cfg`
+any other key), so the shipped lease (1000 ms: a frozen service's liveliness token
+vanishes within about a lease) and scouting settings (no multicast, no gossip) hold for the
+embedded router of `cushion run` too. Runs until SIGTERM/SIGINT.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ def main(argv: list[str]) -> int:
     p.set_defaults(mode="router")
     args = p.parse_args(argv)
     log = setup_logging("router", args.log_level)
-    if args.config is None and not args.listen:
+    if args.config is None:  # the shipped file, also with --listen (which overrides its endpoints)
         args.config = str(DEFAULT_ROUTER_CONFIG)
     conf = zenoh_config(args)
     stop = stop_event()
