@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Literal
@@ -21,7 +22,7 @@ from typing import Literal
 import numpy as np
 
 from services.common.gains import PAPER_SAFE, Gains
-from services.common.model import WHEEL_OFFSETS, PlantParams
+from services.common.model import DEFAULT_F_MAX, WHEEL_OFFSETS, PlantParams
 from services.common.reference import RefSample, reference_at, wrap_angle
 
 _PI = math.pi
@@ -31,6 +32,9 @@ _ALPHA = np.array(WHEEL_OFFSETS)
 
 def _is_positive_real(v) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+
+#: Largest wheel force (N) a WheelForces message carries (the schema's `Newtons` bound).
+SCHEMA_F_MAX = 1e6
 
 Mode = Literal["track", "stop_stale_ref", "stop_stale_state", "stop_estop", "idle"]
 MODES: tuple[str, ...] = ("track", "stop_stale_ref", "stop_stale_state", "stop_estop", "idle")
@@ -64,6 +68,28 @@ def computed_torque(
     e2 = np.asarray(Xdot, dtype=float) - np.asarray(Xd_dot, dtype=float)
     acc = np.asarray(Xd_ddot, dtype=float) + gains.kp_vec * e1 + gains.kd_vec * e2
     return _generalised_to_wheels(np.asarray(M0_nom, dtype=float) @ acc, float(X[2]), l)
+
+
+def clip_wheels(u: np.ndarray, f_max: float) -> tuple[np.ndarray, bool]:
+    """Clip each wheel force to [−f_max, f_max] (N), as the plant's drivers do; return (u, clipped).
+
+    Why per wheel and not a uniform scaling of the vector: it is exactly what the plant does
+    (`services.common.model.saturate`) at the same limit, and clipping twice at the same limit is
+    clipping once. So on a plant whose f_max is at most the controller's the realised force is
+    bit-identical to what an unclipped command would have produced: no run that stays under
+    f_max, and no run the plant already saturates, changes (eq. 28 with the paper's safe gains
+    peaks at 557 N, under the default 750 N). Scaling would keep the direction of B(θ) u, but
+    only by changing the realised force of runs the plant saturates anyway. The controlled stop
+    does scale (`controlled_stop`), because its monotone-|θ̇| argument needs the torque's sign.
+    A non-finite component (only reachable through gains so large that the arithmetic overflows)
+    becomes ±f_max for ±inf and 0 for NaN, so the command is always finite.
+    """
+    u = np.asarray(u, dtype=float)
+    f1, f2, f3 = abs(float(u[0])), abs(float(u[1])), abs(float(u[2]))
+    if max(f1, f2, f3) <= f_max:  # the common case (NaN compares False: handled below)
+        return u, False
+    u = np.nan_to_num(u, nan=0.0, posinf=f_max, neginf=-f_max)
+    return np.clip(u, -f_max, f_max), True
 
 
 @dataclass(frozen=True)
@@ -142,6 +168,15 @@ class ControllerParams:
     ref_timeout_s: grace (s) after the reference's promised next sample (or its stamp
     when no promise) before it counts stale; state_timeout_s: the node's deadline (s)
     for a fresh plant state in wall-clock mode; stop: the controlled-stop law.
+    f_max: per-wheel force limit (N) of the nominal plant; every command is clipped to ±f_max
+    (`clip_wheels`), so no gains can make the controller send a force the plant cannot
+    apply or the WheelForces schema rejects (at most 1e6 N).
+    ref_horizon_s: how far (s) a reference's stamp may lie ahead of the controller's clock
+    (the tick it is answering), and its promised next sample ahead of its own stamp; beyond
+    that it is rejected (`accept_reference`), so one sample stamped in the far future cannot
+    become "the newest" and shadow the genuine stream. Default 0.25 s: 5 periods of a 20 Hz
+    source (the Reference message's minimum rate); it must exceed the source's period (plus, on
+    the wall clock, any skew between the source's clock and the state publisher's).
     resume_rate (rad/s), resume_speed (m/s), resume_min_s (s): when tracking resumes after a
     stop (e-stop reset, stale reference or state), the reference has usually moved on while the
     robot stood still; the controller re-anchors (see `Anchor`) so that closing that gap adds
@@ -156,12 +191,16 @@ class ControllerParams:
     resume_rate: float = 0.2
     resume_speed: float = 0.25
     resume_min_s: float = 0.5
+    f_max: float = DEFAULT_F_MAX
+    ref_horizon_s: float = 0.25
 
     def validate(self) -> ControllerParams:
         self.gains.validate()
         self.stop.validate()
+        if not (_is_positive_real(self.f_max) and self.f_max <= SCHEMA_F_MAX):
+            raise ValueError(f"controller f_max must be a finite force in (0, {SCHEMA_F_MAX:g}] N, got {self.f_max!r}.")
         self.nominal_plant  # noqa: B018 - builds and validates the nominal plant
-        for name in ("ref_timeout_s", "state_timeout_s"):
+        for name in ("ref_timeout_s", "state_timeout_s", "ref_horizon_s"):
             v = getattr(self, name)
             if not _is_positive_real(v):
                 raise ValueError(f"controller {name} must be a finite number of seconds > 0, got {v!r}.")
@@ -169,8 +208,13 @@ class ControllerParams:
 
     @cached_property
     def nominal_plant(self) -> PlantParams:
-        """PlantParams with the nominal load: what the controller believes it drives."""
-        return PlantParams(m=float(self.m_nom)).validate()
+        """PlantParams with the nominal load and f_max: what the controller believes it drives."""
+        return PlantParams(m=float(self.m_nom), f_max=float(self.f_max)).validate()
+
+    @cached_property
+    def ref_horizon_ns(self) -> int:
+        """ref_horizon_s in ns."""
+        return int(round(self.ref_horizon_s * 1e9))
 
     @cached_property
     def M0_nom(self) -> np.ndarray:
@@ -189,6 +233,39 @@ def ref_deadline_ns(ref: RefSample, ref_timeout_s: float) -> int:
     """Last stamp (ns) at which `ref` still counts fresh."""
     base = ref.next_ns if ref.next_ns else ref.stamp_ns
     return base + int(round(ref_timeout_s * 1e9))
+
+
+def reference_beyond_horizon(ref: RefSample, t_now_ns: int | None, params: ControllerParams) -> bool:
+    """True if `ref` cannot be genuine for a controller whose clock reads t_now_ns (ns).
+
+    Its stamp lies more than ref_horizon_s ahead of t_now_ns (None: no clock yet, the stamp
+    is not judged), or it promises its next sample more than ref_horizon_s after its own stamp
+    (such a promise would keep it fresh, and in sim lockstep stop the waiting, for that long).
+    """
+    h = params.ref_horizon_ns
+    if ref.next_ns and ref.next_ns > ref.stamp_ns + h:
+        return True
+    return t_now_ns is not None and ref.stamp_ns > int(t_now_ns) + h
+
+
+def accept_reference(held: RefSample | None, new: RefSample, t_now_ns: int | None, params: ControllerParams,
+                     reject: Callable[[str, str], None] | None = None) -> bool:
+    """The newest-reference rule: should `new` replace `held`, on a controller clock at t_now_ns (ns)?
+
+    A sample beyond the horizon (`reference_beyond_horizon`) is refused, and reported through
+    `reject(key, reason)` if given (the node passes its diag counter; the rule itself is pure).
+    Otherwise `new` replaces nothing held, a held sample that is itself beyond the horizon
+    (taken before the controller had a clock), or an older one. Equal or older stamps are
+    dropped silently: duplicates and reordering are not faults. t_now_ns is the controller's
+    last tick (`ControllerState.est_ns`), None before the first.
+    """
+    if reference_beyond_horizon(new, t_now_ns, params):
+        if reject is not None:
+            now = "no clock yet" if t_now_ns is None else f"{int(t_now_ns) / 1e9:.3f} s"
+            reject("plan/reference", f"reference stamped {new.stamp_ns / 1e9:.3f} s (next {new.next_ns / 1e9:.3f} s) "
+                   f"is beyond the {params.ref_horizon_s:g} s horizon of the controller's clock ({now})")
+        return False
+    return held is None or reference_beyond_horizon(held, t_now_ns, params) or new.stamp_ns > held.stamp_ns
 
 
 RESUME_FROM = ("stop_estop", "stop_stale_ref", "stop_stale_state")
@@ -244,7 +321,9 @@ class ControllerState:
     that went stale (tracking resumes only with a newer one); last_state_ns: stamp of the
     last measured state; est_*: last state (measured, or dead-reckoned while state is stale).
     Counters: steps, track_steps, stop_steps, refs_received, refs_ignored (older than the
-    newest), stale_ref_events, estop_events, stale_state_steps.
+    newest), refs_rejected_future (distinct samples beyond the horizon, `accept_reference`;
+    rejected_ref is the last of them), stale_ref_events, estop_events, stale_state_steps,
+    clipped_steps (ticks whose command `clip_wheels` limited to ±f_max).
     """
 
     mode: str = "idle"
@@ -260,6 +339,8 @@ class ControllerState:
     stop_steps: int = 0
     refs_received: int = 0
     refs_ignored: int = 0
+    refs_rejected_future: int = 0
+    rejected_ref: RefSample | None = None
     stale_ref_events: int = 0
     estop_events: int = 0
     stale_state_steps: int = 0
@@ -269,6 +350,7 @@ class ControllerState:
     blend_ns: int = 0
     gain_switches: int = 0
     anchor: Anchor | None = None
+    clipped_steps: int = 0
 
 
 def effective_gains(state: ControllerState, t_ns: int, params: ControllerParams) -> Gains:
@@ -348,7 +430,9 @@ def step(
     """One control tick at t_ns with a fresh measured state (X, Ẋ); returns (state, u, mode).
 
     ref is the newest reference the node holds (None = none yet); an older stamp than one
-    already seen is ignored (counted). Mode, by priority:
+    already seen is ignored (counted), and one beyond ref_horizon_s of t_ns is rejected
+    (counted once per sample) and never becomes the newest (`accept_reference`). The command
+    is clipped to ±f_max per wheel (`clip_wheels`, counted in clipped_steps). Mode, by priority:
     - "stop_estop": an e-stop was seen; latched until `reset_estop`;
     - "idle": no reference yet, or the source asks "stop": brake with the stop law
       (a moving robot is braked; at rest that is zero force);
@@ -361,8 +445,11 @@ def step(
     X = np.asarray(X, dtype=float)
     Xdot = np.asarray(Xdot, dtype=float)
     last_ref, received, ignored = state.last_ref, state.refs_received, state.refs_ignored
-    if ref is not None and ref is not last_ref:
-        if last_ref is None or ref.stamp_ns > last_ref.stamp_ns:
+    rejected, rejected_ref = state.refs_rejected_future, state.rejected_ref
+    if ref is not None and ref is not last_ref and ref is not rejected_ref:
+        if reference_beyond_horizon(ref, t_ns, params):
+            rejected, rejected_ref = rejected + 1, ref
+        elif accept_reference(last_ref, ref, t_ns, params):
             last_ref, received = ref, received + 1
         elif ref.stamp_ns < last_ref.stamp_ns:
             ignored += 1
@@ -399,7 +486,8 @@ def step(
                             params.l)
     else:
         anchor = None
-        u = controlled_stop(X, Xdot, params.M0_nom, params.l, params.stop)
+        u = controlled_stop(X, Xdot, params.M0_nom, params.l, params.stop, params.f_max)
+    u, clipped = clip_wheels(u, params.f_max)
 
     new = ControllerState(  # every field changes or is carried: built directly (cheaper than replace)
         mode=mode,
@@ -415,6 +503,8 @@ def step(
         stop_steps=state.stop_steps + (mode != "track"),
         refs_received=received,
         refs_ignored=ignored,
+        refs_rejected_future=rejected,
+        rejected_ref=rejected_ref,
         stale_ref_events=stale_events,
         estop_events=estop_events,
         stale_state_steps=state.stale_state_steps,
@@ -424,6 +514,7 @@ def step(
         blend_ns=state.blend_ns,
         gain_switches=state.gain_switches,
         anchor=anchor,
+        clipped_steps=state.clipped_steps + clipped,
     )
     return new, u, mode
 
@@ -469,7 +560,8 @@ def stale_state_step(
         dt_s = max(0, t_ns - state.est_ns) * 1e-9
         est_X, est_Xdot = _dead_reckon(state.est_X, state.est_Xdot, dt_s, params.stop)
         est_ns = max(t_ns, state.est_ns)
-        u = controlled_stop(est_X, est_Xdot, params.M0_nom, params.l, params.stop)
+        u = controlled_stop(est_X, est_Xdot, params.M0_nom, params.l, params.stop, params.f_max)
+    u, clipped = clip_wheels(u, params.f_max)
     new = replace(
         state,
         mode=mode,
@@ -481,5 +573,6 @@ def stale_state_step(
         steps=state.steps + 1,
         stop_steps=state.stop_steps + 1,
         stale_state_steps=state.stale_state_steps + 1,
+        clipped_steps=state.clipped_steps + clipped,
     )
     return new, u, mode

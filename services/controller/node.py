@@ -80,7 +80,7 @@ class ControllerNode:
     def on_ref(self, msg: Reference) -> None:
         sample = ref_sample(msg)
         with self.cond:
-            if self.ref is None or sample.stamp_ns > self.ref.stamp_ns:
+            if core.accept_reference(self.ref, sample, self.state.est_ns, self.params, self.node.reject):
                 self.ref = sample
             self.cond.notify_all()
 

@@ -372,3 +372,85 @@ def test_resuming_after_an_estop_reset_re_anchors_instead_of_a_step_response():
     assert peak <= params.resume_rate * 1.2 < a, f"peak |θ̇| {peak:.3f} after the reset"
     assert st.anchor is None, "the anchor has faded out"
     assert abs(X[2] - 0.65) < 1e-3, "and the robot tracks the reference again"
+
+
+# -- output bound and stamp horizon (issue 11) ------------------------------------------------
+
+def test_absurd_gains_give_commands_within_f_max_and_the_schema():
+    """Kp = −1e6, Kd = −1e-3 (finite, negative: they validate) on a robot far off its path:
+    every command is finite, within ±f_max per wheel, and encodes as WheelForces."""
+    from schemas import WheelForces, encode
+
+    cp = ControllerParams(gains=Gains(kp=(-1e6,) * 3, kd=(-1e-3,) * 3, source="hostile")).validate()
+    assert cp.f_max == PlantParams().f_max == 750.0
+    s = ControllerState()
+    rng = np.random.default_rng(11)
+    peak = 0.0
+    for k in range(200):
+        X = rng.uniform(-1e3, 1e3, 3)
+        V = rng.uniform(-50.0, 50.0, 3)  # |θ̇| up to 50 rad/s, beyond the 43.8 rad/s measured
+        s, u, mode = step(s, k * 5 * MS, X, V, _ref(k * 5), False, cp)
+        assert mode == "track" and np.all(np.isfinite(u)) and np.max(np.abs(u)) <= cp.f_max
+        encode(WheelForces(stamp_ns=k * 5 * MS, f1=float(u[0]), f2=float(u[1]), f3=float(u[2]), mode=mode))
+        peak = max(peak, float(np.max(np.abs(u))))
+    assert peak == cp.f_max and s.clipped_steps == 200
+
+
+def test_clipping_is_per_wheel_like_the_plant_and_leaves_normal_commands_alone():
+    from services.common.model import saturate
+    from services.controller.core import clip_wheels
+
+    u = np.array([900.0, -20.0, -2000.0])
+    clipped, hit = clip_wheels(u, 750.0)
+    assert hit and clipped.tolist() == saturate(u, 750.0)[0].tolist() == [750.0, -20.0, -750.0]
+    small = np.array([556.9, -100.0, 3.0])
+    same, hit = clip_wheels(small, 750.0)
+    assert not hit and same.tolist() == small.tolist()
+    odd, hit = clip_wheels(np.array([math.inf, -math.inf, math.nan]), 750.0)
+    assert hit and odd.tolist() == [750.0, -750.0, 0.0]
+    # The paper's safe gains on a small error never clip: the normal runs are unchanged.
+    s, u, _ = step(ControllerState(), 20 * MS, X0 + [0.01, 0, 0], V0, _ref(0), False, P)
+    assert s.clipped_steps == 0
+
+
+@pytest.mark.parametrize("bad", [{"f_max": 0.0}, {"f_max": math.inf}, {"f_max": 2e6}, {"f_max": math.nan},
+                                 {"ref_horizon_s": 0.0}, {"ref_horizon_s": -1.0}, {"ref_horizon_s": math.inf}])
+def test_force_limit_and_horizon_are_validated(bad):
+    with pytest.raises(ValueError):
+        ControllerParams(**bad).validate()
+
+
+def test_a_reference_from_the_far_future_is_rejected_and_the_genuine_stream_tracked():
+    s, _, mode = step(ControllerState(), 0, X0, V0, _ref(0), False, P)
+    forged = RefSample(10**18, np.array([5.0, 5.0, 0.0]), np.zeros(3), np.zeros(3), 10**18 + 50 * MS, "track")
+    s, u_forged, mode = step(s, 5 * MS, X0, V0, forged, False, P)
+    assert mode == "track" and s.refs_rejected_future == 1 and s.last_ref.stamp_ns == 0
+    s, _, _ = step(s, 10 * MS, X0, V0, forged, False, P)  # the node may hand the same sample again
+    assert s.refs_rejected_future == 1
+    for k in range(1, 20):  # the genuine stream continues to be tracked
+        s, _, mode = step(s, k * 50 * MS, X0, V0, _ref(k * 50), False, P)
+        assert mode == "track" and s.last_ref.stamp_ns == k * 50 * MS
+    assert s.refs_received == 20 and s.refs_rejected_future == 1 and s.stale_ref_events == 0
+
+
+def test_accept_reference_rule():
+    from services.controller.core import accept_reference
+
+    h = P.ref_horizon_ns
+    assert h == 250 * MS
+    calls = []
+    now = 1000 * MS
+    held = _ref(1000)
+    assert accept_reference(None, held, None, P)  # first sample, no clock yet
+    assert accept_reference(held, _ref(1050), now, P)
+    assert not accept_reference(held, _ref(1000), now, P) and not accept_reference(held, _ref(950), now, P)
+    assert accept_reference(held, _ref(1250), now, P)  # exactly at the horizon: accepted
+    assert not accept_reference(held, _ref(1251), now, P, reject=lambda *a: calls.append(a))
+    assert len(calls) == 1 and calls[0][0] == "plan/reference" and "horizon" in calls[0][1]
+    # A promise beyond the horizon would keep a sample fresh (and stop lockstep waits) for that long.
+    assert not accept_reference(held, _ref(1050, next_ms=1050 + 251), now, P)
+    # A far stamp taken before the controller had a clock does not capture it once it has one:
+    far = RefSample(10**18, np.zeros(3), np.zeros(3), np.zeros(3), 10**18 + 50 * MS, "track")
+    assert accept_reference(None, far, None, P)
+    assert accept_reference(far, _ref(1005), now, P)
+    assert not accept_reference(far, _ref(1005), None, P)  # still no clock: monotone rule only
