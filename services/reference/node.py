@@ -5,11 +5,20 @@ stamp it sees, and a sample is published at every tick on the source's
 grid (20 Hz by default), each promising the next one (`next_ns`), so the
 controller knows when to wait for it in sim lockstep. The fuzzy planner
 replaces this node behind the same key.
+
+Since its clock follows `state/plant`, one state stamped in the far future would move
+that clock there for good (every genuine state after it is "older", and nothing more is
+published). So a state is judged before it moves the clock (`state_rejection`): on the sim
+clock it may lie at most `horizon_s` ahead of the last accepted state, on the wall clock at
+most `horizon_s` ahead of this machine's clock (the skew bound). A rejected state is counted
+in `diag/reference` (rejected["state/plant"]) and logged, and the source keeps following the
+genuine states.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 
 from schemas import PlantState, Reference
 
@@ -17,17 +26,57 @@ from .core import REF_PERIOD_S, ReferenceSource
 
 SERVICE = "reference"
 
+#: Default bound (s) on how far a state's stamp may lie ahead: of the last accepted state
+#: (sim clock; consecutive states are one control tick, 5 ms, apart) or of this machine's
+#: clock (wall clock: the skew allowed between the plant's clock and ours).
+STATE_HORIZON_S = 0.25
+
+
+def state_rejection(stamp_ns: int, last_ns: int | None, clock: str, now_ns: int, horizon_s: float) -> str | None:
+    """Why a `state/plant` stamped stamp_ns (ns) must not drive the source's clock, or None if it may.
+
+    clock "sim": reject if more than horizon_s (s) after last_ns, the newest accepted state's
+    stamp (None: nothing accepted yet, anything goes; the first state sets path time 0).
+    clock "wall": reject if more than horizon_s after now_ns, this machine's time (ns).
+    Older stamps are not rejected: they move nothing (the source only publishes when due).
+    """
+    h = int(round(horizon_s * 1e9))
+    if clock == "wall":
+        if stamp_ns > now_ns + h:
+            return (f"state stamped {stamp_ns / 1e9:.3f} s is more than {horizon_s:g} s ahead of the wall clock "
+                    f"({now_ns / 1e9:.3f} s)")
+        return None
+    if last_ns is not None and stamp_ns > last_ns + h:
+        return (f"state stamped {stamp_ns / 1e9:.3f} s is more than {horizon_s:g} s ahead of the last accepted "
+                f"state ({last_ns / 1e9:.3f} s, sim clock)")
+    return None
+
 
 class ReferenceNode:
-    def __init__(self, node, path, period_s: float):
+    """Publishes the path on `plan/reference`, clocked by the accepted `state/plant` stamps.
+
+    clock: "sim" | "wall" (the run's clock); horizon_s: see `state_rejection` (s).
+    """
+
+    def __init__(self, node, path, period_s: float, clock: str = "sim", horizon_s: float = STATE_HORIZON_S):
         self.node, self.path, self.period_s = node, path, period_s
+        self.clock, self.horizon_s = clock, horizon_s
         self.src: ReferenceSource | None = None
+        self.last_ns: int | None = None
+        self.rejected_future = 0
         self.lock = threading.Lock()
         self.pub = node.publisher("plan/reference")
         node.subscribe("state/plant", self.on_state)
 
     def on_state(self, st: PlantState) -> None:
         with self.lock:  # samples must leave in stamp order
+            why = state_rejection(st.stamp_ns, self.last_ns, self.clock, time.time_ns(), self.horizon_s)
+            if why is not None:
+                self.rejected_future += 1
+                self.node.reject("state/plant", why)
+                self.node.extra["states_rejected_future"] = self.rejected_future
+                return
+            self.last_ns = st.stamp_ns if self.last_ns is None else max(self.last_ns, st.stamp_ns)
             if self.src is None:
                 self.src = ReferenceSource(self.path, self.period_s, t0_ns=st.stamp_ns)
             r = self.src.tick(st.stamp_ns)
@@ -46,8 +95,11 @@ def main(argv: list[str]) -> int:
 
     p = service_parser("cushion reference", "Fixed reference paths of the paper (eq. 28, eq. 13 first corner).")
     p.add_argument("--scenario", default="eq28", help="eq28 | eq13-step")
-    p.add_argument("--clock", choices=["sim", "wall"], default="sim", help="(the source follows the plant's stamps)")
+    p.add_argument("--clock", choices=["sim", "wall"], default="sim",
+                   help="the run's clock: a state's stamp is bounded by the last one (sim) or by now (wall)")
     p.add_argument("--period", type=float, default=REF_PERIOD_S, help="publish period (s), default 0.05")
+    p.add_argument("--state-horizon", type=float, default=STATE_HORIZON_S,
+                   help="reject a state stamped more than this (s) ahead of the last one (sim) or of now (wall)")
     args = p.parse_args(argv)
     try:
         spec = resolve(args.scenario)
@@ -57,10 +109,12 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"scenario {args.scenario!r} is a world; the reference source only plays fixed paths")
     if not (0 < args.period <= 1.0):
         raise ConfigError(f"--period must be in (0, 1] s, got {args.period}")
+    if not (0 < args.state_horizon <= 60.0):
+        raise ConfigError(f"--state-horizon must be in (0, 60] s, got {args.state_horizon}")
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
     with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
-        ReferenceNode(node, spec.source, args.period)
+        ReferenceNode(node, spec.source, args.period, args.clock, args.state_horizon)
         node.ready()
         stop.wait()
     return 0
