@@ -1,0 +1,86 @@
+"""One message stamped in the far future, from a second session on the run's router, captures no service.
+
+Measured before the horizons existed: one `plan/reference` stamped 1e18 ns made the controller
+ignore every genuine reference afterwards ("older") and park off the path; one `state/plant`
+stamped 1e18 ns stopped the reference source for good. Here each is injected 3 s into a 10 s
+eq. (28) run with the paper's safe gains, and the service it targeted rejects and counts it.
+
+Not covered by these horizons (see the second test): the controller node also answers every
+`state/plant`, the forged one too, and in sim lockstep waits (2 s of wall time) for a reference
+at its stamp; the monitor then sees no plant state for 1 s and stops the robot.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import zenoh
+
+from schemas import Keys, PlantState, Reference, encode
+from services.run import metrics_from, run
+from services.sim.batch import simulate
+
+pytestmark = pytest.mark.integration
+
+FORGED_NS = 10**18  # 31.7 years of sim time
+INJECT_AT_NS = 3_000_000_000
+DURATION_S = 10.0
+
+
+def _run_with(run_args, name: str, forged: dict):
+    """Run eq28 for DURATION_S with `forged` ({key: message}) put once at t = 3 s; (code, summary, watch)."""
+    seen = {}
+
+    def inject(stack, watch):
+        seen["watch"] = watch
+        assert watch.wait_state(INJECT_AT_NS, timeout=120), "the run did not reach t = 3 s"
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["{stack.endpoint}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(conf) as s:
+            for rel, msg in forged.items():
+                s.put(Keys("r1")[rel], encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+
+    args = run_args("--scenario", "eq28", "--gains", "paper-safe", name=name)
+    args.duration = DURATION_S
+    code, s = run(args, on_started=inject)
+    return code, s, seen["watch"]
+
+
+def test_a_forged_future_reference_is_rejected_and_tracking_is_that_of_a_clean_run(run_args):
+    ref = Reference(stamp_ns=FORGED_NS, Xd=(5.0, 5.0, 0.0), Xd_dot=(0.0, 0.0, 0.0), Xd_ddot=(0.0, 0.0, 0.0),
+                    next_ns=FORGED_NS + 50_000_000, source="forged")
+    code, s, watch = _run_with(run_args, "forged-ref", {"plan/reference": ref})
+    assert code == 0, s["failures"]
+    assert s["rejected_by_service"]["controller"] == 1, s["rejected_by_service"]
+    assert any("beyond the 0.25 s horizon" in e for e in s["events"]["controller"])
+    assert not s["safety"]["estop_engaged"]
+
+    # The supervisor keeps every reference it saw, the forged one too: judge against the genuine ones.
+    assert FORGED_NS in watch.refs
+    del watch.refs[FORGED_NS]
+    met, _ = metrics_from(watch, s["a"])
+    assert met["t_last_s"] == pytest.approx(DURATION_S)
+    batch = simulate("eq28", t_end=DURATION_S)
+    clean = batch.metrics
+    print(f"rmse with a forged reference {met['rmse']}, clean {clean['rmse']}")
+    # Bound: the clean run's RMSE to rounding (rel 1e-6, abs 1 mm / 1 mrad); the capture measured
+    # before parked the robot 0.28 m off the path.
+    for axis in ("x", "y", "theta"):
+        assert met["rmse"][axis] == pytest.approx(clean["rmse"][axis], rel=1e-6, abs=1e-3)
+    final, end = watch.states[max(watch.states)], batch.X[-1]
+    assert math.hypot(final.X[0] - end[0], final.X[1] - end[1]) < 1e-3, "ends where the clean run ends"
+    assert np.isfinite(met["max_abs_theta_dot"]) and met["max_abs_theta_dot"] < s["a"]
+
+
+def test_a_forged_future_state_does_not_stop_the_reference_source(run_args):
+    st = PlantState(stamp_ns=FORGED_NS, X=(5.0, 5.0, 0.0), Xdot=(0.0, 0.0, 0.0), source="twin")
+    code, s, watch = _run_with(run_args, "forged-state", {"state/plant": st})
+    assert code == 0, s["failures"]
+    assert s["rejected_by_service"]["reference"] == 1, s["rejected_by_service"]
+    assert any("ahead of the last accepted state" in e for e in s["events"]["reference"])
+    genuine = sorted(t for t in watch.refs if t < FORGED_NS)
+    assert genuine == [k * 50_000_000 for k in range(round(DURATION_S * 20) + 1)], \
+        "the source published its whole grid after the forged state"
+    assert FORGED_NS not in watch.refs
