@@ -33,6 +33,7 @@ from dataclasses import replace
 
 import numpy as np
 
+import twin.camera as twin_camera
 from schemas import CameraFrame, PlantState
 from services.runtime.bus import LatestMailbox
 from twin.camera import FrameGrid, encode_jpeg
@@ -82,8 +83,8 @@ class TwinCamera:
             show = not (self.occlude[0] <= rel < self.occlude[0] + self.occlude[1])
         t_start = time.perf_counter()
         try:
-            img = self.camera.render(self.world, (x, y, th), self.rng, noise_std=self.noise, show_marker=show,
-                                     marker_size=self.marker_size)
+            img = twin_camera.render_frame(self.camera, self.world, (x, y, th), self.rng, noise_std=self.noise,
+                                           show_marker=show, marker_size=self.marker_size)
             data = encode_jpeg(img, self.quality)
         except ValueError as exc:  # CameraError: e.g. a non-finite pose, counted not fatal
             self.node.reject("state/plant", f"cannot render: {exc}")
@@ -101,7 +102,7 @@ def main(argv: list[str]) -> int:
     from services.runtime.bus import Node
     from services.runtime.config import service_parser, setup_logging, stop_event, zenoh_config
     from services.runtime.errors import ConfigError
-    from twin.camera import CameraModel
+    from services.vision.camera import CameraModel
     from twin.catalog import UnknownScenario, resolve
 
     p = service_parser("cushion camera", "Synthetic roof camera: renders the robot at the plant's pose.")
@@ -138,7 +139,7 @@ def main(argv: list[str]) -> int:
     occlude = (args.occlude_from, args.occlude_for) if args.occlude_from is not None else None
     try:
         if args.camera:
-            from services.localiser.calibration import load_calibration
+            from services.vision.calibration import load_calibration
 
             camera = load_calibration(args.camera)
         else:
@@ -151,7 +152,7 @@ def main(argv: list[str]) -> int:
         camera = replace(camera, fps=args.fps)
         # Warm the renderer's caches (undistortion map, floor image: ~1 s) before declaring ready, with its own
         # generator so the frames' noise sequence does not depend on it.
-        camera.render(world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0))
+        twin_camera.render_frame(camera, world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0))
         cam = TwinCamera(node, camera, world, seed, args.noise, occlude, args.quality,
                          keep_all=args.clock == "sim", marker_size=args.marker_size)
         node.ready()

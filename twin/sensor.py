@@ -164,7 +164,7 @@ class SensorNoise:
 def shared_sensor(shape: tuple[int, int], bank_frames: int = 4) -> SensorNoise:
     """One SensorNoise per frame shape whose bank is drawn from ``default_rng(BANK_SEED)`` (built on first use).
 
-    For callers that get a generator per frame (``CameraModel.render``): pass it to ``apply(..., rng=rng)``;
+    For callers that get a generator per frame (``twin.camera.render_frame``): pass it to ``apply(..., rng=rng)``;
     only the window is drawn from it, so the frames depend on that generator's seed and nothing else, and no
     per-generator bank is kept. Every generator shares this one pool of normals (see the module docstring).
     Read-only after construction, so it is safe to share between threads.

@@ -15,7 +15,8 @@ calibration file the localiser reads (`cushion localiser --calibration FILE`). `
 and a floor image with the twin's camera (--perturb: a random other camera drawn from --seed), writes them
 as PNGs to --out (default runs/calibrate-demo), runs both steps on the files, writes
 DIR/intrinsics.toml and DIR/roof_camera.toml, prints recovered against true parameters and checks the
-localiser with the recovered calibration on rendered robot frames.
+localiser with the recovered calibration on rendered robot frames. Only `demo` needs the simulator: it
+imports `twin` (the renderer) inside its function, so `intrinsics` and `floor` run without it.
 
 Exit codes: 0 calibrated; 1 the images do not allow a calibration (too few views with the board, too few
 floor markers); 2 bad arguments, unreadable images or files (one line).
@@ -32,17 +33,17 @@ import numpy as np
 
 from services.common.limits import MARKER_HEIGHT
 from services.common.reference import wrap_angle
-from services.localiser.calibration import (
+from services.runtime.config import DEPLOY_DIR, REPO_ROOT, _Parser
+from services.runtime.errors import ConfigError
+from services.vision.boards import BoardSpec
+from services.vision.calibration import (
     CalibrationError,
     load_floor_layout,
     load_intrinsics,
     load_quality,
     save_calibration,
 )
-from services.runtime.config import DEPLOY_DIR, REPO_ROOT, _Parser
-from services.runtime.errors import ConfigError
-from twin.boards import BoardSpec
-from twin.camera import CameraError, CameraModel
+from services.vision.camera import CameraError, CameraModel
 
 from . import core
 
@@ -200,8 +201,11 @@ def run_floor(intrinsics_file, markers_file, image_path, *, calibration_id=None,
 
 
 def _demo(args) -> int:
+    """`cushion calibrate demo`: the images are rendered with the twin, imported here only (a robot install
+    without the simulator runs the other steps)."""
     from services.localiser.core import Localiser
     from twin import boards
+    from twin.camera import render_frame
 
     board = _board(args)
     if not 4 <= args.views <= 100 or not 0 <= args.frames <= 1000:
@@ -267,7 +271,7 @@ def _demo(args) -> int:
         errs = []
         for _ in range(args.frames):
             pose = (rng.uniform(1.0, 7.0), rng.uniform(1.0, 5.0), rng.uniform(-math.pi, math.pi))
-            est = loc.locate(true.render(None, pose, rng))
+            est = loc.locate(render_frame(true, None, pose, rng))
             if est is not None:
                 errs.append((math.hypot(est.x - pose[0], est.y - pose[1]), abs(wrap_angle(est.theta - pose[2]))))
         e = np.array(errs).reshape(-1, 2)

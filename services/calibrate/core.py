@@ -1,6 +1,6 @@
 """Pure core of `cushion calibrate` (issue 6): camera intrinsics from board images, the floor pose from
 markers at known floor positions. numpy and cv2 only, no I/O: images come in as arrays, results go out as
-dataclasses and a `twin.camera.CameraModel`.
+dataclasses and a `services.vision.camera.CameraModel`.
 
 Intrinsics (`calibrate_intrinsics`)
 -----------------------------------
@@ -11,7 +11,7 @@ hidden board still counts); the corners are then refined with `cv2.cornerSubPix`
 corner's square (`detect_board`). An image is used if it shows at least
 `min_corners` corners not all on one line. `cv2.calibrateCameraExtended` then fits fx, fy, cx, cy and OpenCV's
 5-coefficient distortion (k1, k2, p1, p2, k3; no skew, no rational or thin-prism terms: the model
-`twin.camera.CameraModel` uses) to all views. A view whose reprojection rms is both above `outlier_px` and
+`services.vision.camera.CameraModel` uses) to all views. A view whose reprojection rms is both above `outlier_px` and
 3 × the median is dropped once and the fit repeated (a misdetected board, a board that bent).
 
 What the result is worth: the rms reprojection error (px) says how well the model explains the corners, not
@@ -41,9 +41,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from services.localiser.calibration import CalibrationError
-from twin.boards import BoardSpec, FloorLayout
-from twin.camera import UNDISTORT_CRITERIA, CameraError, CameraModel
+from services.vision.boards import BoardSpec, FloorLayout
+from services.vision.calibration import CalibrationError
+from services.vision.camera import UNDISTORT_CRITERIA, CameraError, CameraModel
 
 __all__ = [
     "CalibrationError",
@@ -253,7 +253,7 @@ def calibrate_intrinsics(images, board: BoardSpec, *, min_views: int = 5, min_co
     outlier_px : a view's rms above this and 3 × the median is dropped once and the fit repeated (px).
     """
     if not isinstance(board, BoardSpec):
-        raise CalibrationError(f"board must be a twin.boards.BoardSpec, got {type(board).__name__}")
+        raise CalibrationError(f"board must be a services.vision.boards.BoardSpec, got {type(board).__name__}")
     images = list(images)
     if not images:
         raise CalibrationError("no images to calibrate from")
@@ -357,7 +357,7 @@ def calibrate_floor(image, layout: FloorLayout, K, dist, *, calibration_id: str 
     calibration_id, fps : carried into the resulting CameraModel.
     """
     if not isinstance(layout, FloorLayout):
-        raise CalibrationError(f"layout must be a twin.boards.FloorLayout, got {type(layout).__name__}")
+        raise CalibrationError(f"layout must be a services.vision.boards.FloorLayout, got {type(layout).__name__}")
     gray = _gray(image, "the floor image")
     K = np.asarray(K, dtype=float)
     dist = np.asarray(dist, dtype=float).ravel()

@@ -13,7 +13,7 @@ Pipeline (`Localiser.locate`)
    intersections. If refinement fails (too few edge points) the detector's corners are used, undistorted.
 3. Floor pose: the rays through the four corners are intersected with the plane z = marker_height (known
    extrinsics; the marker is flat on top of the robot at a known height), giving four floor points. A 2D
-   rigid least-squares fit (Procrustes) of the model corners (`twin.camera.marker_corners_body`) to them
+   rigid least-squares fit (Procrustes) of the model corners (`services.vision.camera.marker_corners_body`) to them
    gives the marker centre (x, y) and θ, the heading of the marker's x axis in the floor frame. This uses
    the known height, so it is better conditioned than a free 6-DoF `solvePnP` (IPPE_SQUARE) for a small
    marker seen from 2.4 m.
@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 
 from services.common.limits import MARKER_HEIGHT
-from twin.camera import UNDISTORT_CRITERIA, CameraModel, marker_corners_body, ray_plane_points
+from services.vision.camera import UNDISTORT_CRITERIA, CameraModel, marker_corners_body, ray_plane_points
 
 __all__ = ["LocaliserError", "Localiser", "PoseEstimate", "decode_jpeg", "STATUSES"]
 
@@ -84,7 +84,7 @@ def decode_jpeg(data) -> np.ndarray | None:
 class Localiser:
     """Marker localiser for one calibrated camera; `locate(image)` per frame (≈ 2–4 ms at 1280 × 720).
 
-    camera : the calibration (intrinsics, distortion, extrinsics), a `twin.camera.CameraModel`.
+    camera : the calibration (intrinsics, distortion, extrinsics), a `services.vision.camera.CameraModel`.
     marker_size : side of the marker's black square (m). marker_height : its height above the floor (m).
     dictionary : a cv2.aruco predefined dictionary id. marker_id : the robot's marker.
     corner_std_px : assumed corner noise (px) for the uncertainty floor.

@@ -137,7 +137,7 @@ def main(argv: list[str]) -> int:
     from services.runtime.bus import Node
     from services.runtime.config import service_parser, setup_logging, stop_event, zenoh_config
     from services.runtime.errors import ConfigError
-    from twin.camera import CameraModel
+    from services.vision.camera import CameraModel
 
     from .core import Localiser
 
@@ -160,7 +160,7 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"--fps must be in (0, 1000], got {args.fps:g}")
     try:
         if args.calibration:
-            from .calibration import load_calibration
+            from services.vision.calibration import load_calibration
 
             camera = load_calibration(args.calibration)
         else:

@@ -176,7 +176,8 @@ def diag(node: Node, service: str) -> dict[str, float]:
 def baseline(scenario: str, poses, quality: int, noise: float) -> dict[str, list[float]]:
     """render + encode, decode + locate, in this process (ms per frame), plus the CameraFrame codec."""
     from services.localiser import Localiser, decode_jpeg
-    from twin.camera import CameraModel, encode_jpeg
+    from services.vision.camera import CameraModel
+    from twin.camera import encode_jpeg, render_frame
     from twin.catalog import resolve
 
     spec = resolve(scenario)
@@ -184,11 +185,11 @@ def baseline(scenario: str, poses, quality: int, noise: float) -> dict[str, list
     cam = CameraModel()
     loc = Localiser(CameraModel())
     rng = np.random.default_rng(seed)
-    cam.render(world, (cam.mount_x, cam.mount_y, 0.0), np.random.default_rng(0))  # caches, as the node does
+    render_frame(cam, world, (cam.mount_x, cam.mount_y, 0.0), np.random.default_rng(0))  # caches, as the node does
     out: dict[str, list[float]] = {"render_encode": [], "decode_locate": [], "codec": [], "located": []}
     for pose in poses:
         t0 = time.perf_counter_ns()
-        img = cam.render(world, pose, rng, noise_std=noise)
+        img = render_frame(cam, world, pose, rng, noise_std=noise)
         data = encode_jpeg(img, quality)
         t1 = time.perf_counter_ns()
         wire = codec.encode(CameraFrame(stamp_ns=1, width=cam.width, height=cam.height, data=data))
@@ -223,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         print("error: bad arguments (see --help)", file=sys.stderr)
         return 2
 
-    from twin.camera import CameraModel
+    from services.vision.camera import CameraModel
 
     cam_model = CameraModel(fps=args.fps)
     center = (cam_model.mount_x, cam_model.mount_y)

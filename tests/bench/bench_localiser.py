@@ -1,6 +1,6 @@
 """Benchmark: camera localiser throughput on 1280 × 720 rendered frames, against the camera's 30 fps.
 
-Frames of the twin's roof camera (`twin.camera.CameraModel`, default calibration) are rendered at random
+Frames of the twin's roof camera (`twin.camera.render_frame`, default calibration) are rendered at random
 poses across an 8 × 6 m room, JPEG-encoded (quality 90), then each is decoded and located
 (`services.localiser.core.Localiser.locate_jpeg`), timed on its own with perf_counter_ns. Reported: the
 median render time per frame (ms), the median decode and locate times (ms), the localiser's frames per
@@ -25,7 +25,8 @@ import cv2
 import numpy as np
 
 from services.localiser import Localiser, decode_jpeg
-from twin.camera import CameraModel, encode_jpeg
+from services.vision.camera import CameraModel
+from twin.camera import encode_jpeg, render_frame
 from twin.world import Box, Circle, World
 
 GOAL_FPS = 100.0
@@ -46,12 +47,12 @@ def main(argv: list[str] | None = None) -> int:
     world = World(8.0, 6.0, (Box((2.0, 4.5), (1.2, 0.6)), Circle((5.0, 4.0), 0.4)))
     loc = Localiser(cam)
     rng = np.random.default_rng(args.seed)
-    cam.render(world, (4.0, 3.0, 0.0), rng)  # builds the cached floor image and pixel-ray map
+    render_frame(cam, world, (4.0, 3.0, 0.0), rng)  # builds the cached floor image and pixel-ray map
     render_ns, decode_ns, locate_ns, pos_err, head_err = [], [], [], [], []
     for _ in range(args.frames):
         pose = (rng.uniform(0.5, 7.5), rng.uniform(0.5, 5.5), rng.uniform(-math.pi, math.pi))
         t0 = time.perf_counter_ns()
-        img = cam.render(world, pose, rng)
+        img = render_frame(cam, world, pose, rng)
         render_ns.append(time.perf_counter_ns() - t0)
         data = encode_jpeg(img, args.quality)
         t0 = time.perf_counter_ns()

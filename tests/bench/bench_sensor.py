@@ -1,13 +1,13 @@
 """Benchmark: the roof camera's sensor tail (exposure + noise + rounding + clipping), old numpy vs `twin.sensor`.
 
-The old tail is the one `CameraModel.render` ends with (a fresh `standard_normal` frame, then rint/clip/astype);
+The old tail is the one `render_frame` ends with (a fresh `standard_normal` frame, then rint/clip/astype);
 the new one is `twin.sensor.shared_sensor(shape).apply(img, exposure, noise_std=..., rng=rng)` (one
 `cv2.addWeighted` over a precomputed bank). Both run on the same float32 1280 × 720 frame (a render of the
 default room), timed one call at a time with perf_counter_ns, the variants interleaved call by call (a change of
 load on the machine then hits them alike; it also means the new tail reads its inputs from memory, not from a
 cache the previous call warmed). Reported are medians and p90 (ms) side by side and their ratio (old / new), with
 OpenCV's default thread count and with one thread (the camera runs beside a whole stack on 2 cores). Also
-reported: `CameraModel.render` as it is now with noise and without, and an estimate of render with the new tail
+reported: `twin.camera.render_frame` as it is now with noise and without, and an estimate of render with the new tail
 (render without noise − the old noiseless tail + the new tail).
 
 Run by hand or by `make bench` (`python -m tests.bench`); not collected by pytest.
@@ -26,13 +26,14 @@ import time
 import cv2
 import numpy as np
 
-from twin.camera import CameraModel
+from services.vision.camera import CameraModel
+from twin.camera import render_frame
 from twin.sensor import shared_sensor
 from twin.world import Box, Circle, World
 
 
 def old_tail(img: np.ndarray, exposure: float, noise_std: float, rng: np.random.Generator) -> np.ndarray:
-    """Verbatim the end of CameraModel.render before twin.sensor."""
+    """Verbatim the end of the camera's render (now `render_frame`) before twin.sensor."""
     img = img * exposure
     if noise_std > 0:
         img = img + np.float32(noise_std) * rng.standard_normal(img.shape, dtype=np.float32)
@@ -70,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     world = World(8.0, 6.0, (Box((2.0, 4.5), (1.2, 0.6)), Circle((5.0, 4.0), 0.4)))
     rng = np.random.default_rng(args.seed)
     pose = (3.0, 2.5, 0.4)
-    img = cam.render(world, pose, rng, noise_std=0.0).astype(np.float32)  # also warms the renderer's caches
+    img = render_frame(cam, world, pose, rng, noise_std=0.0).astype(np.float32)  # also warms the renderer's caches
     t0 = time.perf_counter_ns()
     sensor = shared_sensor(img.shape)
     bank_ms = (time.perf_counter_ns() - t0) / 1e6
@@ -92,8 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         poses = [(rng.uniform(0.5, 7.5), rng.uniform(0.5, 5.5), rng.uniform(-np.pi, np.pi)) for _ in range(32)]
         it = iter(range(10**9))
         render_noise, render_clean, old_clean = map(stats, timed(
-            [lambda: cam.render(world, poses[next(it) % 32], rng, noise_std=s),
-             lambda: cam.render(world, poses[next(it) % 32], rng, noise_std=0.0),
+            [lambda: render_frame(cam, world, poses[next(it) % 32], rng, noise_std=s),
+             lambda: render_frame(cam, world, poses[next(it) % 32], rng, noise_std=0.0),
              lambda: old_tail(img, e, 0.0, rng)], max(10, n // 4)))
     finally:
         cv2.setNumThreads(threads0)

@@ -186,7 +186,7 @@ def test_paper_sim_through_a_camera_fitted_to_its_room(run_args, tmp_path):
     """The paper's own fuzzy-planner world (14 x 10 m) seen by the twin's lens mounted higher (--camera-fit):
     the run reaches the goal through the camera, without collisions or |θ̇| > a, and both the camera and the
     localiser used the fitted calibration written to the run directory."""
-    from services.localiser.calibration import load_calibration, load_quality
+    from services.vision.calibration import load_calibration, load_quality
 
     code, s = run(run_args("--scenario", "paper-sim", "--feedback", "camera", "--camera-fit", "--no-record",
                            name="fit"))

@@ -11,7 +11,8 @@ import pytest
 from schemas import CameraFrame, PlantState, Pose2D, ServiceStatus
 from services.runtime.bus import Node, build_config, wait_alive
 from services.runtime.launch import Stack
-from twin.camera import CameraModel
+from services.vision.camera import CameraModel
+from twin.camera import render_frame
 
 pytestmark = pytest.mark.integration
 
@@ -121,7 +122,7 @@ def test_capture_source_on_a_video_file_gives_poses(tmp_path):
     poses = POSES[:3]
     for pose in poses:
         for _ in range(3):
-            writer.write(cam.render(None, pose, rng, noise_std=2.0))
+            writer.write(render_frame(cam, None, pose, rng, noise_std=2.0))
     writer.release()
 
     with Stack(tmp_path / "logs") as stack:

@@ -26,7 +26,9 @@ from services.calibrate.core import (
 from services.cli import VERBS
 from services.common.limits import MARKER_HEIGHT
 from services.localiser import Localiser
-from services.localiser.calibration import (
+from services.runtime.config import DEPLOY_DIR, service_main
+from services.vision.boards import BoardSpec, FloorLayout, FloorMarker
+from services.vision.calibration import (
     format_calibration,
     load_calibration,
     load_floor_layout,
@@ -34,9 +36,9 @@ from services.localiser.calibration import (
     load_quality,
     save_calibration,
 )
-from services.runtime.config import DEPLOY_DIR, service_main
-from twin.boards import BoardSpec, FloorLayout, FloorMarker, board_poses, render_board, render_floor_markers
-from twin.camera import CameraError, CameraModel, _rot_x, _rot_y, _rot_z, marker_corners_body
+from services.vision.camera import CameraError, CameraModel, _rot_x, _rot_y, _rot_z, marker_corners_body
+from twin.boards import board_poses, render_board, render_floor_markers
+from twin.camera import render_frame
 from twin.world import Box, Circle, World
 
 MARKERS_FILE = DEPLOY_DIR / "camera" / "floor_markers.toml"
@@ -155,7 +157,7 @@ def test_rendered_boards_and_floor_markers_sit_at_their_projections():
     world = World(8.0, 6.0, (Box((2.0, 4.5), (1.2, 0.6)), Circle((5.0, 4.0), 0.4)))
     img = render_floor_markers(cam, LAYOUT, rng, world, noise_std=0.0)
     u, v = np.rint(cam.project([[2.0, 4.5, 0.0]])[0]).astype(int)
-    assert img[v, u] == 45  # the obstacles are drawn as CameraModel.render draws them
+    assert img[v, u] == 45  # the obstacles are drawn as twin.camera.render_frame draws them
     det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(LAYOUT.dictionary_id))
     corners, ids, _ = det.detectMarkers(img)
     assert sorted(ids.ravel().tolist()) == [m.id for m in LAYOUT.markers]
@@ -230,7 +232,7 @@ def test_localiser_meets_its_bound_with_the_recovered_calibration(calibrated):
         px = true.project(np.column_stack([corners, np.full(4, MARKER_HEIGHT)]))
         if np.any(px < 10) or np.any(px > [true.width - 11, true.height - 11]):
             continue  # the marker leaves the view (the perturbed camera is lower and sees less): not the test
-        est = loc.locate(true.render(None, pose, rng))
+        est = loc.locate(render_frame(true, None, pose, rng))
         assert est is not None, loc.last_status
         errs.append((math.hypot(est.x - pose[0], est.y - pose[1]), abs(float(wrap(est.theta - pose[2])))))
     e = np.array(errs)

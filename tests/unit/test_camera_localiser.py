@@ -1,4 +1,5 @@
-"""Synthetic roof camera (`twin.camera`) and the marker localiser (`services.localiser.core`), issue 6."""
+"""Synthetic roof camera (`twin.camera`; its model `services.vision.camera`) and the marker localiser
+(`services.localiser.core`), issue 6."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import pytest
 
 from services.common.limits import MARKER_HEIGHT
 from services.localiser import Localiser, LocaliserError, decode_jpeg
-from twin.camera import CameraError, CameraModel, encode_jpeg, marker_corners_body
+from services.vision.camera import CameraError, CameraModel, marker_corners_body
+from twin.camera import encode_jpeg, render_frame
 from twin.world import Box, Circle, World
 
 CAM = CameraModel()
@@ -81,20 +83,20 @@ def test_default_camera_sees_every_robot_pose_in_the_room():
 
 
 def test_render_is_seeded_and_shaped():
-    a = CAM.render(WORLD, (3, 2, 0.4), np.random.default_rng(5))
-    b = CAM.render(WORLD, (3, 2, 0.4), np.random.default_rng(5))
-    c = CAM.render(WORLD, (3, 2, 0.4), np.random.default_rng(6))
+    a = render_frame(CAM, WORLD, (3, 2, 0.4), np.random.default_rng(5))
+    b = render_frame(CAM, WORLD, (3, 2, 0.4), np.random.default_rng(5))
+    c = render_frame(CAM, WORLD, (3, 2, 0.4), np.random.default_rng(6))
     assert a.shape == (720, 1280) and a.dtype == np.uint8
     np.testing.assert_array_equal(a, b)
     assert np.any(a != c)
-    clean = CAM.render(WORLD, (3, 2, 0.4), np.random.default_rng(0), noise_std=0.0)
+    clean = render_frame(CAM, WORLD, (3, 2, 0.4), np.random.default_rng(0), noise_std=0.0)
     u, v = np.rint(CAM.project([[6.0, 1.5, 0.0], [1.0, 1.0, 0.0]])).astype(int)
     assert clean[u[1], u[0]] == 45 and clean[v[1], v[0]] == 190  # obstacle dark, floor light
 
 
 def test_rendered_marker_sits_at_its_projected_corners():
     pose = (2.7, 1.9, 1.1)
-    img = CAM.render(WORLD, pose, np.random.default_rng(1))
+    img = render_frame(CAM, WORLD, pose, np.random.default_rng(1))
     det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
     corners, ids, _ = det.detectMarkers(img)
     assert ids is not None and ids.ravel().tolist() == [7]
@@ -109,7 +111,8 @@ def test_rendered_marker_has_its_size_for_any_dictionary(dictionary):
     loc = Localiser(CAM, 0.2, 0.6, dictionary=dictionary)
     rng = np.random.default_rng(0)
     for k in range(5):
-        est = loc.locate(CAM.render(None, (4.0 + 0.1 * k, 3.0, 0.3 * k), rng, dictionary=dictionary, noise_std=0.0))
+        est = loc.locate(render_frame(CAM, None, (4.0 + 0.1 * k, 3.0, 0.3 * k), rng, dictionary=dictionary,
+                                      noise_std=0.0))
         assert est is not None and est.residual < 1e-3, (k, est)
 
 
@@ -119,7 +122,7 @@ def test_camera_rejects_bad_parameters():
     with pytest.raises(CameraError, match="above the floor"):
         CameraModel(mount_height=-1)
     with pytest.raises(CameraError, match="pose must be finite"):
-        CAM.render(None, (math.nan, 0, 0), np.random.default_rng(0))
+        render_frame(CAM, None, (math.nan, 0, 0), np.random.default_rng(0))
     with pytest.raises(CameraError, match="uint8"):
         encode_jpeg(np.zeros((4, 4), float))
 
@@ -130,7 +133,7 @@ def test_camera_rejects_bad_parameters():
 @pytest.fixture(scope="module")
 def room_frames():
     poses, rng = random_poses(200, seed=2024)
-    return [(p, CAM.render(WORLD, p, rng, noise_std=2.0)) for p in poses]
+    return [(p, render_frame(CAM, WORLD, p, rng, noise_std=2.0)) for p in poses]
 
 
 def test_accuracy_across_the_room(room_frames):
@@ -167,7 +170,7 @@ def test_blur_exposure_and_bgr_frames_still_locate():
     loc = Localiser(CAM, L, H)
     poses, rng = random_poses(10, seed=7)
     for i, p in enumerate(poses):
-        img = CAM.render(WORLD, p, rng, blur=3.0, blur_angle=0.3 * i, exposure=0.7 + 0.06 * i, noise_std=3.0)
+        img = render_frame(CAM, WORLD, p, rng, blur=3.0, blur_angle=0.3 * i, exposure=0.7 + 0.06 * i, noise_std=3.0)
         if i % 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         est = loc.locate(img)
@@ -183,7 +186,7 @@ def test_half_occluded_marker_gives_none():
     loc = Localiser(CAM, L, H)
     poses, rng = random_poses(10, seed=11)
     for p in poses:
-        img = CAM.render(WORLD, p, rng)
+        img = render_frame(CAM, WORLD, p, rng)
         c = marker_corners_px(p)
         u0, v0 = np.floor(c.min(axis=0)).astype(int) - 2
         u1, v1 = np.ceil(c.max(axis=0)).astype(int) + 2
@@ -195,12 +198,12 @@ def test_half_occluded_marker_gives_none():
 def test_no_marker_wrong_id_and_out_of_view():
     loc = Localiser(CAM, L, H)
     rng = np.random.default_rng(3)
-    assert loc.locate(CAM.render(WORLD, (3, 3, 0.2), rng, show_marker=False)) is None
+    assert loc.locate(render_frame(CAM, WORLD, (3, 3, 0.2), rng, show_marker=False)) is None
     assert loc.last_status == "not_found"
-    assert loc.locate(CAM.render(WORLD, (3, 3, 0.2), rng, marker_id=3)) is None
+    assert loc.locate(render_frame(CAM, WORLD, (3, 3, 0.2), rng, marker_id=3)) is None
     assert loc.last_status == "wrong_id"
     edge = np.rint(CAM.intersect_plane([[CAM.width - 1.0, 360.0]], H)[0]).tolist()
-    assert loc.locate(CAM.render(WORLD, (edge[0], 3.0, 0.0), rng)) is None  # half out of the image
+    assert loc.locate(render_frame(CAM, WORLD, (edge[0], 3.0, 0.0), rng)) is None  # half out of the image
     assert loc.last_status in ("partial", "not_found")
     assert loc.locate(rng.integers(0, 256, (720, 1280), dtype=np.uint8)) is None  # noise: no crash
     assert loc.counts["wrong_id"] == 1 and loc.counts["not_found"] >= 2
@@ -223,7 +226,7 @@ def test_bad_bytes_and_programmer_errors():
 
 
 def test_camera_fitted_to_a_room_sees_it_all_and_no_lower_one_does():
-    from twin.camera import camera_for_room, in_view, marker_size_for, rect_outline
+    from services.vision.camera import camera_for_room, in_view, marker_size_for, rect_outline
 
     for w, h in ((8.0, 6.0), (14.0, 10.0), (14.0, 3.0)):
         cam = camera_for_room(w, h, 0.45)
@@ -241,7 +244,7 @@ def test_camera_fitted_to_a_room_sees_it_all_and_no_lower_one_does():
 
 
 def test_fitted_camera_still_locates_to_a_centimetre():
-    from twin.camera import camera_for_room, marker_size_for
+    from services.vision.camera import camera_for_room, marker_size_for
 
     cam = camera_for_room(14.0, 10.0, 0.45)
     size = marker_size_for(cam)
@@ -250,7 +253,7 @@ def test_fitted_camera_still_locates_to_a_centimetre():
     errs = []
     for _ in range(30):
         pose = (rng.uniform(0.5, 13.5), rng.uniform(0.5, 9.5), rng.uniform(-math.pi, math.pi))
-        est = loc.locate(cam.render(None, pose, rng, marker_size=size))
+        est = loc.locate(render_frame(cam, None, pose, rng, marker_size=size))
         assert est is not None
         errs.append((math.hypot(est.x - pose[0], est.y - pose[1]),
                      abs(math.remainder(est.theta - pose[2], 2 * math.pi))))

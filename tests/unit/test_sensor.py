@@ -15,7 +15,7 @@ def sensor(seed: int = 1, std: float = 2.0, **kw) -> SensorNoise:
 
 
 def direct(img: np.ndarray, exposure: float) -> np.ndarray:
-    """The old tail of CameraModel.render without noise."""
+    """The old tail of the camera's render (`twin.camera.render_frame`) without noise."""
     return np.clip(np.rint(img * np.float32(exposure)), 0, 255).astype(np.uint8)
 
 

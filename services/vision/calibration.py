@@ -1,4 +1,5 @@
-"""The camera calibration file the localiser reads, and the floor-marker layout file of `cushion calibrate`.
+"""The camera calibration file the localiser reads (and the twin's camera node and `cushion run`), and the
+floor-marker layout file of `cushion calibrate`.
 
 Calibration file (TOML, written by `save_calibration`, read with `tomllib`)
 --------------------------------------------------------------------------
@@ -17,7 +18,7 @@ Calibration file (TOML, written by `save_calibration`, read with `tomllib`)
     dist = [-0.045, 0.006, 0.0004, -0.0003, -0.0004]   # k1, k2, p1, p2, k3
     fps = 30.0                  # optional (default 30), metadata for the publisher
 
-    [mount]                     # the camera's pose over the floor (m, rad), `twin.camera.CameraModel`'s
+    [mount]                     # the camera's pose over the floor (m, rad), `services.vision.camera.CameraModel`'s
     x = 4.0                     # mount_x, mount_y, mount_height, yaw, tilt, roll
     y = 3.0
     height = 3.0
@@ -47,7 +48,8 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from twin.camera import CameraError, CameraModel
+from services.vision.boards import FloorLayout, FloorMarker
+from services.vision.camera import CameraError, CameraModel
 
 __all__ = [
     "CalibrationError",
@@ -220,9 +222,9 @@ def format_calibration(model: CameraModel, *, meta: dict | None = None, mount: b
         raise CalibrationError(f"save_calibration needs a CameraModel, got {type(model).__name__}")
     v = _toml_value
     lines = [
-        "# Camera calibration for the cushion localiser (`cushion calibrate`; read by services.localiser.calibration).",
+        "# Camera calibration for the cushion localiser (`cushion calibrate`; read by services.vision.calibration).",
         "# Units: px for [camera]; m and rad for [mount], in the floor frame of twin.world (z up). The camera's",
-        "# orientation is R_wc = Rz(yaw) · diag(1, -1, -1) · Rx(tilt) · Ry(roll) (twin.camera.CameraModel).",
+        "# orientation is R_wc = Rz(yaw) · diag(1, -1, -1) · Rx(tilt) · Ry(roll) (services.vision.camera.CameraModel).",
         f"version = {FORMAT_VERSION}",
         "",
         "[camera]",
@@ -266,9 +268,7 @@ def save_calibration(model: CameraModel, path, *, meta: dict | None = None, moun
 
 
 def load_floor_layout(path):
-    """The `twin.boards.FloorLayout` of a floor-marker layout file (see the module docstring)."""
-    from twin.boards import FloorLayout, FloorMarker
-
+    """The `services.vision.boards.FloorLayout` of a floor-marker layout file (see the module docstring)."""
     p, data = _read_toml(path)
     unknown = sorted(set(data) - {"dictionary", "size", "marker"})
     if unknown:
