@@ -229,7 +229,7 @@ def camera_area(spec) -> tuple[np.ndarray, tuple[float, float, float, float], st
     the run anyway); a fixed path: its points."""
     if spec.kind == "world":
         w, h, r = spec.source.room[0], spec.source.room[1], spec.source.robot_radius + 0.1
-        from twin.camera import rect_outline
+        from services.vision.camera import rect_outline
 
         return rect_outline(r, r, w - r, h - r), (r, r, w - r, h - r), f"room {w:g} × {h:g} m"
     ts = np.linspace(0.0, spec.source.duration, 401)
@@ -241,7 +241,7 @@ def camera_area(spec) -> tuple[np.ndarray, tuple[float, float, float, float], st
 def fit_camera(args, spec):
     """`--camera-fit`: the twin's lens mounted over the scenario's area as low as it sees all of it, and a marker
     that spans 27 px under it; refused when the marker would be too small to read."""
-    from twin.camera import CameraError, camera_for_room, marker_size_for
+    from services.vision.camera import CameraError, camera_for_room, marker_size_for
 
     _, (x0, y0, x1, y1), what = camera_area(spec)
     pad = 0.0 if spec.kind == "world" else 0.45  # a path: its points are poses, keep the robot's top in view
@@ -266,8 +266,8 @@ def check_camera_view(args, spec) -> None:
     """Camera feedback needs the robot's marker in view wherever the scenario may take it (`camera_area`),
     inside the image with a margin. Otherwise the run would lose the camera mid-way: refuse it before
     anything starts."""
-    from services.localiser.calibration import load_calibration
-    from twin.camera import CameraModel, in_view
+    from services.vision.calibration import load_calibration
+    from services.vision.camera import CameraModel, in_view
 
     if args.camera_fit:
         cam, args.marker_size = fit_camera(args, spec)
@@ -370,7 +370,7 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     out = Path(args.out or f"runs/{Path(label).stem}-{args.gains}-{args.load_kg:g}kg-{args.clock}")
     out.mkdir(parents=True, exist_ok=True)
     if args.fitted_camera is not None:
-        from services.localiser.calibration import save_calibration
+        from services.vision.calibration import save_calibration
 
         args.calibration = str(out / "camera.toml")
         save_calibration(args.fitted_camera, args.calibration,
