@@ -352,36 +352,6 @@ def _marker_texture(dictionary: int, marker_id: int) -> np.ndarray:
     return cv2.copyMakeBorder(m, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=255).astype(np.float32)
 
 
-
-
-class FrameGrid:
-    """The camera's frame times on the plant's clock: the first state at or after each grid point
-    t0 + round(k · 1e9 / fps) ns (t0 = the first stamp offered) is a frame; a repeated or older
-    stamp never is."""
-
-    def __init__(self, fps: float):
-        if not (math.isfinite(fps) and fps > 0):
-            raise ValueError(f"fps must be a finite number > 0, got {fps!r}")
-        self.fps = fps
-        self.t0: int | None = None
-        self.k = 0  # index of the next grid point
-        self.last: int | None = None
-
-    def _grid(self, k: int) -> int:
-        return self.t0 + round(k * 1e9 / self.fps)
-
-    def offer(self, t_ns: int) -> bool:
-        """True if the state stamped t_ns (ns) is a frame; advances the grid past it."""
-        if self.t0 is None:
-            self.t0 = t_ns
-        if (self.last is not None and t_ns <= self.last) or t_ns < self._grid(self.k):
-            return False
-        self.last = t_ns
-        while self._grid(self.k) <= t_ns:
-            self.k += 1
-        return True
-
-
 def ray_plane_points(d: np.ndarray, c: np.ndarray, z: float) -> np.ndarray:
     """(N, 2) floor x, y (m) where rays d (N, 3, floor frame) from the camera centre c (3,) (m) meet the plane
     at height z (m); a ray that does not come down to it (parallel or pointing up) gives NaN."""

@@ -7,8 +7,9 @@ stamp of the first `state/plant` seen. A state is rendered when it is the first 
 next grid point (so at 200 Hz control rate and 30 fps every 6th or 7th state); the grid then moves
 past that state's stamp. The frame carries the state's stamp. A re-sent or older state is ignored.
 
-`FrameGrid` is that rule; the estimator runs the same one in sim lockstep to know which frames
-exist, so it can wait for each frame's outcome (a pose or a `sense/pose_lost`).
+That is the tick-grid rule of `services.common.ticks.TickGrid`; the estimator runs the same grid in
+sim lockstep to know which frames exist, so it can wait for each frame's outcome (a pose or a
+`sense/pose_lost`).
 
 Threads
 -------
@@ -34,8 +35,9 @@ from dataclasses import replace
 import numpy as np
 
 from schemas import CameraFrame, PlantState
+from services.common.ticks import TickGrid
 from services.runtime.bus import LatestMailbox
-from twin.camera import FrameGrid, encode_jpeg
+from twin.camera import encode_jpeg
 
 SERVICE = "camera"
 
@@ -51,7 +53,7 @@ class TwinCamera:
         self.rng = np.random.default_rng(seed)
         self.noise, self.quality = noise, quality
         self.occlude = occlude
-        self.grid = FrameGrid(camera.fps)
+        self.grid = TickGrid.per_second(camera.fps)
         self.lock = threading.Lock()
         self.pub = node.publisher("sense/camera")
         node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0)

@@ -24,7 +24,7 @@ camera, the localiser and this filter.
 Clocks
 ------
 Sim lockstep: the camera renders the first state at or after each grid point
-(`twin.camera.FrameGrid`); this node runs the same grid, so it knows which frames exist.
+(`services.common.ticks.TickGrid`); this node runs the same grid, so it knows which frames exist.
 A frame taken at t_f is fused at the first tick t ≥ t_f + `--camera-latency` (a modelled
 latency, default 50 ms): before answering that tick the node waits (bounded, `--lockstep-timeout`
 of wall time) for the frame's outcome, a Pose2D or a PoseLost, so the run does not depend on which
@@ -56,6 +56,7 @@ from dataclasses import dataclass
 
 from schemas import PlantState, Pose2D, PoseLost, StateEstimate
 from services.common.model import body_velocity_from_wheels
+from services.common.ticks import TickGrid
 
 from .core import Estimator, EstimatorError, EstimatorParams
 
@@ -90,8 +91,6 @@ class NodeParams:
 
 class EstimatorNode:
     def __init__(self, node, params: EstimatorParams, np_: NodeParams, clock: str):
-        from twin.camera import FrameGrid
-
         self.node, self.p, self.clock = node, np_, clock
         self.est = Estimator(params)
         self.l = params.plant.l
@@ -101,7 +100,7 @@ class EstimatorNode:
         self.outcomes: dict[int, Pose2D | PoseLost] = {}  # frame stamp -> outcome not yet fused
         self.newest_outcome_ns = -1
         self.newest_at_loss = -1  # newest outcome stamp when the camera was declared lost
-        self.grid = FrameGrid(np_.fps)
+        self.grid = TickGrid.per_second(np_.fps)
         self.expected: deque[int] = deque()  # sim: frame stamps whose outcome has not been taken
         self.camera_lost = False
         self.last_t: int | None = None

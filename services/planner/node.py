@@ -2,8 +2,9 @@
 -> `plan/reference` at 20 Hz.
 
 The algorithm is the planner core (fuzzy or APF, services/planner/select.py).
-The node runs on the plant's clock: at every tick on its 50 ms grid it takes
-the ranges stamped for that tick (in sim lockstep it waits for them,
+The node runs on the plant's clock: at every tick on its 50 ms grid (the
+tick-grid rule, `services.common.ticks.TickGrid`) it takes the ranges stamped
+for that tick (in sim lockstep it waits for them,
 bounded), calls the core and publishes the reference promising the next grid
 tick. Ranges older than `--ranges-timeout` are stale: the core is given no
 ranges and brings the reference to rest (mode "stop"), so the controller
@@ -18,6 +19,7 @@ import threading
 from dataclasses import replace
 
 from schemas import Gains, Goal, PlantState, Ranges, Reference
+from services.common.ticks import TickGrid
 
 from .select import PLANNERS, Planner
 
@@ -28,15 +30,13 @@ class PlannerNode:
     def __init__(self, node, planner: Planner, goal, clock: str, period_s: float, ranges_timeout_s: float,
                  lockstep_timeout_s: float, state_key: str = "state/plant"):
         self.node, self.planner, self.goal, self.clock = node, planner, goal, clock
-        self.period_ns = round(period_s * 1e9)
+        self.grid = TickGrid.every(period_s)
         self.ranges_timeout_ns = round(ranges_timeout_s * 1e9)
         self.lockstep_timeout_s = lockstep_timeout_s
         self.cond = threading.Condition()
         self.ranges: Ranges | None = None
         self.ranges_lost = False
         self.stale = False
-        self.t0: int | None = None
-        self.last: int | None = None
         self.states: queue.Queue[PlantState] = queue.Queue()
         self.pub = node.publisher("plan/reference")
         node.subscribe(state_key, self.states.put)
@@ -81,11 +81,8 @@ class PlannerNode:
 
     def answer(self, st: PlantState) -> None:
         t = st.stamp_ns
-        if self.t0 is None:
-            self.t0 = t
-        if (t - self.t0) % self.period_ns or t == self.last:
-            return
-        self.last = t
+        if not self.grid.offer(t):
+            return  # between grid ticks, or a re-sent state already answered
         r = self.ranges_for(t)
         fresh = r is not None and 0 <= t - r.stamp_ns <= self.ranges_timeout_ns
         if fresh == self.stale:
@@ -95,9 +92,10 @@ class PlannerNode:
             self.node.stale_events += self.stale
         with self.cond:
             goal = self.goal
-        out = self.planner.step((t - self.t0) / 1e9, st.X, (r.d_left, r.d_front, r.d_right) if fresh else None, goal)
+        ranges = (r.d_left, r.d_front, r.d_right) if fresh else None
+        out = self.planner.step((t - self.grid.t0) / 1e9, st.X, ranges, goal)
         self.pub.put(Reference(stamp_ns=t, Xd=tuple(map(float, out.Xd)), Xd_dot=tuple(map(float, out.Xd_dot)),
-                               Xd_ddot=tuple(map(float, out.Xd_ddot)), mode=out.mode, next_ns=t + self.period_ns,
+                               Xd_ddot=tuple(map(float, out.Xd_ddot)), mode=out.mode, next_ns=self.grid.next_ns,
                                source=f"planner:{self.planner.name}"))
 
     def run(self, stop: threading.Event) -> None:

@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from schemas import PlantState, Ranges
+from services.common.ticks import TickGrid
 
 SERVICE = "ultrasonics"
 
@@ -29,21 +30,16 @@ class TwinRangers:
     def __init__(self, node, world, rangers, seed: int, period_s: float):
         self.node, self.world, self.rangers = node, world, rangers
         self.rng = np.random.default_rng(seed)
-        self.period_ns = round(period_s * 1e9)
-        self.t0: int | None = None
-        self.last: int | None = None
+        self.grid = TickGrid.every(period_s)
         self.lock = threading.Lock()
         self.pub = node.publisher("sense/ranges")
         node.subscribe("state/plant", self.on_state)
 
     def on_state(self, st: PlantState) -> None:
         with self.lock:
-            if self.t0 is None:
-                self.t0 = st.stamp_ns
             t = st.stamp_ns
-            if (t - self.t0) % self.period_ns or t == self.last:
-                return  # off the grid, or a re-sent state already answered
-            self.last = t
+            if not self.grid.offer(t):
+                return  # between grid ticks, or a re-sent state already answered
             x, y, th = st.X
             r = self.rangers.measure(self.world, x, y, th, self.rng)
             self.pub.put(Ranges(stamp_ns=t, d_left=r.d_left, d_front=r.d_front, d_right=r.d_right,

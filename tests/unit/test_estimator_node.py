@@ -85,10 +85,7 @@ def drive(n_ticks: int, lost=lambda t_s: False, silent=lambda t_s: False, timeou
 
 def _is_frame(en: EstimatorNode, t: int) -> bool:
     """Whether the node's own grid will take the state stamped t as a frame (without advancing it)."""
-    g = en.grid
-    if g.t0 is None:
-        return True
-    return not (g.last is not None and t <= g.last) and t >= g._grid(g.k)
+    return en.grid.takes(t)
 
 
 def test_every_tick_gets_an_estimate_that_follows_the_truth():
