@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from schemas import EStop, PlantState, WheelForces
+from services.runtime.lockstep import LockstepWait
 
 from .catalog import UnknownScenario, resolve
 from .plant import PlantCore, TwinParams
@@ -42,8 +43,11 @@ class TwinNode:
         self.cmds: dict[int, WheelForces] = {}
         self.latest: WheelForces | None = None
         self.commander_alive = False
-        self.lost = False
-        self.lockstep_timeouts = 0
+        p = core.params  # the loss of the commander's token ends a wait at once (not before its first command)
+        self.commands = LockstepWait(node, self.cond, p.lockstep_timeout_s, sample="command for tick",
+                                     source="command source", resumed="commands", heartbeat_s=p.heartbeat_s,
+                                     alive=lambda: self.commander_alive or self.core.cmd is None,
+                                     not_alive="commander not alive")
         self.pub = node.publisher("state/plant")
         node.subscribe("cmd/wheels", self.on_cmd)
         node.subscribe("safety/estop", self.on_estop)
@@ -96,39 +100,12 @@ class TwinNode:
             wheel_speeds=tuple(map(float, c.wheel_speeds())), source="twin"))
 
     def wait_command(self, stop: threading.Event) -> WheelForces | None:
-        """Sim clock: the command stamped for this tick, waiting (bounded) unless the source is lost."""
+        """Sim clock: the command stamped for this tick, waiting (bounded, heartbeat) unless the source is lost."""
         t = self.core.t_ns
-        p = self.core.params
-        deadline = time.monotonic() + p.lockstep_timeout_s
         with self.cond:
-            while True:
-                msg = self.cmds.pop(t, None)
-                if msg is not None:
-                    if self.lost:
-                        self.lost = False
-                        self.node.event(f"commands resumed at t={t / 1e9:.3f} s")
-                    return msg
-                if self.lost or stop.is_set():
-                    return None
-                if not self.commander_alive and self.core.cmd is not None:
-                    self.lost = True
-                    self.node.event(f"command source lost at t={t / 1e9:.3f} s (commander not alive)")
-                    self.node.stale_events += 1
-                    return None
-                now = time.monotonic()
-                if now >= deadline:
-                    self.lost = True
-                    self.lockstep_timeouts += 1
-                    self.node.stale_events += 1
-                    self.node.event(f"no command for tick t={t / 1e9:.3f} s within {p.lockstep_timeout_s} s "
-                                    "(wall): command source lost")
-                    return None
-                if not self.cond.wait(min(p.heartbeat_s, deadline - now)):
-                    self.cond.release()  # still waiting: say so (a heartbeat, not a re-sent state)
-                    try:
-                        self.node.publish_status()
-                    finally:
-                        self.cond.acquire()
+            if self.commands.wait(lambda: t in self.cmds, t, stop=stop):
+                return self.cmds.pop(t)
+            return None
 
     def run(self, stop: threading.Event) -> None:
         c = self.core
@@ -161,7 +138,7 @@ class TwinNode:
                                 f"{c.params.hold_after_s:g} s")
             first_stale = -1.0 if c.first_stale_ns is None else (c.first_stale_ns - t_start) / 1e9
             self.node.extra.update(saturated_steps=c.saturated_steps, stale_steps=c.stale_steps,
-                                   hold_steps=c.hold_steps, lockstep_timeouts=self.lockstep_timeouts,
+                                   hold_steps=c.hold_steps, lockstep_timeouts=self.commands.timeouts,
                                    first_stale_t_s=first_stale)
             if self.clock == "wall":
                 t0_wall += period

@@ -10,7 +10,9 @@ for the same tick. In sim lockstep, before answering the tick at which the
 reference source promised its next sample, the node waits (bounded) for
 that sample, so no result depends on which process ran first. A wait that
 runs out is logged and counted, the reference is then treated as lost and
-the core's staleness deadline brings the robot to a controlled stop.
+the core's staleness deadline brings the robot to a controlled stop
+(`services.runtime.lockstep.LockstepWait`; its bound, 2 s by default, nests
+between the monitor's and the twin's, see `services.runtime.lockstep.WAITS`).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from schemas import EStop, Gains, PlantState, Reference, WheelForces
 from services.common.gains import GAIN_PRESETS
 from services.common.gains import Gains as GainSet
 from services.common.reference import RefSample
+from services.runtime.lockstep import LockstepWait, default_timeout
 
 from . import core
 
@@ -45,12 +48,12 @@ class ControllerNode:
         self.node, self.params, self.clock = node, params, clock
         self.blend_s = blend_s
         self.pending_gains: Gains | None = None
-        self.lockstep_timeout_s = lockstep_timeout_s
         self.state = core.ControllerState()
         self.states: queue.Queue[PlantState] = queue.Queue()
         self.cond = threading.Condition()
         self.ref: RefSample | None = None
-        self.ref_lost = False
+        self.reference = LockstepWait(node, self.cond, lockstep_timeout_s, sample="reference for",
+                                      source="reference source", resumed="reference")
         self.estop = False
         self.answered: dict[int, WheelForces] = {}
         self.pub = node.publisher("cmd/wheels")
@@ -104,15 +107,8 @@ class ControllerNode:
             return r is None or (r.stamp_ns < t_ns and 0 < r.next_ns <= t_ns)
 
         with self.cond:
-            if self.clock == "sim" and not self.ref_lost and due():
-                if not self.cond.wait_for(lambda: not due(), timeout=self.lockstep_timeout_s):
-                    self.ref_lost = True
-                    self.node.stale_events += 1
-                    self.node.event(f"no reference for t={t_ns / 1e9:.3f} s within {self.lockstep_timeout_s} s "
-                                    "(wall): reference source lost")
-            elif self.ref_lost and not due():
-                self.ref_lost = False
-                self.node.event(f"reference resumed at t={t_ns / 1e9:.3f} s")
+            if self.clock == "sim":
+                self.reference.wait(lambda: not due(), t_ns)
             return self.ref
 
     def answer(self, st: PlantState) -> None:
@@ -169,7 +165,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--clock", choices=["sim", "wall"], default="sim")
     p.add_argument("--state-key", choices=["state/plant", "state/estimate"], default="state/plant",
                    help="feedback: the plant's state (default) or the estimator's (camera)")
-    p.add_argument("--lockstep-timeout", type=float, default=2.0, help="sim: wall bound on waiting for a reference (s)")
+    p.add_argument("--lockstep-timeout", type=float, default=default_timeout(SERVICE),
+                   help="sim: wall bound on waiting for a reference (s, default %(default)g)")
     args = p.parse_args(argv)
     params = load_params(core.ControllerParams, args.params, {"m_nom": args.m_nom})
     if args.gains is not None and args.gains != "lmi":

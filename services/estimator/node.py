@@ -24,24 +24,24 @@ camera, the localiser and this filter.
 Clocks
 ------
 Sim lockstep: the camera renders the first state at or after each grid point
-(`services.common.ticks.TickGrid`); this node runs the same grid, so it knows which frames exist.
-A frame taken at t_f is fused at the first tick t ≥ t_f + `--camera-latency` (a modelled
-latency, default 50 ms): before answering that tick the node waits (bounded, `--lockstep-timeout`
-of wall time) for the frame's outcome, a Pose2D or a PoseLost, so the run does not depend on which
-process ran first. Until the first fix the node waits for every frame at once (no latency) and
-publishes nothing: the filter starts from the camera. A wait that runs out marks the camera lost
-(logged, counted); the filter coasts, the estimate turns degraded, and each later frame is waited
-for only briefly (`LOST_POLL_S`), so a dead camera slows the run instead of stalling it, until any
-new outcome arrives: then the camera is alive (perhaps behind, after a stall of the machine) and the
-node waits in full again, so the run is back in lockstep a few frames later. The localiser answers
-frames in order, so an outcome newer than the awaited frame means that frame was skipped (counted,
-not waited for).
+(`services.common.ticks.TickGrid`); this node runs the same grid, so it knows which frames exist. A
+frame taken at t_f is fused at the first tick t ≥ t_f + `--camera-latency` (a modelled latency,
+default 50 ms): before answering that tick the node waits (bounded, `--lockstep-timeout` of wall
+time, `services.runtime.lockstep.LockstepWait`) for the frame's outcome, a Pose2D or a PoseLost, so
+the run does not depend on which process ran first. Until the first fix the node waits for every
+frame at once (no latency) and publishes nothing: the filter starts from the camera. A wait that
+runs out marks the camera lost (logged, counted); the filter coasts, the estimate turns degraded,
+and each later frame is waited for only briefly (`LOST_POLL_S`), so a dead camera slows the run
+instead of stalling it, until any new outcome arrives: then the camera is alive (perhaps behind,
+after a stall of the machine) and the node waits in full again, so the run is back in lockstep a few
+frames later. The localiser answers frames in order, so an outcome newer than the awaited frame
+means that frame was skipped (counted, not waited for).
 
 Wall clock: poses are fused as they arrive, at their own stamps.
 
-Waits nest: this node's 0.5 s < the controller's 2 s < the twin's 4 s (each longer than the waits
-upstream of it), and 0.5 s < the monitor's 1 s bound on a silent plant: while this node waits the
-twin publishes nothing, so a longer wait would read as a dead plant.
+Waits nest: this node's 0.5 s < the monitor's 1 s bound on a silent plant < the controller's 2 s <
+the twin's 4 s; the bounds and the reasons for their order are declared once, in
+`services.runtime.lockstep.WAITS` and `NESTING`.
 """
 
 from __future__ import annotations
@@ -57,6 +57,7 @@ from dataclasses import dataclass
 from schemas import PlantState, Pose2D, PoseLost, StateEstimate
 from services.common.model import body_velocity_from_wheels
 from services.common.ticks import TickGrid
+from services.runtime.lockstep import LockstepWait, default_timeout
 
 from .core import Estimator, EstimatorError, EstimatorParams
 
@@ -86,7 +87,7 @@ class NodeParams:
     odometry: bool = True
     odometry_std: tuple[float, float, float] = (0.01, 0.01, 0.02)
     max_pose_age_s: float = 0.2
-    lockstep_timeout_s: float = 0.5
+    lockstep_timeout_s: float = default_timeout(SERVICE)
 
 
 class EstimatorNode:
@@ -99,10 +100,13 @@ class EstimatorNode:
         self.cond = threading.Condition()
         self.outcomes: dict[int, Pose2D | PoseLost] = {}  # frame stamp -> outcome not yet fused
         self.newest_outcome_ns = -1
-        self.newest_at_loss = -1  # newest outcome stamp when the camera was declared lost
         self.grid = TickGrid.per_second(np_.fps)
         self.expected: deque[int] = deque()  # sim: frame stamps whose outcome has not been taken
-        self.camera_lost = False
+        # Lost: each later frame is waited for only briefly, until any newer outcome shows the camera alive.
+        self.camera = LockstepWait(node, self.cond, np_.lockstep_timeout_s, sample="localiser outcome for the frame of",
+                                   source="camera", lost_suffix=", coasting", resumed="camera outcomes",
+                                   resumed_level=logging.INFO, lost_wait_s=LOST_POLL_S,
+                                   progress=lambda: self.newest_outcome_ns)
         self.last_t: int | None = None
         self.degraded = False
         self.last_lost = ""
@@ -134,27 +138,12 @@ class EstimatorNode:
         return tf in self.outcomes or self.newest_outcome_ns > tf
 
     def wait_frames(self, frames: list[int], t: int) -> None:
+        """Sim: wait for the outcome of each frame due at tick t (the camera lost: coast, see the module doc)."""
         with self.cond:
             for tf in frames:
-                if self.camera_lost and self.newest_outcome_ns > self.newest_at_loss:
-                    self._resumed(t)  # the camera answers again (maybe behind): back to full waits, in lockstep
-                timeout = LOST_POLL_S if self.camera_lost else self.p.lockstep_timeout_s
-                if self.cond.wait_for(lambda tf=tf: self._answered(tf), timeout=timeout):
-                    if self.camera_lost:
-                        self._resumed(t)
-                    if tf not in self.outcomes:
-                        self.node.extra["frames_skipped"] += 1
-                elif not self.camera_lost:
-                    self.camera_lost = True
-                    self.newest_at_loss = self.newest_outcome_ns
-                    self.node.stale_events += 1
-                    self.node.extra["frame_waits_timed_out"] += 1
-                    self.node.event(f"no localiser outcome for the frame of t={tf / 1e9:.3f} s within "
-                                    f"{self.p.lockstep_timeout_s} s (wall): camera lost, coasting")
-
-    def _resumed(self, t: int) -> None:
-        self.camera_lost = False
-        self.node.event(f"camera outcomes resumed at t={t / 1e9:.3f} s", logging.INFO)
+                if self.camera.wait(lambda tf=tf: self._answered(tf), tf, now_ns=t) and tf not in self.outcomes:
+                    self.node.extra["frames_skipped"] += 1
+            self.node.extra["frame_waits_timed_out"] = self.camera.timeouts
 
     def take_outcomes(self, t: int) -> list[Pose2D | PoseLost]:
         """Outcomes to fuse at tick t, oldest first: sim only those past the modelled latency."""
@@ -262,8 +251,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--accel-psd", type=float, default=None,
                    help=f"model-error acceleration PSD per axis ((m/s²)²/Hz, default {ODOMETRY_ACCEL_PSD:g} "
                         "with the encoders, the core's 0.002 without)")
-    p.add_argument("--lockstep-timeout", type=float, default=0.5,
-                   help="sim: wall bound on waiting for a frame's outcome (s)")
+    p.add_argument("--lockstep-timeout", type=float, default=default_timeout(SERVICE),
+                   help="sim: wall bound on waiting for a frame's outcome (s, default %(default)g)")
     args = p.parse_args(argv)
     for name, lo, hi in (("fps", 0.0, 1000.0), ("camera_latency", -1e-12, 5.0), ("max_pose_age", 0.0, 60.0),
                          ("m_nom", -1e-12, 500.0), ("lockstep_timeout", 0.0, 60.0)):

@@ -4,12 +4,12 @@
 The algorithm is the planner core (fuzzy or APF, services/planner/select.py).
 The node runs on the plant's clock: at every tick on its 50 ms grid (the
 tick-grid rule, `services.common.ticks.TickGrid`) it takes the ranges stamped
-for that tick (in sim lockstep it waits for them,
-bounded), calls the core and publishes the reference promising the next grid
-tick. Ranges older than `--ranges-timeout` are stale: the core is given no
-ranges and brings the reference to rest (mode "stop"), so the controller
-stops the robot. The goal comes from the scenario unless a `plan/goal`
-message (latched) replaces it.
+for that tick (in sim lockstep it waits for them, bounded:
+`services.runtime.lockstep.LockstepWait`), calls the core and publishes the
+reference promising the next grid tick. Ranges older than `--ranges-timeout`
+are stale: the core is given no ranges and brings the reference to rest (mode
+"stop"), so the controller stops the robot. The goal comes from the scenario
+unless a `plan/goal` message (latched) replaces it.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from dataclasses import replace
 
 from schemas import Gains, Goal, PlantState, Ranges, Reference
 from services.common.ticks import TickGrid
+from services.runtime.lockstep import LockstepWait, default_timeout
 
 from .select import PLANNERS, Planner
 
@@ -32,10 +33,10 @@ class PlannerNode:
         self.node, self.planner, self.goal, self.clock = node, planner, goal, clock
         self.grid = TickGrid.every(period_s)
         self.ranges_timeout_ns = round(ranges_timeout_s * 1e9)
-        self.lockstep_timeout_s = lockstep_timeout_s
         self.cond = threading.Condition()
         self.ranges: Ranges | None = None
-        self.ranges_lost = False
+        self.sonar = LockstepWait(node, self.cond, lockstep_timeout_s, sample="ranges for", source="ultrasonics",
+                                  resumed="ranges")
         self.stale = False
         self.states: queue.Queue[PlantState] = queue.Queue()
         self.pub = node.publisher("plan/reference")
@@ -66,17 +67,8 @@ class PlannerNode:
     def ranges_for(self, t: int) -> Ranges | None:
         """The newest ranges; in sim lockstep first wait (bounded) for those stamped t."""
         with self.cond:
-            if self.clock == "sim" and not self.ranges_lost:
-                ok = self.cond.wait_for(lambda: self.ranges is not None and self.ranges.stamp_ns >= t,
-                                        timeout=self.lockstep_timeout_s)
-                if not ok:
-                    self.ranges_lost = True
-                    self.node.stale_events += 1
-                    self.node.event(f"no ranges for t={t / 1e9:.3f} s within {self.lockstep_timeout_s} s (wall): "
-                                    "ultrasonics lost")
-            elif self.ranges_lost and self.ranges is not None and self.ranges.stamp_ns >= t:
-                self.ranges_lost = False
-                self.node.event(f"ranges resumed at t={t / 1e9:.3f} s")
+            if self.clock == "sim":
+                self.sonar.wait(lambda: self.ranges is not None and self.ranges.stamp_ns >= t, t)
             return self.ranges
 
     def answer(self, st: PlantState) -> None:
@@ -124,8 +116,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--ranges-timeout", type=float, default=0.25, help="ranges older than this are stale (s)")
     p.add_argument("--gains-wait", type=float, default=0.0,
                    help="wait this long (s) for latched control/gains and plan within its class (0 = don't)")
-    p.add_argument("--lockstep-timeout", type=float, default=1.0,
-                   help="sim: wall bound on waiting for ranges (s); shorter than the controller's wait")
+    p.add_argument("--lockstep-timeout", type=float, default=default_timeout(SERVICE),
+                   help="sim: wall bound on waiting for ranges (s, default %(default)g); shorter than the "
+                        "controller's wait")
     args = p.parse_args(argv)
     goal = None
     overrides = {}
