@@ -23,6 +23,7 @@ import numpy as np
 
 from services.common import model as dynamics
 from services.common.model import PlantParams
+from services.runtime.lockstep import default_timeout
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,7 @@ class TwinParams:
     f_max: float = dynamics.PlantParams().f_max
     cmd_timeout_s: float = 0.05
     estop_stop_s: float = 3.0
-    lockstep_timeout_s: float = 4.0
+    lockstep_timeout_s: float = default_timeout("twin")  # its nesting: services.runtime.lockstep.NESTING
     heartbeat_s: float = 0.5
     encoder_noise: float = 0.005
     encoder_seed: int = 0
