@@ -7,8 +7,9 @@ stamp of the first `state/plant` seen. A state is rendered when it is the first 
 next grid point (so at 200 Hz control rate and 30 fps every 6th or 7th state); the grid then moves
 past that state's stamp. The frame carries the state's stamp. A re-sent or older state is ignored.
 
-`FrameGrid` is that rule; the estimator runs the same one in sim lockstep to know which frames
-exist, so it can wait for each frame's outcome (a pose or a `sense/pose_lost`).
+That is the tick-grid rule of `services.common.ticks.TickGrid`; the estimator runs the same grid in
+sim lockstep to know which frames exist, so it can wait for each frame's outcome (a pose or a
+`sense/pose_lost`).
 
 Threads
 -------
@@ -33,10 +34,10 @@ from dataclasses import replace
 
 import numpy as np
 
-import twin.camera as twin_camera
 from schemas import CameraFrame, PlantState
+from services.common.ticks import TickGrid
 from services.runtime.bus import LatestMailbox
-from twin.camera import FrameGrid, encode_jpeg
+from twin.camera import encode_jpeg, render_frame
 
 SERVICE = "camera"
 
@@ -52,7 +53,7 @@ class TwinCamera:
         self.rng = np.random.default_rng(seed)
         self.noise, self.quality = noise, quality
         self.occlude = occlude
-        self.grid = FrameGrid(camera.fps)
+        self.grid = TickGrid.per_second(camera.fps)
         self.lock = threading.Lock()
         self.pub = node.publisher("sense/camera")
         node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0)
@@ -83,7 +84,7 @@ class TwinCamera:
             show = not (self.occlude[0] <= rel < self.occlude[0] + self.occlude[1])
         t_start = time.perf_counter()
         try:
-            img = twin_camera.render_frame(self.camera, self.world, (x, y, th), self.rng, noise_std=self.noise,
+            img = render_frame(self.camera, self.world, (x, y, th), self.rng, noise_std=self.noise,
                                            show_marker=show, marker_size=self.marker_size)
             data = encode_jpeg(img, self.quality)
         except ValueError as exc:  # CameraError: e.g. a non-finite pose, counted not fatal
@@ -152,7 +153,7 @@ def main(argv: list[str]) -> int:
         camera = replace(camera, fps=args.fps)
         # Warm the renderer's caches (undistortion map, floor image: ~1 s) before declaring ready, with its own
         # generator so the frames' noise sequence does not depend on it.
-        twin_camera.render_frame(camera, world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0))
+        render_frame(camera, world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0))
         cam = TwinCamera(node, camera, world, seed, args.noise, occlude, args.quality,
                          keep_all=args.clock == "sim", marker_size=args.marker_size)
         node.ready()

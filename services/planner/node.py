@@ -2,13 +2,14 @@
 -> `plan/reference` at 20 Hz.
 
 The algorithm is the planner core (fuzzy or APF, services/planner/select.py).
-The node runs on the plant's clock: at every tick on its 50 ms grid it takes
-the ranges stamped for that tick (in sim lockstep it waits for them,
-bounded), calls the core and publishes the reference promising the next grid
-tick. Ranges older than `--ranges-timeout` are stale: the core is given no
-ranges and brings the reference to rest (mode "stop"), so the controller
-stops the robot. The goal comes from the scenario unless a `plan/goal`
-message (latched) replaces it.
+The node runs on the plant's clock: at every tick on its 50 ms grid (the
+tick-grid rule, `services.common.ticks.TickGrid`) it takes the ranges stamped
+for that tick (in sim lockstep it waits for them, bounded:
+`services.runtime.lockstep.LockstepWait`), calls the core and publishes the
+reference promising the next grid tick. Ranges older than `--ranges-timeout`
+are stale: the core is given no ranges and brings the reference to rest (mode
+"stop"), so the controller stops the robot. The goal comes from the scenario
+unless a `plan/goal` message (latched) replaces it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import threading
 from dataclasses import replace
 
 from schemas import Gains, Goal, PlantState, Ranges, Reference
+from services.common.ticks import TickGrid
+from services.runtime.lockstep import LockstepWait, default_timeout
 
 from .select import PLANNERS, Planner
 
@@ -28,15 +31,13 @@ class PlannerNode:
     def __init__(self, node, planner: Planner, goal, clock: str, period_s: float, ranges_timeout_s: float,
                  lockstep_timeout_s: float, state_key: str = "state/plant"):
         self.node, self.planner, self.goal, self.clock = node, planner, goal, clock
-        self.period_ns = round(period_s * 1e9)
+        self.grid = TickGrid.every(period_s)
         self.ranges_timeout_ns = round(ranges_timeout_s * 1e9)
-        self.lockstep_timeout_s = lockstep_timeout_s
         self.cond = threading.Condition()
         self.ranges: Ranges | None = None
-        self.ranges_lost = False
+        self.sonar = LockstepWait(node, self.cond, lockstep_timeout_s, sample="ranges for", source="ultrasonics",
+                                  resumed="ranges")
         self.stale = False
-        self.t0: int | None = None
-        self.last: int | None = None
         self.states: queue.Queue[PlantState] = queue.Queue()
         self.pub = node.publisher("plan/reference")
         node.subscribe(state_key, self.states.put)
@@ -66,26 +67,14 @@ class PlannerNode:
     def ranges_for(self, t: int) -> Ranges | None:
         """The newest ranges; in sim lockstep first wait (bounded) for those stamped t."""
         with self.cond:
-            if self.clock == "sim" and not self.ranges_lost:
-                ok = self.cond.wait_for(lambda: self.ranges is not None and self.ranges.stamp_ns >= t,
-                                        timeout=self.lockstep_timeout_s)
-                if not ok:
-                    self.ranges_lost = True
-                    self.node.stale_events += 1
-                    self.node.event(f"no ranges for t={t / 1e9:.3f} s within {self.lockstep_timeout_s} s (wall): "
-                                    "ultrasonics lost")
-            elif self.ranges_lost and self.ranges is not None and self.ranges.stamp_ns >= t:
-                self.ranges_lost = False
-                self.node.event(f"ranges resumed at t={t / 1e9:.3f} s")
+            if self.clock == "sim":
+                self.sonar.wait(lambda: self.ranges is not None and self.ranges.stamp_ns >= t, t)
             return self.ranges
 
     def answer(self, st: PlantState) -> None:
         t = st.stamp_ns
-        if self.t0 is None:
-            self.t0 = t
-        if (t - self.t0) % self.period_ns or t == self.last:
-            return
-        self.last = t
+        if not self.grid.offer(t):
+            return  # between grid ticks, or a re-sent state already answered
         r = self.ranges_for(t)
         fresh = r is not None and 0 <= t - r.stamp_ns <= self.ranges_timeout_ns
         if fresh == self.stale:
@@ -95,9 +84,10 @@ class PlannerNode:
             self.node.stale_events += self.stale
         with self.cond:
             goal = self.goal
-        out = self.planner.step((t - self.t0) / 1e9, st.X, (r.d_left, r.d_front, r.d_right) if fresh else None, goal)
+        ranges = (r.d_left, r.d_front, r.d_right) if fresh else None
+        out = self.planner.step((t - self.grid.t0) / 1e9, st.X, ranges, goal)
         self.pub.put(Reference(stamp_ns=t, Xd=tuple(map(float, out.Xd)), Xd_dot=tuple(map(float, out.Xd_dot)),
-                               Xd_ddot=tuple(map(float, out.Xd_ddot)), mode=out.mode, next_ns=t + self.period_ns,
+                               Xd_ddot=tuple(map(float, out.Xd_ddot)), mode=out.mode, next_ns=self.grid.next_ns,
                                source=f"planner:{self.planner.name}"))
 
     def run(self, stop: threading.Event) -> None:
@@ -126,8 +116,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--ranges-timeout", type=float, default=0.25, help="ranges older than this are stale (s)")
     p.add_argument("--gains-wait", type=float, default=0.0,
                    help="wait this long (s) for latched control/gains and plan within its class (0 = don't)")
-    p.add_argument("--lockstep-timeout", type=float, default=1.0,
-                   help="sim: wall bound on waiting for ranges (s); shorter than the controller's wait")
+    p.add_argument("--lockstep-timeout", type=float, default=default_timeout(SERVICE),
+                   help="sim: wall bound on waiting for ranges (s, default %(default)g); shorter than the "
+                        "controller's wait")
     args = p.parse_args(argv)
     goal = None
     overrides = {}
