@@ -67,18 +67,16 @@ from functools import cached_property
 from typing import Literal
 
 from schemas import EStop, Message, PlantState, SafetyStatus, StateEstimate
+from services.common import registry
 from services.common.limits import A_SAFE
 
 SAFE_RATE = A_SAFE  # a, rad/s (paper)
 
-#: Which services produce which input key (a key is critical if any producer is).
+#: Which services produce which input key (a key is critical if any producer is), from the registry;
+#: the plant's producers include the motor bridge, declared there though not implemented yet.
 PRODUCERS: dict[str, tuple[str, ...]] = {
-    "state/plant": ("twin", "bridge"),
-    "cmd/wheels": ("controller",),
-    "plan/reference": ("reference", "planner"),
-    "sense/ranges": ("ultrasonics",),
-    "state/estimate": ("estimator",),
-}
+    key: registry.producers(key)
+    for key in ("state/plant", "cmd/wheels", "plan/reference", "sense/ranges", "state/estimate")}
 PLANT_PRODUCERS = PRODUCERS["state/plant"]
 
 _SERVICE_RE = re.compile(r"^[a-z0-9_]+$")

@@ -17,21 +17,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-#: Service name -> Python module that runs it.
-MODULES = {
-    "router": "services.runtime.router",
-    "twin": "twin.node",
-    "controller": "services.controller.node",
-    "reference": "services.reference.node",
-    "planner": "services.planner.node",
-    "ultrasonics": "services.ultrasonics.node",
-    "gains": "services.gains.node",
-    "recorder": "services.recorder.node",
-    "monitor": "services.monitor.node",
-    "camera": "twin.camera_node",
-    "localiser": "services.localiser.node",
-    "estimator": "services.estimator.node",
-}
+from services.common.registry import SERVICES
+
+#: Service name -> Python module that runs it (the implemented services of the registry).
+MODULES: dict[str, str] = {name: e.module for name, e in SERVICES.items() if e.module is not None}
 
 
 def free_port() -> int:
