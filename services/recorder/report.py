@@ -17,7 +17,7 @@ the figures) and `report.json` (the same numbers):
 
 Each plant state is paired with the newest reference stamped at or before
 it, evaluated at the state's stamp as the controller does
-(`services.run.metrics_from`, the function the run summary uses), so the
+(`services.sim.metrics.metrics_from`, the function the run summary uses), so the
 numbers here are the ones `cushion run` reports for the same messages. The
 scenario (for the obstacles and the path's end) is the one named in the
 recording's `cushion.run` metadata; a is the one in the recorded gains
@@ -30,7 +30,6 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -46,6 +45,7 @@ from schemas import (
     codec,
 )
 from services.common.limits import A_SAFE
+from services.sim.metrics import metrics_from
 
 from .mcap_writer import MAGIC, RUN_METADATA, is_finished, read_mcap, read_metadata, split_key, type_of_key
 
@@ -192,12 +192,10 @@ def safe_a(rec: Recording) -> tuple[float, str]:
 
 def summarize(rec: Recording, s: Series) -> dict:
     """The summary table, computed from the recording (JSON-ready)."""
-    from services.run import metrics_from
-
     a, a_src = safe_a(rec)
     spec = _scenario(rec)
     world = spec.source if spec is not None and spec.kind == "world" else None
-    met, nav = metrics_from(SimpleNamespace(states=rec.states, refs=rec.refs), a, world)
+    met, nav = metrics_from(rec.states, rec.refs, a, world)
     wdot = s.Xdot[:, 2] if len(s.t) else np.zeros(0)
     over = np.abs(wdot) > a
     first_cross = float(s.t[np.argmax(over)]) if over.any() else None

@@ -1,19 +1,25 @@
-"""Run metrics shared by the distributed run summary and the in-process batch sim.
+"""Run metrics shared by the distributed run summary, `cushion report` and the in-process batch sim.
 
 Pure accumulator (no I/O): feed it plant-state samples, and either the reference value
 at each sample (`add`) or the reference samples as they arrive (`add_reference` +
 `add_state`, evaluated with the controller's own `reference_at`, so the summary sees the
 reference the controller tracked). `result()` gives plain floats/ints/None (JSON-ready).
+`metrics_from` evaluates a whole recording (plant states and references by stamp) at once.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from services.common.limits import A_SAFE
+from services.common.limits import A_SAFE, REST_SPEED
 from services.common.reference import RefSample, reference_at, wrap_angle
+
+if TYPE_CHECKING:
+    from schemas import PlantState, Reference
 
 
 class RunMetrics:
@@ -187,3 +193,35 @@ class WorldMetrics:
             "min_clearance_m": self.min_clearance_m,
             "max_abs_theta_d_dot": self.max_abs_theta_d_dot,
         }
+
+
+def metrics_from(states: Mapping[int, PlantState], refs: Mapping[int, Reference], a: float,
+                 scenario=None) -> tuple[dict, dict | None]:
+    """Tracking (and, for a world `scenario`, navigation) metrics from recorded plant states and references,
+    each keyed by its stamp (ns); a in rad/s. The run summary and `cushion report` both use it.
+
+    Order-independent: each state is paired with the newest reference stamped at or before
+    it, as the controller paired them. A world run is cut at the first arrival, so how long
+    the twin ran on before the supervisor stopped it does not change the result.
+    """
+    m = RunMetrics(a)
+    w = WorldMetrics(scenario.goal, scenario.goal_tolerance, REST_SPEED) if scenario is not None else None
+    ref_stamps = sorted(refs)
+    t0 = min(states) if states else 0  # wall-clock stamps are epoch ns
+    j, r = 0, None
+    for t in sorted(states):
+        s = states[t]
+        while j < len(ref_stamps) and ref_stamps[j] <= t:
+            r = refs[ref_stamps[j]]
+            if w is not None:
+                w.add_reference(r.Xd_dot[2], r.mode)
+            j += 1
+        Xd = None
+        if r is not None:
+            Xd, _, _ = reference_at(RefSample(r.stamp_ns, np.array(r.Xd), np.array(r.Xd_dot),
+                                              np.array(r.Xd_ddot), r.next_ns, r.mode), t)
+        m.add((t - t0) / 1e9, np.array(s.X), np.array(s.Xdot), Xd, saturated=s.saturated, cmd_stale=s.cmd_stale,
+              u=np.array(s.u_applied))
+        if w is not None and w.add_state((t - t0) / 1e9, s.X, s.Xdot, s.clearance, s.collision):
+            break
+    return m.result(), (w.result() if w is not None else None)
