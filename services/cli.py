@@ -9,33 +9,11 @@ from __future__ import annotations
 import importlib
 import sys
 
+from services.common.registry import ENTRIES
 from services.runtime.config import service_main
 
-#: verb -> (module, one-line help)
-VERBS: dict[str, tuple[str, str]] = {
-    "run": ("services.run", "run a scenario on the distributed stack (router + services as processes)"),
-    "router": ("services.runtime.router", "run a zenoh router (Python session in router mode)"),
-    "twin": ("twin.node", "the plant twin service"),
-    "controller": ("services.controller.node", "the computed-torque controller service"),
-    "reference": ("services.reference.node", "the fixed reference path source"),
-    "planner": ("services.planner.node", "the obstacle-avoiding planner service (fuzzy or APF)"),
-    "ultrasonics": ("services.ultrasonics.node", "the ultrasonic rangers service (twin ray casts or serial board)"),
-    "sweep": ("services.sim.sweep", "run many scenarios in-process (no zenoh) and tabulate the outcomes"),
-    "gains": ("services.gains.cli", "synthesise LMI gains with a checked certificate, or analyse a preset"),
-    "gains-node": ("services.gains.node", "the gain manager service (latched gains, re-solved on control/load)"),
-    "recorder": ("services.recorder.node", "the recorder service: every message to MCAP (and rerun)"),
-    "report": ("services.recorder.report", "paper-style PNG figures and index.md from a run's MCAP file"),
-    "replay": ("services.recorder.replay", "republish a recorded MCAP file on the bus (and to rerun)"),
-    "monitor": ("services.monitor.node", "the safety monitor service: watches |θ̇| ≤ a, latches the e-stop"),
-    "estop": ("services.monitor.estop_cli", "engage (or --reset) the latched e-stop"),
-    "camera": ("twin.camera_node", "the twin's synthetic roof camera (sense/camera, 30 Hz)"),
-    "localiser": ("services.localiser.node", "the ArUco localiser (sense/camera or a cv2 capture -> sense/pose)"),
-    "calibrate": ("services.calibrate.cli",
-                  "camera intrinsics from board images and the floor pose from floor markers -> calibration file"),
-    "estimator": ("services.estimator.node", "the Kalman estimator (camera poses + wheel odometry -> state/estimate)"),
-    "schemas": ("schemas.cli", "export or check the JSON Schemas of the messages"),
-    "fuzzy": ("services.planner.fuzzy_cli", "evaluate the fuzzy planner on one input"),
-}
+#: verb -> (module, one-line help), from the registry
+VERBS: dict[str, tuple[str, str]] = {e.verb: (e.module, e.help) for e in ENTRIES if e.verb is not None}
 
 
 def usage() -> str:

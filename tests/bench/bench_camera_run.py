@@ -22,7 +22,7 @@ import tempfile
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.run import parser, run
+    from services.run.cli import parser, run
 
     p = argparse.ArgumentParser(prog="bench_camera_run", description=__doc__.splitlines()[0])
     p.add_argument("--repeat", type=int, default=1)

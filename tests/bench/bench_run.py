@@ -17,7 +17,7 @@ import time
 
 
 def main(argv: list[str]) -> int:
-    from services.run import parser, run
+    from services.run.cli import parser, run
     from services.sim.batch import simulate
     from twin.catalog import SETTLE_S
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from services.run import parser
+from services.run.cli import parser
 
 
 @pytest.fixture

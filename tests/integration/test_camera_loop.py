@@ -10,7 +10,7 @@ import pytest
 
 from services.common.gains import Gains
 from services.common.limits import A_SAFE
-from services.run import run
+from services.run.cli import run
 from services.sim.batch import simulate
 
 pytestmark = pytest.mark.integration
@@ -69,7 +69,7 @@ def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):
     (["--scenario", "eq28-room", "--estimate-load"], "--estimate-load and --no-estimate-load need --feedback camera"),
 ])
 def test_camera_runs_refuse_what_cannot_work(run_args, argv, words):
-    from services.run import check_args
+    from services.run.cli import check_args
     from services.runtime.errors import ConfigError
 
     with pytest.raises(ConfigError, match=words.replace("(", r"\(")):

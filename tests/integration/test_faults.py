@@ -9,7 +9,7 @@ import zenoh
 
 from schemas import Keys
 from services.common.limits import A_SAFE
-from services.run import run
+from services.run.cli import run
 
 pytestmark = pytest.mark.integration
 

@@ -8,7 +8,7 @@ from services.common.gains import Gains
 from services.common.limits import A_SAFE
 from services.common.reference import RefSample, reference_at
 from services.controller import core as ctl
-from services.run import run
+from services.run.cli import run
 
 pytestmark = pytest.mark.integration
 

@@ -21,7 +21,7 @@ import pytest
 from schemas import EStop, PlantState, SafetyStatus, ServiceStatus
 from services.common.limits import A_SAFE
 from services.monitor.core import REASSERT_PREFIX
-from services.run import run
+from services.run.cli import run
 from services.runtime.bus import Node, build_config, wait_alive
 
 pytestmark = pytest.mark.integration

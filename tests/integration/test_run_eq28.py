@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from services.common.limits import A_SAFE
-from services.run import run
+from services.run.cli import run
 from services.sim.batch import simulate
 
 pytestmark = pytest.mark.integration

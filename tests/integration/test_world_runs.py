@@ -6,7 +6,7 @@ import signal
 import pytest
 
 from services.common.limits import A_SAFE
-from services.run import run
+from services.run.cli import run
 
 pytestmark = pytest.mark.integration
 

@@ -1,17 +1,28 @@
-"""`cushion run`'s services and their exact arguments, for a representative set of argument combinations.
+"""`cushion run`'s services and their exact arguments, for a representative set of argument combinations;
+stack files checked on load; the service registry behind the verbs, the launcher and the monitor.
 
 The expectations are literal: they were captured from the code that built the stack before the
-topology moved to `deploy/stacks/`, so the stack files must start the same services, in the same
-order, with the same argument lists (the twin's included). OUT is the run directory, NAME its
-name, CAL the default roof-camera calibration.
+topology moved to `deploy/stacks/` (`services_for` and the twin's arguments in `run()`), so the
+stack files must start the same services, in the same order, with the same argument lists.
+OUT is the run directory, NAME its name, CAL the default roof-camera calibration.
 """
 
+import importlib.util
+import re
 import shlex
+import subprocess
+import sys
 
 import pytest
 
-from services import run as R
+from services.cli import VERBS
+from services.common.registry import ENTRIES
+from services.monitor.core import PRODUCERS
+from services.run.cli import check_args, parser, run_dir
+from services.run.stack import VARIABLES, build, load_stack, run_values
 from services.runtime.config import DEPLOY_DIR
+from services.runtime.errors import ConfigError
+from services.runtime.launch import MODULES
 
 CAL = str(DEPLOY_DIR / "camera" / "roof_camera.toml")
 
@@ -199,21 +210,11 @@ CASES = [
 
 
 def started(argv: str, out) -> list[list[str]]:
-    """[name, *args] of every service the run starts, the twin last."""
-    args = R.parser().parse_args([*shlex.split(argv), "--out", str(out)])
-    spec, _ = R.check_args(args)
-    if args.load_kg is None:
-        args.load_kg = spec.source.load_kg if spec.kind == "world" else 60.0
-    if args.fitted_camera is not None:
-        args.calibration = str(out / "camera.toml")
-    services = R.services_for(args, spec, out)
-    twin = ["--scenario", args.scenario, "--clock", args.clock, "--load-kg", str(args.load_kg),
-            "--wait-for", ",".join(n for n, _ in services)]
-    if args.duration is not None:
-        twin += ["--duration", str(args.duration)]
-    if args.load_change is not None:
-        twin += ["--load-at", args.load_change]
-    return [[n, *a] for n, a in services] + [["twin", *twin]]
+    """[name, *args] of every service the run starts, in order, from the default stack file."""
+    args = parser().parse_args([*shlex.split(argv), "--out", str(out)])
+    spec, _ = check_args(args)
+    out = run_dir(args, spec)
+    return [[s.name, *s.args] for s in build(load_stack(args.stack), run_values(args, spec, out))]
 
 
 @pytest.mark.parametrize(("argv", "expected"), CASES, ids=[c[0] or "defaults" for c in CASES])
@@ -222,3 +223,96 @@ def test_services_and_arguments_are_the_captured_ones(argv, expected, tmp_path):
     want = [line.replace("OUT/", f"{out}/").replace(" NAME ", f" {out.name} ").replace("CAL", CAL).split(" ")
             for line in expected]
     assert started(argv, out) == want
+
+
+def write(tmp_path, text: str):
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    return f
+
+
+PLANT = '[[service]]\nname = "twin"\nargs = ["--wait-for", "{started}"]\n'
+
+
+@pytest.mark.parametrize(("text", "needle"), [
+    ('[[service]]\nname = "controller"\nhost = "robot"\n' + PLANT, "service controller: unknown key host"),
+    ('[[service]]\nname = "nosuch"\n' + PLANT, "service nosuch: unknown service"),
+    ('[[service]]\nname = "bridge"\n', "service bridge: not implemented yet"),
+    ('[[service]]\nname = "controller"\nargs = ["{nope}"]\n' + PLANT, "unknown placeholder {nope}"),
+    ('[[service]]\nname = "controller"\nargs = ["{clock!r}"]\n' + PLANT, "unknown placeholder {clock}"),
+    ('[[service]]\nname = "controller"\nargs = ["{clock"]\n' + PLANT, "bad placeholder"),
+    ('[[service]]\nname = "controller"\nwhen = "sometimes"\n' + PLANT, "when must name a run value"),
+    ('[[service]]\nname = "controller"\nwhen = "critical"\n' + PLANT, "when must name a run value"),
+    ('[[service]]\nname = "controller"\nargs = [{when = "camera"}]\n' + PLANT, "an argument group is"),
+    ('[[service]]\nname = "controller"\nargs = [1]\n' + PLANT, "arguments are strings"),
+    ('[[service]]\nname = "controller"\ncritical = "yes"\n' + PLANT, "critical must be true or false"),
+    ('[[service]]\nname = "controller"\nparams = "missing.toml"\n' + PLANT, "params must name a parameter file"),
+    ('[[service]]\nname = "controller"\n', "the last service, controller, must be a plant"),
+    ('[[service]]\nname = "controller"\n' + PLANT + '[[service]]\nname = "recorder"\n', "recorder must be the first"),
+    ('[[service]]\nname = "controller"\n[[service]]\nname = "controller"\n' + PLANT, "declared twice"),
+    ('title = "x"\n' + PLANT, "unknown key title"),
+    ('[[service]]\nname = "controller"\nargs = ["a"\n', "invalid TOML"),
+])
+def test_bad_stack_files_are_one_line_config_errors(tmp_path, text, needle):
+    with pytest.raises(ConfigError, match=re.escape(needle)) as exc:
+        load_stack(write(tmp_path, text))
+    assert "\n" not in str(exc.value) and str(tmp_path) in str(exc.value)
+
+
+def test_a_user_stack_file(tmp_path):
+    """Conditions, format specs, a module of one's own, a parameter file, {critical} in registry order."""
+    (tmp_path / "ctl.toml").write_text("")
+    stack = load_stack(write(tmp_path, '''
+[[service]]
+name = "monitor"
+args = ["--critical", "{critical}", {when = "not camera", args = ["--load={load_kg:.1f}", "{{x}}"]}]
+[[service]]
+name = "planner"
+critical = true
+[[service]]
+name = "mine"
+module = "my.node"
+critical = true
+when = "duration"
+[[service]]
+name = "controller"
+critical = true
+params = "ctl.toml"
+''' + PLANT))
+    values = {name: None for name in VARIABLES} | {"camera": False, "load_kg": 60, "duration": 5.0}
+    got = [(s.name, s.module, s.args) for s in build(stack, values)]
+    assert got == [
+        ("monitor", "services.monitor.node", ["--critical", "controller,planner,mine", "--load=60.0", "{x}"]),
+        ("planner", "services.planner.node", []),
+        ("mine", "my.node", []),
+        ("controller", "services.controller.node", ["--params", str(tmp_path / "ctl.toml")]),
+        ("twin", "twin.node", ["--wait-for", "monitor,planner,mine,controller"]),
+    ]
+    assert [s.name for s in build(stack, values | {"duration": None})] == ["monitor", "planner", "controller", "twin"]
+
+
+def test_a_placeholder_without_a_value_is_a_config_error(tmp_path):
+    stack = load_stack(write(tmp_path, '[[service]]\nname = "controller"\nargs = ["{duration}"]\n' + PLANT))
+    with pytest.raises(ConfigError, match=re.escape('{duration} has no value in this run (guard it with when')):
+        build(stack, {name: None for name in VARIABLES})
+
+
+def test_cushion_run_refuses_a_bad_stack_file_with_exit_2(tmp_path):
+    bad = write(tmp_path, '[[service]]\nname = "nosuch"\n' + PLANT)
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "run", "--stack", str(bad), "--out",
+                           str(tmp_path / "x")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "unknown service" in proc.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_the_registry_gives_the_verbs_the_launcher_and_the_monitor_producers():
+    assert VERBS["run"][0] == "services.run.cli" and VERBS["gains"][0] == "services.gains.cli"
+    assert VERBS["gains-node"][0] == MODULES["gains"] == "services.gains.node"
+    assert set(MODULES) == {e.service for e in ENTRIES if e.service and e.module}
+    assert "bridge" not in MODULES and "bridge" not in {e.verb for e in ENTRIES}
+    assert PRODUCERS == {"state/plant": ("twin", "bridge"), "cmd/wheels": ("controller",),
+                         "plan/reference": ("reference", "planner"), "sense/ranges": ("ultrasonics",),
+                         "state/estimate": ("estimator",)}
+    for e in ENTRIES:
+        if e.module is not None:
+            assert importlib.util.find_spec(e.module) is not None, e.module

@@ -1,0 +1,197 @@
+"""`cushion run`: run a scenario on the distributed stack, every service in its own process.
+
+An embedded router (or `--connect` to an existing one), then the services of
+the stack file (`deploy/stacks/twin.toml`, or `--stack FILE`) in their start
+order, the plant last; a supervisor session watches the bus, waits for the
+plant to finish the scenario, collects every service's diagnostics, stops
+everything with SIGTERM and writes `runs/<name>/summary.json`.
+
+Exit codes: 0 the run completed; 1 the run failed (a service died, a wait
+ran out, a fault was reported); 2 bad arguments or a bad stack file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+from services.runtime.config import DEPLOY_DIR, _Parser
+from services.runtime.errors import ConfigError
+
+from .camera_fit import check_camera_view
+from .stack import DEFAULT_STACK, build, load_stack, run_values
+from .summary import format_summary, recording_summary, summarize
+from .supervise import BusWatch, supervise
+
+DEFAULT_CALIBRATION = DEPLOY_DIR / "camera" / "roof_camera.toml"
+
+
+def parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="cushion run", description="Run a scenario on the distributed stack (every service a process).")
+    p.add_argument("--scenario", default="eq28",
+                   help="eq28 | eq13-step (fixed paths of the paper), a world (paper-sim, paper-experiment, corridor, "
+                        "doorway, clutter) or a scenario file")
+    p.add_argument("--planner", default="fuzzy", choices=["fuzzy", "apf"], help="planner for world scenarios")
+    p.add_argument("--clock", choices=["sim", "wall"], default="sim", help="sim: lockstep, repeatable (default)")
+    p.add_argument("--load-kg", type=float,
+                   help="true user load m in kg (default: 60, or the world scenario's); the controller assumes 60")
+    p.add_argument("--gains", default="lmi",
+                   help="lmi (default: the gain manager's certified gains) | paper-safe | paper-unconstrained")
+    p.add_argument("--load-change", metavar="T:KG",
+                   help="at run time T (s) the true load becomes KG; control/load reports it to the gain manager")
+    p.add_argument("--out", help="run directory (default runs/<scenario>-<gains>-<load>kg-<clock>)")
+    p.add_argument("--stack", default=str(DEFAULT_STACK),
+                   help="stack file: the services to start, their arguments and start order "
+                        "(default deploy/stacks/twin.toml)")
+    p.add_argument("--connect", help="use this router endpoint instead of starting an embedded one")
+    p.add_argument("--robot", default="r1")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--view", action="store_true", help="spawn a rerun viewer and stream the run to it live")
+    p.add_argument("--monitor", choices=["enforce", "observe"], default="enforce",
+                   help="safety monitor mode: enforce (default) latches the e-stop on a violation, a collision "
+                        "or a lost critical service; observe only reports")
+    p.add_argument("--no-record", dest="record", action="store_false",
+                   help="do not start the recorder (no run.mcap / run.rrd)")
+    p.add_argument("--feedback", choices=["state", "camera"], default="state",
+                   help="state: the controller reads the twin's true state (default); camera: the loop closes "
+                        "through the roof camera, the ArUco localiser and the Kalman estimator")
+    p.add_argument("--camera-fit", action="store_true",
+                   help="camera feedback: mount the twin's roof camera over the scenario's room (or path) as low as "
+                        "it sees all of it, with a marker sized for that height; its calibration goes to "
+                        "<run dir>/camera.toml and both the camera and the localiser use it")
+    p.add_argument("--no-odometry", dest="odometry", action="store_false",
+                   help="camera feedback: the estimator does not fuse the wheel encoders (camera + force model only)")
+    p.add_argument("--estimate-load", action=argparse.BooleanOptionalAction, default=None,
+                   help="camera feedback: the estimator learns the user's load (kg) from the motion it sees "
+                        "(default: on with --no-odometry, off with the encoders)")
+    p.add_argument("--occlude", metavar="T:D", help="camera feedback: hide the marker for D s from T s (fault test)")
+    p.add_argument("--calibration", default=str(DEFAULT_CALIBRATION),
+                   help="camera feedback: the localiser's calibration file (default deploy/camera/roof_camera.toml)")
+    p.add_argument("--duration", type=float, help="run length on the run's clock (s); default: the scenario's")
+    p.add_argument("--timeout", type=float, default=600.0, help="wall-time bound on the whole run (s)")
+    return p
+
+
+def parse_load_change(text: str) -> tuple[float, float]:
+    """`T:KG` -> (t_s, kg); ConfigError on anything else."""
+    try:
+        t, kg = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ConfigError(f"--load-change expects T:KG (seconds:kilograms), got {text!r}") from None
+    if not (t > 0 and math.isfinite(t) and 0 <= kg <= 200):
+        raise ConfigError(f"--load-change needs T > 0 s and 0 <= KG <= 200, got {text!r}")
+    return t, kg
+
+
+def parse_occlude(text: str) -> tuple[float, float]:
+    """`T:D` -> (from s, for s); ConfigError on anything else."""
+    try:
+        t, d = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ConfigError(f"--occlude expects T:D (start s:duration s), got {text!r}") from None
+    if not (math.isfinite(t) and math.isfinite(d) and t >= 0 and 0 < d <= 3600):
+        raise ConfigError(f"--occlude needs T >= 0 s and 0 < D <= 3600 s, got {text!r}")
+    return t, d
+
+
+def check_args(args: argparse.Namespace):
+    """Validate arguments before anything starts (ConfigError = one line, exit 2); returns (scenario spec, gain
+    preset or None for lmi). Resolves defaults in `args`: `load_kg` (the world's, else 60 kg), `estimate_load`,
+    `load_change_at` and `occlude_at` (parsed, s), `marker_size` (m) and `fitted_camera` (--camera-fit)."""
+    from services.common.gains import GAIN_PRESETS
+    from twin.catalog import UnknownScenario, resolve
+
+    if args.load_kg is not None and not (math.isfinite(args.load_kg) and 0 <= args.load_kg <= 200):
+        raise ConfigError(f"--load-kg must be between 0 and 200 kg, got {args.load_kg:g}")
+    if args.gains not in GAIN_PRESETS and args.gains != "lmi":
+        raise ConfigError(f"unknown --gains {args.gains!r} (known: lmi, {', '.join(sorted(GAIN_PRESETS))})")
+    if args.load_change is not None:
+        args.load_change_at = parse_load_change(args.load_change)
+    args.occlude_at = None
+    args.marker_size, args.fitted_camera = None, None
+    if args.camera_fit and args.feedback != "camera":
+        raise ConfigError("--camera-fit needs --feedback camera")
+    if args.occlude is not None:
+        if args.feedback != "camera":
+            raise ConfigError("--occlude needs --feedback camera")
+        args.occlude_at = parse_occlude(args.occlude)
+    if args.feedback != "camera" and not args.odometry:
+        raise ConfigError("--no-odometry needs --feedback camera")
+    if args.feedback != "camera" and args.estimate_load is not None:
+        raise ConfigError("--estimate-load and --no-estimate-load need --feedback camera")
+    if not (args.timeout > 0):
+        raise ConfigError("--timeout must be positive")
+    if args.duration is not None and not (0 < args.duration <= 3600):
+        raise ConfigError(f"--duration must be in (0, 3600] s, got {args.duration:g}")
+    try:
+        spec = resolve(args.scenario)
+    except UnknownScenario as exc:
+        raise ConfigError(str(exc)) from None
+    if args.feedback == "camera":
+        check_camera_view(args, spec)
+    if args.load_kg is None:
+        args.load_kg = spec.source.load_kg if spec.kind == "world" else 60.0
+    args.estimate_load = estimate_load(args)
+    return spec, GAIN_PRESETS.get(args.gains)
+
+
+def estimate_load(args) -> bool:
+    """Whether the estimator learns the load: as asked, else exactly when it has no encoders. Without them the
+    velocity the controller sees is predicted through the model's mass, and an empty cushion against the
+    assumed 60 kg made the loop unstable (eq28-room: |θ̇| 0.53 within 2 s). With them the velocity is
+    measured, and the learned load is biased by the feedback (eq28-room at 60 kg: 0-20 kg found)."""
+    return (not args.odometry) if args.estimate_load is None else bool(args.estimate_load)
+
+
+def run_dir(args: argparse.Namespace, spec) -> Path:
+    """Create the run directory (`--out`, or runs/<scenario>-<gains>-<load>kg-<clock>); with --camera-fit, write
+    the fitted camera's calibration there and point `args.calibration` at it."""
+    label = f"{args.scenario}-{args.planner}" if spec.kind == "world" else args.scenario
+    if args.feedback == "camera":
+        label += "-camera"
+    out = Path(args.out or f"runs/{Path(label).stem}-{args.gains}-{args.load_kg:g}kg-{args.clock}")
+    out.mkdir(parents=True, exist_ok=True)
+    if args.fitted_camera is not None:
+        from services.localiser.calibration import save_calibration
+
+        args.calibration = str(out / "camera.toml")
+        save_calibration(args.fitted_camera, args.calibration,
+                         meta={"source": f"cushion run --camera-fit for {args.scenario}",
+                               "marker_size_m": args.marker_size})
+    return out
+
+
+def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
+    """Run the stack; return (exit code, summary). `on_started(stack, watch)` is a test hook."""
+    spec, gains = check_args(args)
+    stack = load_stack(args.stack)
+    out = run_dir(args, spec)
+    t_wall0 = time.monotonic()
+    watch = BusWatch(args.robot)
+    if spec.kind == "world":
+        watch.goal = (*spec.source.goal, spec.source.goal_tolerance)
+    services = build(stack, run_values(args, spec, out))
+    codes, failures = supervise(args, services, watch, out, on_started)
+    summary = summarize(args, spec, gains, watch, time.monotonic() - t_wall0, codes, failures, out)
+    if any(s.name == "recorder" for s in services):
+        summary["recording"] = recording_summary(out, args.robot)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    return (1 if failures else 0), summary
+
+
+def main(argv: list[str]) -> int:
+    args = parser().parse_args(argv)
+    code, summary = run(args)
+    print(json.dumps(summary, indent=2, sort_keys=True) if args.json else format_summary(summary))
+    if not args.json:
+        print(f"  summary written to {summary['run_dir']}/summary.json")
+    return code
+
+
+if __name__ == "__main__":
+    from services.runtime.config import service_main
+
+    service_main(main)

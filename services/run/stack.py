@@ -1,0 +1,272 @@
+"""Stack files: the services of a run, their arguments and their start order, declared in `deploy/stacks/`.
+
+A stack file is TOML with one `[[service]]` table per process, in start order:
+
+    [[service]]
+    name = "planner"              # its name in the registry (services/common/registry.py), on the bus, in logs
+    when = "world"                # optional: start it only when this run value is set ("not NAME": unset)
+    critical = true               # optional: the safety monitor stops the run when it is lost
+    args = ["--scenario", "{scenario}", "--planner", "{planner}",
+            {when = "lmi", args = ["--gains-wait", "60"]}]   # arguments only when the condition holds
+    # module = "my.package.node"  # optional: run this module instead of the registry's
+    # params = "../params/x.toml" # optional: passed as --params, relative to the stack file
+
+`{NAME}` in an argument is a value of the run (`VARIABLES`), `{NAME:SPEC}`
+formats it with a Python format spec (`{load_kg:g}`), `{{` is a brace. A
+value is *set* unless it is None, false or empty. Two values come from the
+stack itself: `{critical}` (its critical services, in registry order, so
+the list does not depend on the start order) and `{started}` (the services
+started before this one).
+
+The recorder, if there is one, comes first (the run waits until it listens,
+so it misses nothing); the last service is the plant (a registered producer
+of `state/plant`), started unconditionally once everything else is up.
+Unknown keys, unknown services, bad placeholders or conditions: one-line
+ConfigError (exit 2). The multi-host issue adds a `host` key to `[[service]]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import string
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from services.common.registry import SERVICES
+from services.runtime.config import DEPLOY_DIR
+from services.runtime.errors import ConfigError
+
+DEFAULT_STACK = DEPLOY_DIR / "stacks" / "twin.toml"
+
+#: The run values a stack may name in a placeholder or a condition (units where they have one).
+VARIABLES: dict[str, str] = {
+    "scenario": "the scenario name or file",
+    "path": "true for a fixed-path scenario",
+    "world": "true for a world scenario (room, obstacles, goal)",
+    "clock": "sim | wall",
+    "gains": "the --gains source: lmi or a preset name",
+    "lmi": "true when the gain manager serves the gains (--gains lmi)",
+    "planner": "fuzzy | apf",
+    "load_kg": "the true user load (kg)",
+    "load_change": "--load-change T:KG as given (s:kg), unset without it",
+    "duration": "--duration (s on the run's clock), unset without it",
+    "monitor_mode": "enforce | observe",
+    "feedback": "state | camera",
+    "camera": "true with --feedback camera",
+    "record": "true unless --no-record",
+    "view": "true with --view",
+    "run_dir": "the run directory",
+    "run_name": "the run directory's name",
+    "calibration": "the roof-camera calibration file, unset when none",
+    "marker_size": "the marker size (m) --camera-fit chose, unset otherwise",
+    "occlude": "--occlude T:D as given, unset without it",
+    "occlude_from": "when the marker is hidden (s on the run's clock)",
+    "occlude_for": "for how long the marker is hidden (s)",
+    "odometry": "false with --no-odometry",
+    "estimate_load": "whether the estimator learns the load",
+}
+#: Values that come from the stack itself (placeholders only, not conditions).
+STACK_VALUES: dict[str, str] = {
+    "critical": "the stack's critical services, comma-separated, in registry order",
+    "started": "the services started before this one, comma-separated",
+}
+SERVICE_KEYS = frozenset({"name", "module", "when", "critical", "args", "params"})
+GROUP_KEYS = frozenset({"when", "args"})
+
+
+@dataclass(frozen=True)
+class ArgGroup:
+    """Arguments added only when `when` holds."""
+
+    when: str
+    args: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class ServiceDecl:
+    """One `[[service]]` of a stack file."""
+
+    name: str
+    module: str
+    when: str | None
+    critical: bool
+    args: tuple[str | ArgGroup, ...]
+    params: Path | None
+
+
+@dataclass(frozen=True)
+class StackFile:
+    path: Path
+    services: tuple[ServiceDecl, ...]
+
+
+@dataclass(frozen=True)
+class Launch:
+    """One service to start: its name, the module to run and its arguments."""
+
+    name: str
+    module: str
+    args: list[str]
+
+
+def load_stack(path: str | Path) -> StackFile:
+    """Read and check a stack file (ConfigError naming the file and the service on anything wrong)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"stack file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    if set(data) - {"service"}:
+        raise ConfigError(f"{path}: unknown key {sorted(set(data) - {'service'})[0]} (known: service)")
+    tables = data.get("service")
+    if not isinstance(tables, list) or not tables or not all(isinstance(t, dict) for t in tables):
+        raise ConfigError(f"{path}: needs one or more [[service]] tables")
+    services = tuple(_service(path, i, t) for i, t in enumerate(tables))
+    names = [s.name for s in services]
+    dup = next((n for n in names if names.count(n) > 1), None)
+    if dup is not None:
+        raise ConfigError(f"{path}: service {dup} is declared twice")
+    if "recorder" in names[1:]:
+        raise ConfigError(f"{path}: the recorder must be the first service (it records everything)")
+    plant = services[-1]
+    if plant.name not in SERVICES or "state/plant" not in SERVICES[plant.name].publishes or plant.when is not None:
+        raise ConfigError(f"{path}: the last service, {plant.name}, must be a plant (a producer of state/plant: "
+                          f"{', '.join(n for n, e in SERVICES.items() if 'state/plant' in e.publishes)}) "
+                          "without a condition")
+    return StackFile(path, services)
+
+
+def _service(path: Path, i: int, t: dict) -> ServiceDecl:
+    """Check one [[service]] table."""
+    name = t.get("name")
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{path}: service #{i + 1} needs a name")
+    where = f"{path}: service {name}"
+    if set(t) - SERVICE_KEYS:
+        raise ConfigError(f"{where}: unknown key {sorted(set(t) - SERVICE_KEYS)[0]} "
+                          f"(known: {', '.join(sorted(SERVICE_KEYS))})")
+    entry = SERVICES.get(name)
+    module = t.get("module", entry.module if entry is not None else None)
+    if not isinstance(module, str) or not module:
+        raise ConfigError(f"{where}: " + ("not implemented yet; give its module" if entry is not None else
+                                          f"unknown service (known: {', '.join(SERVICES)}); or give its module"))
+    critical = t.get("critical", False)
+    if not isinstance(critical, bool):
+        raise ConfigError(f"{where}: critical must be true or false")
+    params = t.get("params")
+    if params is not None:
+        if not isinstance(params, str) or not (path.parent / params).is_file():
+            raise ConfigError(f"{where}: params must name a parameter file relative to the stack file, got {params!r}")
+        params = (path.parent / params).resolve()
+    return ServiceDecl(name, module, _condition(where, t.get("when")), critical, _args(where, t.get("args", [])),
+                       params)
+
+
+def _args(where: str, items) -> tuple[str | ArgGroup, ...]:
+    """Check an args list: strings with valid placeholders, and {when, args} groups of them."""
+    if not isinstance(items, list):
+        raise ConfigError(f"{where}: args must be a list")
+    out: list[str | ArgGroup] = []
+    for item in items:
+        if isinstance(item, dict):
+            if set(item) != GROUP_KEYS:
+                raise ConfigError(f"{where}: an argument group is {{when = \"...\", args = [...]}}, got {item}")
+            group = _args(where, item["args"])
+            if any(isinstance(a, ArgGroup) for a in group):
+                raise ConfigError(f"{where}: argument groups do not nest")
+            out.append(ArgGroup(_condition(where, item["when"]), group))
+        elif isinstance(item, str):
+            _fields(where, item)
+            out.append(item)
+        else:
+            raise ConfigError(f"{where}: arguments are strings, got {item!r}")
+    return tuple(out)
+
+
+def _condition(where: str, when) -> str | None:
+    """Check `when`: a run value's name, or "not NAME"."""
+    if when is None:
+        return None
+    name = when.removeprefix("not ") if isinstance(when, str) else None
+    if name not in VARIABLES:
+        raise ConfigError(f"{where}: when must name a run value (or 'not NAME'), got {when!r} "
+                          f"(known: {', '.join(VARIABLES)})")
+    return when
+
+
+def _fields(where: str, text: str) -> list[tuple[str, str]]:
+    """The (name, format spec) of every placeholder in `text`, checked."""
+    try:
+        parsed = list(string.Formatter().parse(text))
+    except ValueError as exc:
+        raise ConfigError(f"{where}: bad placeholder in {text!r}: {exc}") from None
+    fields = []
+    for _, name, spec, conversion in parsed:
+        if name is None:
+            continue
+        if (name not in VARIABLES and name not in STACK_VALUES) or conversion is not None or "{" in spec:
+            raise ConfigError(f"{where}: unknown placeholder {{{name}}} in {text!r} "
+                              f"(known: {', '.join([*VARIABLES, *STACK_VALUES])})")
+        fields.append((name, spec))
+    return fields
+
+
+def run_values(args: argparse.Namespace, spec, out: Path) -> dict[str, object]:
+    """The run's values for placeholders and conditions, from checked `cushion run` arguments."""
+    occlude = args.occlude_at or (None, None)
+    return {
+        "scenario": args.scenario, "path": spec.kind == "path", "world": spec.kind == "world",
+        "clock": args.clock, "gains": args.gains, "lmi": args.gains == "lmi", "planner": args.planner,
+        "load_kg": args.load_kg, "load_change": args.load_change, "duration": args.duration,
+        "monitor_mode": args.monitor, "feedback": args.feedback, "camera": args.feedback == "camera",
+        "record": args.record, "view": args.view, "run_dir": str(out), "run_name": out.name,
+        "calibration": args.calibration, "marker_size": args.marker_size, "occlude": args.occlude,
+        "occlude_from": occlude[0], "occlude_for": occlude[1], "odometry": args.odometry,
+        "estimate_load": args.estimate_load,
+    }
+
+
+def build(stack: StackFile, values: dict[str, object]) -> list[Launch]:
+    """The services to start for a run with `values` (see VARIABLES), in order, the plant last."""
+    chosen = [s for s in stack.services if _holds(s.when, values)]
+    order = list(SERVICES)
+    crit = sorted((s for s in chosen if s.critical),
+                  key=lambda s: order.index(s.name) if s.name in order else len(order) + chosen.index(s))
+    launches = []
+    for i, svc in enumerate(chosen):
+        vals = {**values, "critical": ",".join(s.name for s in crit),
+                "started": ",".join(s.name for s in chosen[:i])}
+        argv = []
+        for item in svc.args:
+            group = item.args if isinstance(item, ArgGroup) else (item,)
+            if not isinstance(item, ArgGroup) or _holds(item.when, vals):
+                argv += [_substitute(f"{stack.path}: service {svc.name}", a, vals) for a in group]
+        if svc.params is not None:
+            argv += ["--params", str(svc.params)]
+        launches.append(Launch(svc.name, svc.module, argv))
+    return launches
+
+
+def _holds(when: str | None, values: dict[str, object]) -> bool:
+    if when is None:
+        return True
+    name = when.removeprefix("not ")
+    return _is_set(values[name]) != (name != when)
+
+
+def _is_set(value) -> bool:
+    return value is not None and value is not False and value != ""
+
+
+def _substitute(where: str, text: str, values: dict[str, object]) -> str:
+    """`text` with its placeholders replaced by the run's values."""
+    for name, _ in _fields(where, text):
+        if values[name] is None:
+            raise ConfigError(f"{where}: {{{name}}} has no value in this run (guard it with when = \"{name}\")")
+    try:
+        return text.format_map(values)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{where}: cannot format {text!r}: {exc}") from None

@@ -1,0 +1,178 @@
+"""Supervision of a running stack: what the bus carries, the plant's end, the services' last words.
+
+A supervisor session ("run") watches every key (it counts every message and
+keeps the states, estimates and references), starts the services in order,
+waits for the plant to finish the scenario (a world run ends when the robot
+has arrived), collects every service's diagnostics and stops everything with
+SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from schemas import (
+    EStop,
+    Gains,
+    Load,
+    PlantState,
+    Reference,
+    SafetyStatus,
+    SchemaError,
+    ServiceStatus,
+    StateEstimate,
+    codec,
+    relative,
+    type_for,
+)
+from services.common.limits import REST_SPEED
+from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.errors import RunError
+from services.runtime.launch import Stack
+
+from .stack import Launch
+
+
+@dataclass
+class BusWatch:
+    """Everything the supervisor saw on the bus: counts per key, states, references, diagnostics."""
+
+    robot: str
+    counts: dict[str, int] = field(default_factory=dict)
+    bad: dict[str, int] = field(default_factory=dict)
+    states: dict[int, PlantState] = field(default_factory=dict)
+    estimates: dict[int, StateEstimate] = field(default_factory=dict)
+    refs: dict[int, Reference] = field(default_factory=dict)
+    diags: dict[str, ServiceStatus] = field(default_factory=dict)
+    gains: list[tuple[int, Gains]] = field(default_factory=list)
+    safety: SafetyStatus | None = None
+    estops: list[EStop] = field(default_factory=list)
+    last_state_ns: int = -1
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    goal: tuple[float, float, float] | None = None  # world runs: (x, y, tolerance) in m to detect arrival
+    arrived: threading.Event = field(default_factory=threading.Event)
+    _ref_mode: str = "hold"
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        rel = relative(self.robot, str(sample.key_expr))
+        with self.lock:
+            self.counts[rel] = self.counts.get(rel, 0) + 1
+        try:
+            tp = type_for(rel)
+            msg = codec.decode(tp, sample.payload.to_bytes())
+        except (SchemaError, ValueError):
+            with self.lock:
+                self.bad[rel] = self.bad.get(rel, 0) + 1
+            return
+        if isinstance(msg, PlantState):
+            self.states[msg.stamp_ns] = msg  # a re-sent state has the same stamp: keep one
+            if self.goal is not None and self._ref_mode == "arrived":
+                gx, gy, tol = self.goal
+                if (math.hypot(msg.X[0] - gx, msg.X[1] - gy) <= tol
+                        and math.hypot(msg.Xdot[0], msg.Xdot[1]) < REST_SPEED):
+                    self.arrived.set()
+            with self.cond:
+                self.last_state_ns = max(self.last_state_ns, msg.stamp_ns)
+                self.cond.notify_all()
+        elif isinstance(msg, StateEstimate):
+            self.estimates[msg.stamp_ns] = msg
+        elif isinstance(msg, Reference):
+            self.refs[msg.stamp_ns] = msg
+            self._ref_mode = msg.mode
+        elif isinstance(msg, SafetyStatus):
+            self.safety = msg
+        elif isinstance(msg, EStop):
+            with self.lock:
+                self.estops.append(msg)
+        elif isinstance(msg, Gains):
+            with self.lock:
+                self.gains.append((len(self.gains), msg))
+        elif isinstance(msg, ServiceStatus):
+            with self.cond:
+                self.diags[msg.service] = msg
+                self.cond.notify_all()
+
+    def wait_diag(self, service: str, timeout: float) -> bool:
+        """Wait up to `timeout` s for a final ("done" or "fault") status of `service`."""
+        with self.cond:
+            return self.cond.wait_for(
+                lambda: service in self.diags and self.diags[service].state in ("done", "fault"), timeout)
+
+    def wait_state(self, stamp_ns: int, timeout: float) -> bool:
+        """Wait up to `timeout` s for a plant state stamped at or after `stamp_ns`."""
+        with self.cond:
+            return self.cond.wait_for(lambda: self.last_state_ns >= stamp_ns, timeout)
+
+
+def supervise(args: argparse.Namespace, services: list[Launch], watch: BusWatch, out: Path,
+              on_started: Callable[[Stack, BusWatch], None] | None = None) -> tuple[dict[str, int | None], list[str]]:
+    """Start `services` in order (the plant last), wait for the plant to finish, stop everything.
+
+    Returns (exit code per service, failures). `on_started(stack, watch)` runs once every service has
+    started (a test hook).
+    """
+    failures: list[str] = []
+    plant = services[-1].name
+    with Stack(out / "logs", robot=args.robot, endpoint=args.connect) as stack:
+        if args.connect is None:
+            stack.start_router()
+        with Node("run", args.robot, build_config(connect=[stack.endpoint])) as sup:
+            sup.session.declare_subscriber(sup.keys.all, watch.on_sample)
+            for svc in services:
+                if svc.name == plant and args.load_change is not None:
+                    threading.Thread(target=report_load, args=(sup, watch, *args.load_change_at), daemon=True).start()
+                stack.start(svc.name, svc.args, module=svc.module)
+                if svc.name == "recorder":  # it must be listening before anything else speaks
+                    missing = wait_alive(sup, ["recorder"], 60.0)
+                    if missing:
+                        raise RunError(f"recorder did not start: {stack.procs['recorder'].tail(3)}")
+            if on_started is not None:
+                on_started(stack, watch)
+            code = wait_plant(stack, plant, watch, args.timeout)
+            if code is None:
+                failures.append(f"{plant} did not finish within {args.timeout} s")
+            elif code != 0:
+                failures.append(f"{plant} exited with code {code}: {stack.procs[plant].tail(3)}")
+            for name, proc in stack.procs.items():
+                if name != plant and not proc.alive():
+                    failures.append(f"{name} died (exit {proc.popen.returncode}): {proc.tail(3)}")
+            for svc in services[:-1]:
+                if stack.procs[svc.name].alive():
+                    for st in sup.get(f"diag/{svc.name}", ServiceStatus, timeout=2.0):
+                        watch.diags[svc.name] = st
+            watch.wait_diag(plant, timeout=2.0)  # the plant's last word, published as it finished
+        codes = stack.stop_all()
+    if "recorder" in stack.procs and codes.get("recorder") not in (0, None):
+        failures.append(f"recorder exited with code {codes['recorder']} (lost messages?): "
+                        f"{stack.procs['recorder'].tail(3)}")
+    return codes, failures
+
+
+def report_load(sup: Node, watch: BusWatch, t_s: float, kg: float) -> None:
+    """Publish control/load when the run's clock reaches t_s (s): the user's report of the new load (kg)."""
+    if watch.wait_state(round(t_s * 1e9), timeout=3600):
+        sup.latch("control/load", Load(stamp_ns=watch.last_state_ns, m=kg))
+
+
+def wait_plant(stack: Stack, plant: str, watch: BusWatch, timeout: float) -> int | None:
+    """Wait up to `timeout` s (wall) for the plant to finish the scenario; a world run ends when the robot has
+    arrived. Its exit code, or None if it ran on."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        code = stack.wait(plant, 0.05)
+        if code is not None:
+            return code
+        if watch.arrived.is_set():
+            return stack.stop(plant)
+    return None
