@@ -30,6 +30,7 @@ DEFAULT_CALIBRATION = DEPLOY_DIR / "camera" / "roof_camera.toml"
 
 
 def parser() -> argparse.ArgumentParser:
+    """The arguments of `cushion run` (units: s, kg)."""
     p = _Parser(prog="cushion run", description="Run a scenario on the distributed stack (every service a process).")
     p.add_argument("--scenario", default="eq28",
                    help="eq28 | eq13-step (fixed paths of the paper), a world (paper-sim, paper-experiment, corridor, "
@@ -183,6 +184,7 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
 
 
 def main(argv: list[str]) -> int:
+    """`cushion run`: run, print the summary (text or --json), return the exit code."""
     args = parser().parse_args(argv)
     code, summary = run(args)
     print(json.dumps(summary, indent=2, sort_keys=True) if args.json else format_summary(summary))

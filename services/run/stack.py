@@ -28,6 +28,7 @@ ConfigError (exit 2). The multi-host issue adds a `host` key to `[[service]]`.
 from __future__ import annotations
 
 import argparse
+import re
 import string
 import tomllib
 from dataclasses import dataclass
@@ -73,6 +74,7 @@ STACK_VALUES: dict[str, str] = {
 }
 SERVICE_KEYS = frozenset({"name", "module", "when", "critical", "args", "params"})
 GROUP_KEYS = frozenset({"when", "args"})
+_NAME_RE = re.compile(r"[a-z0-9_]+")  # a service name on the bus (the monitor's rule)
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,8 @@ class ServiceDecl:
 
 @dataclass(frozen=True)
 class StackFile:
+    """A checked stack file: its services in start order."""
+
     path: Path
     services: tuple[ServiceDecl, ...]
 
@@ -142,8 +146,8 @@ def load_stack(path: str | Path) -> StackFile:
 def _service(path: Path, i: int, t: dict) -> ServiceDecl:
     """Check one [[service]] table."""
     name = t.get("name")
-    if not isinstance(name, str) or not name:
-        raise ConfigError(f"{path}: service #{i + 1} needs a name")
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
+        raise ConfigError(f"{path}: service #{i + 1} needs a name of [a-z0-9_] characters, got {name!r}")
     where = f"{path}: service {name}"
     if set(t) - SERVICE_KEYS:
         raise ConfigError(f"{where}: unknown key {sorted(set(t) - SERVICE_KEYS)[0]} "

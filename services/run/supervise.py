@@ -63,6 +63,7 @@ class BusWatch:
     _ref_mode: str = "hold"
 
     def on_sample(self, sample: zenoh.Sample) -> None:
+        """Count, decode and keep one sample (the subscriber's callback on every key)."""
         if sample.kind != zenoh.SampleKind.PUT:
             return
         rel = relative(self.robot, str(sample.key_expr))

@@ -237,6 +237,7 @@ PLANT = '[[service]]\nname = "twin"\nargs = ["--wait-for", "{started}"]\n'
 @pytest.mark.parametrize(("text", "needle"), [
     ('[[service]]\nname = "controller"\nhost = "robot"\n' + PLANT, "service controller: unknown key host"),
     ('[[service]]\nname = "nosuch"\n' + PLANT, "service nosuch: unknown service"),
+    ('[[service]]\nname = "Controller 2"\n' + PLANT, "service #1 needs a name of [a-z0-9_] characters"),
     ('[[service]]\nname = "bridge"\n', "service bridge: not implemented yet"),
     ('[[service]]\nname = "controller"\nargs = ["{nope}"]\n' + PLANT, "unknown placeholder {nope}"),
     ('[[service]]\nname = "controller"\nargs = ["{clock!r}"]\n' + PLANT, "unknown placeholder {clock}"),
