@@ -12,7 +12,7 @@ that sample, so no result depends on which process ran first. A wait that
 runs out is logged and counted, the reference is then treated as lost and
 the core's staleness deadline brings the robot to a controlled stop
 (`services.runtime.lockstep.LockstepWait`; its bound, 2 s by default, nests
-between the monitor's and the twin's, see `services.runtime.lockstep.WAITS`).
+between the monitor's and the twin's, see `services.common.timeouts.WAITS`).
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ from schemas import EStop, Gains, PlantState, Reference, WheelForces
 from services.common.gains import GAIN_PRESETS
 from services.common.gains import Gains as GainSet
 from services.common.reference import RefSample
-from services.runtime.lockstep import LockstepWait, default_timeout
+from services.common.timeouts import default_timeout
+from services.runtime.lockstep import LockstepWait
 
 from . import core
 

@@ -41,7 +41,7 @@ Wall clock: poses are fused as they arrive, at their own stamps.
 
 Waits nest: this node's 0.5 s < the monitor's 1 s bound on a silent plant < the controller's 2 s <
 the twin's 4 s; the bounds and the reasons for their order are declared once, in
-`services.runtime.lockstep.WAITS` and `NESTING`.
+`services.common.timeouts.WAITS` and `NESTING`.
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ from dataclasses import dataclass
 from schemas import PlantState, Pose2D, PoseLost, StateEstimate
 from services.common.model import body_velocity_from_wheels
 from services.common.ticks import TickGrid
-from services.runtime.lockstep import LockstepWait, default_timeout
+from services.common.timeouts import default_timeout
+from services.runtime.lockstep import LockstepWait
 
 from .core import Estimator, EstimatorError, EstimatorParams
 

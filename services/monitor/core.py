@@ -69,7 +69,7 @@ from typing import Literal
 from schemas import EStop, Message, PlantState, SafetyStatus, StateEstimate
 from services.common import registry
 from services.common.limits import A_SAFE
-from services.runtime.lockstep import default_timeout
+from services.common.timeouts import default_timeout
 
 SAFE_RATE = A_SAFE  # a, rad/s (paper)
 
@@ -169,7 +169,7 @@ class MonitorParams:
     reset_sources: tuple[str, ...] = ("user",)
     status_period_s: float = 0.1
     heartbeat_wall_s: float = 1.0
-    state_wall_timeout_s: float = default_timeout("monitor")  # its nesting: services.runtime.lockstep.NESTING
+    state_wall_timeout_s: float = default_timeout("monitor")  # its nesting: services.common.timeouts.NESTING
     stale_wall_slack_s: float = 0.25
     missing_grace_s: float = 1.0
     estop_confirm_s: float = 0.5

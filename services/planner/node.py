@@ -20,7 +20,8 @@ from dataclasses import replace
 
 from schemas import Gains, Goal, PlantState, Ranges, Reference
 from services.common.ticks import TickGrid
-from services.runtime.lockstep import LockstepWait, default_timeout
+from services.common.timeouts import default_timeout
+from services.runtime.lockstep import LockstepWait
 
 from .select import PLANNERS, Planner
 

@@ -23,8 +23,9 @@ from pathlib import Path
 import pytest
 
 from services.common.ticks import TickGrid
+from services.common.timeouts import NESTING, WAITS, default_timeout, nesting_violations
 from services.runtime.config import DEPLOY_DIR
-from services.runtime.lockstep import NESTING, WAITS, LockstepWait, default_timeout, nesting_violations
+from services.runtime.lockstep import LockstepWait
 
 MS = 1_000_000
 BOUND_S = 10.0  # generous wall bound on anything that should be prompt (a loaded machine)
