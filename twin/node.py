@@ -26,8 +26,6 @@ from .catalog import UnknownScenario, resolve
 from .plant import PlantCore, TwinParams
 
 SERVICE = "twin"
-RESET_SOURCES = ("user", "monitor")
-"""EStop sources whose reset the plant obeys (anyone may engage it)."""
 
 
 class TwinNode:
@@ -35,7 +33,6 @@ class TwinNode:
                  load_at: tuple[int, float] | None = None):
         self.node, self.core, self.clock, self.t_end_ns = node, core, clock, t_end_ns
         self.load_at = load_at
-        self.reset_sources = frozenset(RESET_SOURCES)
         self.world = world
         self.commander = commander
         self.cond = threading.Condition()
@@ -62,13 +59,14 @@ class TwinNode:
             self.cond.notify_all()
 
     def on_estop(self, msg: EStop) -> None:
-        """Engage from anyone; reset only from an allowed source (a refused reset is counted)."""
-        if not msg.engaged and msg.source not in self.reset_sources:
-            allowed = sorted(self.reset_sources)
+        """Hand the e-stop to the core's gate: engage from anyone, reset only from an allowed source
+        (`GateParams.reset_sources`; a refused reset is counted)."""
+        with self.cond:
+            obeyed = self.core.set_estop(msg.engaged, msg.source)
+        if not obeyed:
+            allowed = sorted(self.core.gate.params.reset_sources)
             self.node.reject("safety/estop", f"reset from {msg.source!r} refused (allowed: {allowed})")
             return
-        with self.cond:
-            self.core.set_estop(msg.engaged)
         self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
 
     def on_alive(self, service: str, alive: bool) -> None:

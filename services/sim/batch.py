@@ -6,7 +6,9 @@ Per tick k (t_k = k / control_hz, integer ns), in the order the sim-lockstep sta
    next_ns), exactly as the reference node answers for its tick;
 3. the controller state machine (`services.controller.core.step`) computes u_k from the
    newest sample evaluated at t_k by `reference_at`;
-4. the plant saturates u_k per wheel and integrates eq. (1) over [t_k, t_k+1) with
+4. the plant's gate (`services.common.gate.PlantGate`, the twin's, through
+   `services.sim.plant.plant_step`) saturates u_k per wheel (the command is fresh and there
+   is no e-stop here) and eq. (1) is integrated over [t_k, t_k+1) with
    physics_hz / control_hz RK4 sub-steps, u held.
 The final tick t_n = t_end is recorded and its command computed (what the stack would
 publish at that tick) but not integrated. Metrics use the same `RunMetrics` as the run
@@ -20,13 +22,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common.gains import GAIN_PRESETS, Gains
+from services.common.gate import Command, GateParams, PlantGate
 from services.common.limits import A_SAFE
-from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams, integrate, saturate
+from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams
 from services.common.paths import PiecewisePath, get_path, initial_state
 from services.common.reference import reference_at
 from services.controller.core import ControllerParams, ControllerState, step
 from services.reference.core import REF_PERIOD_S, ReferenceSource
 from services.sim.metrics import RunMetrics
+from services.sim.plant import plant_step
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,6 +96,7 @@ def simulate(
         raise ValueError(f"reference period {ref_period_s} s must be a multiple of the control period.")
     f_lim = DEFAULT_F_MAX if f_max is None else float(f_max)
     plant = PlantParams(m=float(true_load_kg), f_max=f_lim).validate()
+    gate = PlantGate(GateParams(f_max=f_lim))
     cparams = ControllerParams(gains=g, m_nom=float(nominal_load_kg)).validate()
     if cparams.stop.tau_s < 2.0 / control_hz:
         raise ValueError("stop time constant must exceed twice the control period (monotone braking).")
@@ -119,13 +124,14 @@ def simulate(
         if new_ref is not None:
             ref = new_ref
         cstate, u, mode = step(cstate, t_ns, X, Xdot, ref, False, cparams)
-        u_sat, sat = saturate(u, plant.f_max)
+        rep, X_next, Xdot_next = plant_step(gate, plant, t_ns, X, Xdot, Command(t_ns, u, mode), dt, substeps,
+                                            advance=k < n)
+        u_sat, sat = rep.u_applied, rep.saturated
         Xd = reference_at(ref, t_ns)[0] if ref is not None else np.full(3, np.nan)
         metrics.add(t_ns / 1e9, X, Xdot, Xd if ref is not None else None, saturated=sat, u=u_sat)
         T[k], XS[k], VS[k], XDS[k], US[k], SAT[k] = t_ns / 1e9, X, Xdot, Xd, u_sat, sat
         modes.append(mode)
-        if k < n:
-            X, Xdot = integrate(X, Xdot, u_sat, dt, substeps, plant)
+        X, Xdot = X_next, Xdot_next
     return SimResult(
         path=p.name or "custom",
         gains=gname,

@@ -17,9 +17,10 @@ The same cores as the services, in the order the sim-lockstep stack runs them. P
    its output becomes RefSample(stamp_ns=t_k, next_ns=t_k + period,
    mode=the planner's mode);
 4. the controller core (`services.controller.core.step`; paper-safe gains, nominal 60 kg by
-   default) computes u_k from the newest sample; the plant saturates it per wheel (as
-   `twin.plant.PlantCore` does) and integrates eq. (1) over [t_k, t_k+1) with the scenario's
-   TRUE load (physics_hz / control_hz RK4 sub-steps, u held).
+   default) computes u_k from the newest sample; the plant's gate saturates it per wheel (the
+   twin's gate, `services.common.gate.PlantGate`, through `services.sim.plant.plant_step`; the
+   command is fresh and there is no e-stop here) and eq. (1) is integrated over [t_k, t_k+1)
+   with the scenario's TRUE load (physics_hz / control_hz RK4 sub-steps, u held).
 
 The run ends at the first tick at which the planner's latest mode is "arrived", the robot is
 within the goal tolerance and nearly at rest (linear speed < `REST_SPEED`), or at
@@ -38,12 +39,14 @@ from typing import Any
 
 import numpy as np
 
+from services.common.gate import Command, GateParams, PlantGate
 from services.common.limits import A_SAFE, REST_SPEED
-from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams, integrate, saturate
+from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams
 from services.common.reference import RefSample, reference_at
 from services.controller.core import ControllerParams, ControllerState, step
 from services.sim.batch import _resolve_gains
 from services.sim.metrics import RunMetrics, WorldMetrics
+from services.sim.plant import plant_step
 from twin.scenario import Scenario
 from twin.ultrasonic import RangerArray, Reading
 
@@ -213,6 +216,7 @@ def simulate_world(
     cparams = ControllerParams(gains=g, m_nom=float(nominal_load_kg)).validate()
     plant = PlantParams(m=float(scenario.load_kg), f_max=DEFAULT_F_MAX if f_max is None else float(f_max))
     plant.validate()
+    gate = PlantGate(GateParams(f_max=plant.f_max))
     world = scenario.world()
     sensors = rangers if rangers is not None else RangerArray.default(noise_std=scenario.sensor_noise)
     plan = make_planner(planner, scenario, decision_period_s, planner_params, max_range=sensors.max_range)
@@ -274,7 +278,9 @@ def simulate_world(
         cstate, u, cmode = step(cstate, t_ns, X, Xdot, ref, False, cparams)
         if cmode != "track":
             stop_ticks += 1
-        u_sat, sat = saturate(u, plant.f_max)
+        rep, X_next, Xdot_next = plant_step(gate, plant, t_ns, X, Xdot, Command(t_ns, u, cmode), dt, substeps,
+                                            advance=k < n)
+        u_sat, sat = rep.u_applied, rep.saturated
         if ref is not None:
             Xd, Xd_dot, _ = reference_at(ref, t_ns)
             w = abs(float(Xd_dot[2]))
@@ -289,8 +295,7 @@ def simulate_world(
         if arrived_seen and math.hypot(gx - x, gy - y) <= tol and math.hypot(VXY[k, 0], VXY[k, 1]) < REST_SPEED:
             stop_reason, k_end = "arrived", k
             break
-        if k < n:
-            X, Xdot = integrate(X, Xdot, u_sat, dt, substeps, plant)
+        X, Xdot = X_next, Xdot_next
 
     xy = XY[: k_end + 1]
     clear = np.asarray(world.clearance(xy[:, 0], xy[:, 1]), dtype=float)

@@ -1,4 +1,4 @@
-"""The twin's pure core: watchdog, e-stop, saturation, integration over a control period."""
+"""The twin's pure core: its gate (watchdog, e-stop, saturation, hold) and the integration over a control period."""
 
 import numpy as np
 import pytest
@@ -75,7 +75,7 @@ def test_saturation_is_per_wheel_and_reported():
 
 def test_estop_obeys_only_stop_commands_for_a_bounded_time_then_zero():
     c = core(estop_stop_s=0.02)
-    c.set_estop(True)
+    c.set_estop(True, "user")
     c.command(0, [5.0, 5.0, 5.0], mode="track")
     assert not c.step().u_applied.any(), "a tracking command is not obeyed under e-stop"
     for _ in range(4):
@@ -84,10 +84,10 @@ def test_estop_obeys_only_stop_commands_for_a_bounded_time_then_zero():
     c.command(c.t_ns, [5.0, 5.0, 5.0], mode="stop_estop")
     rep = c.step()
     assert rep.estop and not rep.u_applied.any(), "after estop_stop_s: zero force whatever arrives"
-    c.set_estop(True)  # latched: engaging again does not restart the grace period
+    c.set_estop(True, "user")  # latched: engaging again does not restart the grace period
     c.command(c.t_ns, [5.0, 5.0, 5.0], mode="stop_estop")
     assert not c.step().u_applied.any()
-    c.set_estop(False)
+    c.set_estop(False, "user")
     c.command(c.t_ns, [5.0, 5.0, 5.0])
     assert c.step().u_applied.any()
 

@@ -1,0 +1,43 @@
+"""The plant as the in-process simulators step it: the plant's gate, then eq. (1).
+
+`services.sim.batch` and `services.sim.worldsim` call `plant_step` every tick, as the twin's
+`PlantCore.step` does: the gate (`services.common.gate.PlantGate`) decides the force from the
+command, the e-stop latch and the true wheel rim speeds B(θ)ᵀ Ẋ, and eq. (1) is integrated with
+that force held. In those loops the command is the one computed for this very tick and there is
+no e-stop, so the gate only saturates (its cheap path); the other inputs are here so that the
+same function can be held to the gate's contract (tests/unit/test_plant_gate.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.common.gate import Command, GateReport, PlantGate
+from services.common.model import PlantParams, integrate, wheel_speeds
+
+
+def plant_step(
+    gate: PlantGate,
+    plant: PlantParams,
+    t_ns: int,
+    X: np.ndarray,
+    Xdot: np.ndarray,
+    cmd: Command | None,
+    dt: float,
+    substeps: int,
+    *,
+    advance: bool = True,
+    estop_since_ns: int | None = None,
+    zero_since_ns: int | None = None,
+) -> tuple[GateReport, np.ndarray, np.ndarray]:
+    """One control period from t_ns (ns): (the gate's report, X, Ẋ at t_ns + dt).
+
+    X [m, m, rad], Xdot [m/s, m/s, rad/s]: the state at t_ns; cmd: the latest command; dt (s),
+    substeps: the control period and its RK4 steps; advance=False: the final tick, whose force
+    is decided and reported but not integrated (X, Xdot come back unchanged). estop_since_ns,
+    zero_since_ns: the gate's e-stop latch and hold timer (pass back report.zero_since_ns).
+    """
+    rep = gate.force(t_ns, cmd, lambda: wheel_speeds(float(X[2]), Xdot, plant.l), estop_since_ns, zero_since_ns)
+    if advance:
+        X, Xdot = integrate(X, Xdot, rep.u_applied, dt, substeps, plant)
+    return rep, X, Xdot
