@@ -50,7 +50,7 @@ class TwinParams:
     f_max: float = DEFAULT_F_MAX
     cmd_timeout_s: float = 0.05
     estop_stop_s: float = 3.0
-    lockstep_timeout_s: float = default_timeout("twin")  # its nesting: services.runtime.lockstep.NESTING
+    lockstep_timeout_s: float = default_timeout("twin")  # its nesting: services.common.timeouts.NESTING
     heartbeat_s: float = 0.5
     encoder_noise: float = 0.005
     encoder_seed: int = 0

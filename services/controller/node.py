@@ -28,6 +28,7 @@ import numpy as np
 from schemas import EStop, Gains, PlantState, Reference, WheelForces
 from services.common.gains import GAIN_PRESETS
 from services.common.gains import Gains as GainSet
+from services.common.gate import RESET_SOURCES
 from services.common.reference import RefSample
 from services.common.timeouts import default_timeout
 from services.runtime.lockstep import LockstepWait
@@ -35,8 +36,6 @@ from services.runtime.lockstep import LockstepWait
 from . import core
 
 SERVICE = "controller"
-RESET_SOURCES = ("user", "monitor")
-"""EStop sources whose reset the controller obeys (anyone may engage it)."""
 
 
 def ref_sample(msg: Reference) -> RefSample:

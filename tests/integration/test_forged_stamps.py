@@ -17,8 +17,9 @@ import pytest
 import zenoh
 
 from schemas import Keys, PlantState, Reference, encode
-from services.run import metrics_from, run
+from services.run.cli import run
 from services.sim.batch import simulate
+from services.sim.metrics import metrics_from
 
 pytestmark = pytest.mark.integration
 
@@ -60,7 +61,7 @@ def test_a_forged_future_reference_is_rejected_and_tracking_is_that_of_a_clean_r
     # The supervisor keeps every reference it saw, the forged one too: judge against the genuine ones.
     assert FORGED_NS in watch.refs
     del watch.refs[FORGED_NS]
-    met, _ = metrics_from(watch, s["a"])
+    met, _ = metrics_from(watch.states, watch.refs, s["a"])
     assert met["t_last_s"] == pytest.approx(DURATION_S)
     batch = simulate("eq28", t_end=DURATION_S)
     clean = batch.metrics
