@@ -1,7 +1,7 @@
 """Typed messages of the cushion robot bus (the key expressions are in `schemas/keys.py`).
 
 Every payload is a msgspec Struct encoded as JSON (`application/json`), with
-`stamp_ns` on the run's clock (sim or wall, see `services/run.py --clock`) and a
+`stamp_ns` on the run's clock (sim or wall, `cushion run --clock`) and a
 per-publisher `seq`. Every physical float carries both a lower and an upper bound:
 msgspec rejects NaN and infinity only through such bounds (`schemas/codec.py`), and a
 bound on both sides rejects both. Every integer stamp and sequence number is at most

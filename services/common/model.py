@@ -32,7 +32,7 @@ _SQRT3_2 = math.sqrt(3.0) / 2.0
 #: paper's gains on eq. (28) and the eq. (13) heading step at true loads 0–75 kg
 #: (200 Hz control): corners reach 376 N (unconstrained gains, eq. 13 step) and the
 #: reference's instant stop at the end of eq. (28) 557 N; 750 N leaves ≈ 35 % margin so
-#: those runs never saturate. The paper gives no motor data. See twin/figures.py.
+#: those runs never saturate. The paper gives no motor data. See services/sim/figures.py.
 DEFAULT_F_MAX = 750.0
 
 

@@ -71,8 +71,6 @@ from services.common import registry
 from services.common.limits import A_SAFE
 from services.common.timeouts import default_timeout
 
-SAFE_RATE = A_SAFE  # a, rad/s (paper)
-
 #: Which services produce which input key (a key is critical if any producer is), from the registry;
 #: the plant's producers include the motor bridge, declared there though not implemented yet.
 PRODUCERS: dict[str, tuple[str, ...]] = {
@@ -162,7 +160,7 @@ class MonitorParams:
     is reported as a degraded source.
     """
 
-    a: float = SAFE_RATE
+    a: float = A_SAFE
     tolerance: float = 0.0
     mode: Literal["observe", "enforce"] = "enforce"
     critical: tuple[str, ...] = ("twin", "controller")

@@ -56,7 +56,6 @@ from services.planner.types import GoalIn, Pose, RangesIn, RefOut
 
 __all__ = ["ApfParams", "ApfParamsError", "ApfState", "force", "step"]
 
-SAFE_RATE = A_SAFE  # rad/s, the paper's a
 
 
 class ApfParamsError(ValueError):
@@ -83,7 +82,7 @@ class ApfParams:
     """
 
     v_max: float = 0.5
-    a_plan: float = 0.8 * SAFE_RATE
+    a_plan: float = 0.8 * A_SAFE
     alpha_plan: float = 1.0
     accel: float = 0.5
     robot_radius: float = 0.35
@@ -116,7 +115,7 @@ class ApfParams:
                 raise ApfParamsError(f"APF parameter {f.name} must be a positive finite number, got {v!r}")
         if self.v_max > 0.6:
             raise ApfParamsError(f"APF v_max {self.v_max} m/s exceeds the robot's 0.6 m/s limit (Table I)")
-        if self.a_plan >= SAFE_RATE:
+        if self.a_plan >= A_SAFE:
             raise ApfParamsError(f"APF a_plan {self.a_plan} rad/s must stay below a = π/6 rad/s")
         if self.d_slow <= self.d_stop:
             raise ApfParamsError(f"APF d_slow ({self.d_slow} m) must exceed d_stop ({self.d_stop} m)")

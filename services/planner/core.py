@@ -41,7 +41,7 @@ What it does, and why:
 
 - What the rules see (`perceived_ranges`). The rules know distances, not geometry, so two
   facts are put into the distances before they reach them (measured in the closed loop,
-  twin/worldsim.py, 300 random 8 × 6 m rooms: 195 → 299 goals, 21 → 0 rooms with a collision):
+  services/sim/worldsim.py, 300 random 8 × 6 m rooms: 195 → 299 goals, 21 → 0 rooms with a collision):
   an echo BEYOND the goal does not block it (in the sector the goal lies in, ±22.5°, a
   reading ≥ ρ + goal_gate_margin_m reads max_range_m; without this a goal near a wall is
   orbited forever, since the wall behind it is always "N"), and a SIDE echo inside the

@@ -49,8 +49,6 @@ from services.sim.metrics import metrics_from
 
 from .mcap_writer import MAGIC, RUN_METADATA, is_finished, read_mcap, read_metadata, split_key, type_of_key
 
-A_DEFAULT = A_SAFE
-
 FIGURES = {
     "x_tracking.png": "x tracking (Fig. 14)",
     "y_tracking.png": "y tracking (Fig. 15)",
@@ -187,7 +185,7 @@ def safe_a(rec: Recording) -> tuple[float, str]:
         return rec.gains[0].a, "control/gains"
     if rec.statuses:
         return rec.statuses[0].a, "safety/status"
-    return A_DEFAULT, "default π/6"
+    return A_SAFE, "default π/6"
 
 
 def summarize(rec: Recording, s: Series) -> dict:

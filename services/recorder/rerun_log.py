@@ -80,7 +80,6 @@ from services.common.reference import wrap_angle
 
 from .mcap_writer import split_key
 
-A_DEFAULT = A_SAFE
 """Safe angular velocity a (rad/s) until a Gains or SafetyStatus message says otherwise."""
 FOOTPRINT_RADIUS = 0.35  # m (twin.world.DEFAULT_ROBOT_RADIUS)
 RANGER_ANGLES = (math.pi / 4, 0.0, -math.pi / 4)  # rad from the heading: left, front, right (twin.ultrasonic)
@@ -160,7 +159,7 @@ class RerunMapper:
         self.map_period_ns = round(map_period_s * 1e9)
         self.path_period_ns = round(path_period_s * 1e9)
         self.camera_period_ns = round(camera_period_s * 1e9)
-        self.a = A_DEFAULT
+        self.a = A_SAFE
         self.pose: tuple[float, float, float] | None = None  # latest (x, y, θ): m, m, rad
         self.ref: Reference | None = None
         self._path = _Segments(f"{self.root}/state/plant/path", segment_points)
@@ -266,7 +265,7 @@ class RerunMapper:
     def reference_at(self, t_ns: int) -> tuple[float, float, float] | None:
         """X_d at t_ns from the latest reference, by 2nd-order extrapolation from its stamp.
 
-        The same formula as services.controller.core.reference_at (Xd + Ẋd Δt + ½ Ẍd Δt²),
+        The same formula as services.common.reference.reference_at (Xd + Ẋd Δt + ½ Ẍd Δt²),
         in plain floats: numpy costs more than the arithmetic on 3-vectors.
         """
         r = self.ref

@@ -1,4 +1,4 @@
-"""`cushion sweep` (services/sweep.py): JSON shape, totals, --jobs 1 vs 2, bad inputs.
+"""`cushion sweep` (services/sim/sweep.py): JSON shape, totals, --jobs 1 vs 2, bad inputs.
 
 Runs two generated rooms with a 15 s time limit so the module takes a few seconds.
 """

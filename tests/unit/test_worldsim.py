@@ -1,4 +1,4 @@
-"""In-process world closed loop (twin/worldsim.py): outcomes, determinism and the order of operations.
+"""In-process world closed loop (services/sim/worldsim.py): outcomes, determinism and the order of operations.
 
 Scenarios are short (≤ 60 s of sim time) so the module runs in a few seconds. Tolerances:
 comparisons of the recorded pipeline with a re-computation are exact (same code, same
