@@ -169,12 +169,69 @@ class Load(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     m_max: Kilograms | None = None
 
 
+Positive = Annotated[float, Meta(gt=0.0, le=1e9, description="finite, > 0")]
+NonNeg = Annotated[float, Meta(ge=0.0, le=1e9, description="finite, >= 0")]
+Pair = tuple[Finite, Finite]
+
+
+class CertifiedAxis(Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """One axis of a gain certificate (`Gains.certificate`), what a numpy re-check needs.
+
+    The error system ξ = [e1, e2], ξ̇ = A ξ + B_v (b K ξ + w), K = [kp, kd]: the ellipsoid
+    ξᵀ W⁻¹ ξ ≤ 1 is invariant for b in [b_min, b_max] and |w| ≤ |b − 1|·ref_accel
+    (services/gains/certificate.py). Units are the axis's (x, y: m; θ: rad): kp [1/s²],
+    kd [1/s], W [[u², u²/s], [u²/s, u²/s²]] (row-major 2×2), alpha: decay rate [1/s], lam:
+    S-procedure multiplier [1/s], b_min, b_max: input-gain mismatch [1], vertices: initial
+    errors (e1, e2) the ellipsoid contains [u, u/s], ref_accel: reference acceleration
+    bound [u/s²], y_req: required bound on |e2| [u/s], u_max: feedback-acceleration cap
+    [u/s²] and pole_max: pole-region radius [rad/s] (None = not imposed).
+    """
+
+    axis: Literal["x", "y", "theta"]
+    kp: Finite
+    kd: Finite
+    W: tuple[Pair, Pair]
+    alpha: NonNeg
+    lam: NonNeg
+    b_min: Positive
+    b_max: Positive
+    vertices: Annotated[tuple[Pair, ...], Meta(max_length=4)] = ()
+    ref_accel: NonNeg
+    y_req: Positive
+    u_max: Positive | None = None
+    pole_max: Positive | None = None
+
+
+class GainsCertificate(Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """What a gain set is proven to do, carried with it so any receiver can re-check it in numpy.
+
+    axes: x, y, θ in that order; the reference class beyond `Gains.a_plan`/`alpha_plan`:
+    acc_plan [m/s²] bounds |ẍ_d|, |ÿ_d|, init_error [rad, rad/s] and init_error_lin [m, m/s]
+    the initial-error boxes; load_range [kg] the true loads covered, m_nom [kg] the load the
+    controller's M0 assumes; wheel_force_bound [N] the certified peak wheel force, f_max [N] the
+    limit it was held to (None = none); control_hz [Hz] the rate the sampled loop was checked at.
+    The safe rate and the |θ̇| bound are `Gains.a` and `Gains.certified_bound`.
+    """
+
+    axes: tuple[CertifiedAxis, CertifiedAxis, CertifiedAxis]
+    acc_plan: Annotated[float, Meta(ge=0.0, le=1e3, description="m/s²")]
+    init_error: tuple[NonNeg, NonNeg]
+    init_error_lin: tuple[NonNeg, NonNeg]
+    load_range: tuple[Kilograms, Kilograms]
+    m_nom: Kilograms
+    wheel_force_bound: Annotated[float, Meta(ge=0.0, le=1e9, description="N")]
+    f_max: Annotated[float, Meta(gt=0.0, le=1e9, description="N")] | None = None
+    control_hz: Annotated[int, Meta(ge=1, le=100000, description="Hz")] | None = None
+
+
 class Gains(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Controller gains (`control/gains`, latched).
 
     kp [1/s²], kd [1/s] are the diagonals of Kp, Kd in eq. (6) (negative);
     a is the safe angular velocity (rad/s); certified_bound is the |θ̇|
     bound the certificate proves (rad/s), or None for uncertified presets.
+    certificate: the data that proves it (GainsCertificate); a receiver
+    re-checks it before it trusts the gains (services/gains/verify.py).
     """
 
     kp: Vec3
@@ -185,6 +242,7 @@ class Gains(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     alpha_plan: Annotated[float, Meta(ge=0.0, le=1e3, description="rad/s²")] | None = None
     status: Text = "ok"
     source: Name = "preset"
+    certificate: GainsCertificate | None = None
 
 
 class WheelForces(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -312,9 +370,11 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
 }
 
 __all__ = [
+    "CertifiedAxis",
     "CameraFrame",
     "EStop",
     "Gains",
+    "GainsCertificate",
     "Goal",
     "Load",
     "MESSAGE_TYPES",

@@ -181,6 +181,8 @@ class ControllerParams:
     stop (e-stop reset, stale reference or state), the reference has usually moved on while the
     robot stood still; the controller re-anchors (see `Anchor`) so that closing that gap adds
     at most resume_rate to the planned |θ̇_d| and resume_speed to the planned speed.
+    load_range (kg): the true loads received gains must be certified for until a `control/load`
+    report narrows them (services/gains/verify.py; presets are not checked).
     """
 
     gains: Gains = PAPER_SAFE
@@ -193,10 +195,16 @@ class ControllerParams:
     resume_min_s: float = 0.5
     f_max: float = DEFAULT_F_MAX
     ref_horizon_s: float = 0.25
+    load_range: tuple[float, float] = (0.0, 75.0)  # the gain manager's default interval
 
     def validate(self) -> ControllerParams:
         self.gains.validate()
         self.stop.validate()
+        lr = tuple(self.load_range)
+        if not (len(lr) == 2 and all(isinstance(v, numbers.Real) and math.isfinite(v) for v in lr)
+                and 0 <= lr[0] <= lr[1] <= 1e4):
+            raise ValueError(f"controller load_range must be [lo, hi] kg with 0 <= lo <= hi <= 1e4, got "
+                             f"{self.load_range!r}.")
         if not (_is_positive_real(self.f_max) and self.f_max <= SCHEMA_F_MAX):
             raise ValueError(f"controller f_max must be a finite force in (0, {SCHEMA_F_MAX:g}] N, got {self.f_max!r}.")
         self.nominal_plant  # noqa: B018 - builds and validates the nominal plant

@@ -23,14 +23,16 @@ import threading
 import time
 from dataclasses import replace
 
+import msgspec
 import numpy as np
 
-from schemas import EStop, Gains, PlantState, Reference, WheelForces
+from schemas import EStop, Gains, Load, PlantState, Reference, WheelForces
 from services.common.gains import GAIN_PRESETS
 from services.common.gains import Gains as GainSet
 from services.common.gate import RESET_SOURCES
 from services.common.reference import RefSample
 from services.common.timeouts import default_timeout
+from services.gains.verify import GainRequirements, check_gains
 from services.runtime.lockstep import LockstepWait
 
 from . import core
@@ -48,6 +50,12 @@ class ControllerNode:
         self.node, self.params, self.clock = node, params, clock
         self.blend_s = blend_s
         self.pending_gains: Gains | None = None
+        # What received gains must be certified for: our model, m_nom, f_max and the loads we were told.
+        self.requirements = GainRequirements(plant=params.nominal_plant, m_nom=float(params.m_nom),
+                                             loads=tuple(map(float, params.load_range)),
+                                             f_max=float(params.f_max)).validate()
+        self.loads = self.requirements.loads
+        self._checked: tuple[Gains, tuple[float, float], list[str]] | None = None
         self.state = core.ControllerState()
         self.states: queue.Queue[PlantState] = queue.Queue()
         self.cond = threading.Condition()
@@ -62,13 +70,75 @@ class ControllerNode:
         node.subscribe("safety/estop", self.on_estop)
         if follow_gains:
             node.subscribe("control/gains", self.on_gains)
+            node.subscribe("control/load", self.on_load)
 
     def on_gains(self, msg: Gains) -> None:
         with self.cond:
             self.pending_gains = msg
 
+    def on_load(self, msg: Load) -> None:
+        """A load report: gains adopted from now on must be certified for it (the interval, or the point)."""
+        loads = (msg.m_min, msg.m_max) if msg.m_min is not None and msg.m_max is not None else (msg.m, msg.m)
+        if loads[0] > loads[1]:
+            self.node.reject("control/load", f"empty load interval {loads} kg")
+            return
+        with self.cond:
+            self.loads = (float(loads[0]), float(loads[1]))
+
+    def verify(self, msg: Gains) -> list[str]:
+        """Re-check the certificate of received gains (services/gains/verify.py); the failed items."""
+        with self.cond:
+            loads = self.loads
+        if self._checked is not None and self._checked[:2] == (msg, loads):
+            return self._checked[2]  # the same message again (a flood): the same verdict, without the eigenvalues
+        failures = check_gains(msg, self.requirements.for_loads(loads))
+        self._checked = (msg, loads, failures)
+        return failures
+
+    def refuse(self, msg: Gains, failures: list[str], keeping: str | None = None) -> None:
+        """Count and log refused gains; the previous good gains stay."""
+        keeping = keeping or f"keeping {(self.state.gains or self.params.gains).source!r}"
+        more = f" (+{len(failures) - 1} more: {'; '.join(failures[1:3])})" if len(failures) > 1 else ""
+        self.node.extra["gains_refused"] = self.node.extra.get("gains_refused", 0) + 1
+        self.node.reject("control/gains", f"uncertified gains from {msg.source!r} Kp={msg.kp} Kd={msg.kd} refused, "
+                         f"{keeping}: {failures[0]}{more}")
+        self.node.publish_status()
+
+    def first_gains(self, timeout_s: float) -> Gains | None:
+        """The newest latched gains whose certificate checks out, waiting up to timeout_s (wall s) for one.
+
+        Every answer is checked: any session may answer the query, so an uncertified set is refused
+        (counted once) and the wait goes on for a certified one.
+        """
+        deadline = time.monotonic() + timeout_s
+        refused: set[bytes] = set()
+        while (left := deadline - time.monotonic()) > 0:
+            good = None
+            for g in self.node.get("control/gains", timeout=min(left, 1.0), wait=True):
+                failures = self.verify(g)
+                if not failures:
+                    good = g
+                elif (key := msgspec.json.encode(g)) not in refused:
+                    refused.add(key)
+                    self.refuse(g, failures, keeping="not starting on them")
+            if good is not None:
+                return good
+            time.sleep(min(0.2, max(deadline - time.monotonic(), 0.0)))  # only refused answers: ask again later
+        return None
+
+    def report_gains(self, g: GainSet, received: bool) -> None:
+        """The gains in use, in the diagnostics: the monitor judges them independently."""
+        for i, axis in enumerate(("x", "y", "theta")):
+            self.node.extra[f"gain_kp_{axis}"] = g.kp[i]
+            self.node.extra[f"gain_kd_{axis}"] = g.kd[i]
+        self.node.extra["gains_received"] = 1.0 if received else 0.0
+
     def adopt(self, msg: Gains, t_ns: int) -> None:
-        """Switch to published gains, blended over blend_s (bumpless); refuse gains that do not validate."""
+        """Switch to published gains, blended over blend_s (bumpless), once their certificate checks out."""
+        failures = self.verify(msg)
+        if failures:
+            self.refuse(msg, failures)
+            return
         try:
             g = GainSet(kp=msg.kp, kd=msg.kd, source=msg.source)
             self.state = core.switch_gains(self.state, g, t_ns, self.params, self.blend_s)
@@ -79,6 +149,8 @@ class ControllerNode:
         self.node.event(f"gains from {msg.source} at t={t_ns / 1e9:.3f} s: Kp={msg.kp} Kd={msg.kd} "
                         f"(certified |θ̇| ≤ {bound}, {msg.status})", logging.INFO)
         self.node.extra["gain_switches"] = self.state.gain_switches
+        self.report_gains(g, received=True)
+        self.node.publish_status()
 
     def on_ref(self, msg: Reference) -> None:
         sample = ref_sample(msg)
@@ -184,19 +256,16 @@ def main(argv: list[str]) -> int:
         ctl = ControllerNode(node, params, args.clock, args.lockstep_timeout, args.blend, follow_gains=lmi,
                              state_key=args.state_key)
         if lmi:
-            first = node.get("control/gains", timeout=args.gains_timeout, wait=True)
-            if not first:
+            g = ctl.first_gains(args.gains_timeout)
+            if g is None:
                 node.state = "fault"
-                node.event(f"no gains on control/gains within {args.gains_timeout} s: not starting")
+                node.event(f"no certified gains on control/gains within {args.gains_timeout} s: not starting")
                 return 1
-            g = first[-1]
-            try:
-                params = replace(params, gains=GainSet(kp=g.kp, kd=g.kd, source=g.source).validate())
-            except ValueError as exc:
-                raise ConfigError(f"latched gains refused: {exc}") from None
+            params = replace(params, gains=GainSet(kp=g.kp, kd=g.kd, source=g.source).validate())
             ctl.params = params
             ctl.pending_gains = None  # the latched value is the starting set, not a switch
             node.event(f"starting with gains from {g.source}: certified |θ̇| ≤ {g.certified_bound}", logging.INFO)
+        ctl.report_gains(params.gains, received=lmi)
         for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
             ctl.on_estop(e)
         node.ready()

@@ -275,6 +275,7 @@ def check_axis(ac: AxisCertificate, control_hz: float | None = None) -> list[str
 
     All LMIs are evaluated in coordinates normalised by D = diag(√W11, √W22) (a congruence,
     so definiteness is unchanged) and must hold with CHECK_MARGIN; bounds must hold exactly.
+    Every test is written so that a NaN (overflow of a received, hostile certificate) fails it.
     """
     f: list[str] = []
     W = np.asarray(ac.W, dtype=float)
@@ -291,14 +292,14 @@ def check_axis(ac: AxisCertificate, control_hz: float | None = None) -> list[str
     D, Di = np.diag(d), np.diag(1.0 / d)
     Wn = sym(Di @ W @ Di)
     lmin = eigmin(Wn)
-    if lmin <= CHECK_MARGIN:
+    if not lmin > CHECK_MARGIN:
         return f + [f"W is not positive definite (normalised min eigenvalue {lmin:.3g})"]
     for b in (ac.b_min, ac.b_max):
         Acl = A_ERR + b * B_V @ K
         An = Di @ Acl @ D
         L = An @ Wn + Wn @ An.T
         e = eigmax(L + 2.0 * ac.alpha * Wn)
-        if e > -CHECK_MARGIN:
+        if not e < -CHECK_MARGIN:
             f.append(f"decay LMI (α = {ac.alpha:.4g}) fails at b = {b:.4g} (max eigenvalue {e:.3g})")
         wb = ac.w_bound(b)
         if ac.w_max > 0:  # else the decay LMI already makes the ellipsoid invariant
@@ -308,30 +309,30 @@ def check_axis(ac: AxisCertificate, control_hz: float | None = None) -> list[str
                 g = Di @ B_V * wb  # congruence diag(D⁻¹, w̄) of [[..., B_v], [B_vᵀ, −λ/w̄²]]
                 S = np.block([[L + ac.lam * Wn, g], [g.T, -ac.lam * np.ones((1, 1))]])
                 e = eigmax(S)
-                if e > -CHECK_MARGIN:
+                if not e < -CHECK_MARGIN:
                     f.append(f"invariance LMI (S-procedure, λ = {ac.lam:.4g}, w̄ = {wb:.4g}) fails at "
                              f"b = {b:.4g} (max eigenvalue {e:.3g})")
             else:
                 e = eigmax(L + ac.lam * Wn)
-                if e > -CHECK_MARGIN:
+                if not e < -CHECK_MARGIN:
                     f.append(f"invariance LMI (λ = {ac.lam:.4g}, w̄ = 0) fails at b = {b:.4g} (max eigenvalue {e:.3g})")
         if ac.pole_max is not None:
             q = ac.pole_max / 2.0
             AW = An @ Wn
             disc = np.block([[-q * Wn, q * Wn + AW], [q * Wn + AW.T, -q * Wn]])
             e = eigmax(disc)
-            if e > -CHECK_MARGIN:
+            if not e < -CHECK_MARGIN:
                 f.append(f"pole-region LMI (|s| ≤ {ac.pole_max:.4g}) fails at b = {b:.4g} (max eigenvalue {e:.3g})")
         ev = np.linalg.eigvals(Acl)
-        if not float(ev.real.max()) < 0 or float(ev.real.max()) > -ac.alpha * (1.0 - 1e-6):
+        if not (float(ev.real.max()) < 0 and float(ev.real.max()) <= -ac.alpha * (1.0 - 1e-6)):
             f.append(f"closed loop at b = {b:.4g} is not Hurwitz with decay {ac.alpha:.4g} (poles {ev})")
-        if ac.pole_max is not None and float(np.abs(ev).max()) > ac.pole_max * (1.0 + 1e-9):
+        if ac.pole_max is not None and not float(np.abs(ev).max()) <= ac.pole_max * (1.0 + 1e-9):
             f.append(f"closed-loop pole |s| = {np.abs(ev).max():.4g} beyond {ac.pole_max:.4g} rad/s at b = {b:.4g}")
     for v in ac.vertices:
         z = Di @ np.array(v, dtype=float)
         M = np.block([[np.ones((1, 1)), z[None, :]], [z[:, None], Wn]])
         e = eigmin(M)
-        if e < CHECK_MARGIN:
+        if not e >= CHECK_MARGIN:
             f.append(f"initial error {v} is not inside the ellipsoid (min eigenvalue {e:.3g})")
     if not W[1, 1] <= ac.y_req**2:
         f.append(f"velocity-error bound √W22 = {ac.y_bound:.6g} exceeds the required y = {ac.y_req:.6g}")
@@ -339,7 +340,7 @@ def check_axis(ac: AxisCertificate, control_hz: float | None = None) -> list[str
         z = (K @ W @ Di) / ac.u_max  # congruence diag(1/u, D⁻¹) of [[u², Y], [Yᵀ, W]], Y = K W
         M = np.block([[np.ones((1, 1)), z], [z.T, Wn]])
         e = eigmin(M)
-        if e < CHECK_MARGIN:
+        if not e >= CHECK_MARGIN:
             f.append(f"effort LMI fails: peak feedback acceleration {ac.effort:.4g} vs cap {ac.u_max:.4g}")
     if control_hz is not None:
         for b in np.linspace(ac.b_min, ac.b_max, 9):
@@ -378,7 +379,7 @@ def check_certificate(cert: Certificate) -> Certificate:
     if not bound <= cert.a:
         f.append(f"certified |θ̇| ≤ {bound:.6g} exceeds a = {cert.a:.6g}")
     for name, acc in (("x", r.acc_plan), ("y", r.acc_plan), ("theta", r.alpha_plan)):
-        if cert.axes[name].ref_accel < acc:
+        if not cert.axes[name].ref_accel >= acc:
             f.append(f"{name}: reference-acceleration bound {cert.axes[name].ref_accel:.4g} is below the "
                      f"class's {acc:.4g}")
     fw = certified_wheel_force(cert.plant, r, cert.axes)

@@ -5,8 +5,9 @@ start it solves for the configured load interval and latches the result;
 each `control/load` narrows the interval (the reported load ± a band, or
 the message's own [m_min, m_max]) and re-solves on a worker thread (never
 in a zenoh callback). New gains are published only after the certificate's
-numpy check; an infeasible or failed re-solve keeps the previous gains and
-says so in the published status and the diagnostics.
+numpy check, and carry the certificate (services/gains/verify.py) so the
+controller and the monitor re-check them; an infeasible or failed re-solve
+keeps the previous gains and says so in the published status and the diagnostics.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from .bounds import DEFAULT_ALPHA_PLAN, DEFAULT_LOAD_RANGE, DEFAULT_M_NOM
 from .certificate import Certificate, GainsError
 from .sdp import solver_name
 from .synthesizer import GainSynthesizer
+from .verify import certificate_message
 
 SERVICE = "gains"
 
@@ -68,11 +70,13 @@ class GainsParams:
 
 
 def gains_message(cert: Certificate, status: str) -> Gains:
+    """The `control/gains` message: the gains with their certificate, so every receiver can re-check them."""
     lo, hi = cert.reference.load_range
     g = cert.gains
     return Gains(stamp_ns=0, kp=tuple(map(float, g.kp)), kd=tuple(map(float, g.kd)), a=float(cert.a),
                  certified_bound=float(cert.theta_rate_bound), a_plan=float(cert.a_plan),
-                 alpha_plan=float(cert.alpha_plan), status=status, source=f"lmi:{lo:g}-{hi:g}kg")
+                 alpha_plan=float(cert.alpha_plan), status=status, source=f"lmi:{lo:g}-{hi:g}kg",
+                 certificate=certificate_message(cert))
 
 
 class GainsNode:

@@ -1,4 +1,4 @@
-"""Safety monitor core: sources, rules and the latched e-stop, with no I/O (DESIGN §6).
+"""Safety monitor core: sources, rules and the latched e-stop, with no I/O.
 
 Modelled on nav2's collision monitor: the monitor holds *sources* (the
 newest plant state, the newest stamp of every watched key, the liveliness
@@ -13,6 +13,11 @@ wins:
   violation count (samples over a + tol), worst event (stamp of the peak)
   and the stamp of the crossing that started each episode.
 - CollisionRule: `PlantState.collision`.
+- GainsRule: every `control/gains` re-checked with the same pure check the
+  controller runs before it adopts (services/gains/verify.py), against the
+  monitor's own a, m_nom and load interval: an uncertified offer is reported
+  (DEGRADED, in `SafetyStatus.degraded`), a controller whose diagnostics say
+  it runs a received set found uncertified is a STOP.
 - StalenessRule: a run-clock deadline per input key, judged against the
   newest plant-state stamp (in sim lockstep wall time says nothing about the
   data), e.g. `cmd/wheels` 0.1 s, `plan/reference` 0.3 s, and confirmed by a
@@ -66,10 +71,11 @@ from enum import IntEnum
 from functools import cached_property
 from typing import Literal
 
-from schemas import EStop, Message, PlantState, SafetyStatus, StateEstimate
+from schemas import EStop, Gains, Load, Message, PlantState, SafetyStatus, StateEstimate
 from services.common import registry
 from services.common.limits import A_SAFE
 from services.common.timeouts import default_timeout
+from services.gains.verify import GainRequirements, check_gains
 
 #: Which services produce which input key (a key is critical if any producer is), from the registry;
 #: the plant's producers include the motor bridge, declared there though not implemented yet.
@@ -134,7 +140,7 @@ class MonitorParams:
     status at least this often in wall time while the run's clock stands
     still (s); state_wall_timeout_s: no plant state for this long in wall
     time = the plant is gone (s): above the twin's 0.25 s re-send period
-    plus the VM stalls of TECH-NOTES §1.9 (up to ~0.2 s); stale_wall_slack_s:
+    plus the VM stalls measured on the shared test machine (up to ~0.2 s); stale_wall_slack_s:
     an input is stale only when it is past its run-clock deadline *and*
     nothing newer has arrived for this long in wall time (s): under
     backpressure the router delivers one publisher's samples in a burst
@@ -158,6 +164,9 @@ class MonitorParams:
     feedback) may be degraded (coasting without camera poses) for this long
     on the run's clock before it counts as lost and stops (s); until then it
     is reported as a degraded source.
+    m_nom (kg), load_range (kg): the controller's nominal load and the true loads every
+    `control/gains` must be certified for until a `control/load` report narrows them (the
+    GainsRule re-checks each certificate itself, services/gains/verify.py).
     """
 
     a: float = A_SAFE
@@ -176,6 +185,8 @@ class MonitorParams:
     name: str = "monitor"
     max_degraded_s: float = 2.0
     deadlines: Deadlines = field(default_factory=Deadlines)
+    m_nom: float = 60.0
+    load_range: tuple[float, float] = (0.0, 75.0)
 
     def validate(self) -> MonitorParams:
         if not (math.isfinite(self.a) and 0 < self.a <= 10):
@@ -204,7 +215,14 @@ class MonitorParams:
         if not (math.isfinite(self.estop_confirm_s) and 0 <= self.estop_confirm_s <= 3600):
             raise ValueError(f"estop_confirm_s must be in [0, 3600] s (0 = off), got {self.estop_confirm_s}")
         self.deadlines.validate()
+        self.gain_requirements  # noqa: B018 - builds and validates them
         return self
+
+    @cached_property
+    def gain_requirements(self) -> GainRequirements:
+        """What a gain set must be certified for: our a (a_plan 0.8 a, the gain manager's), m_nom, loads."""
+        return GainRequirements(a=float(self.a), a_plan=0.8 * float(self.a), m_nom=float(self.m_nom),
+                                loads=tuple(map(float, self.load_range))).validate()
 
     @property
     def limit(self) -> float:
@@ -250,6 +268,34 @@ class ThetaStats:
     first_violation_ns: int | None = None
 
 
+#: A gain set's identity: (kp, kd) per axis.
+GainsKey = tuple[tuple[float, ...], tuple[float, ...]]
+#: How many certified and uncertified gain sets the monitor remembers (bounded against a flood).
+GAINS_MEMORY = 16
+
+
+@dataclass(frozen=True)
+class GainsSeen:
+    """What the GainsRule knows: every `control/gains` re-checked, and the gains the controller says it runs.
+
+    latest_ok / latest_source / latest_reason: the newest control/gains message, its verdict and
+    first failure; certified, uncertified: the newest GAINS_MEMORY sets of each verdict (key, source,
+    reason); loads (kg): the loads a set must be certified for (None = MonitorParams.load_range);
+    running: the controller's gains from its diagnostics (key, received from control/gains or not);
+    checked, refused: counts of messages checked and found uncertified.
+    """
+
+    latest_ok: bool | None = None
+    latest_source: str = ""
+    latest_reason: str = ""
+    certified: tuple[GainsKey, ...] = ()
+    uncertified: tuple[tuple[GainsKey, str, str], ...] = ()
+    loads: tuple[float, float] | None = None
+    running: tuple[GainsKey, bool] | None = None
+    checked: int = 0
+    refused: int = 0
+
+
 @dataclass(frozen=True)
 class MonitorState:
     """Everything the monitor knows; replaced, never mutated, by the step functions."""
@@ -287,6 +333,7 @@ class MonitorState:
     estimate_degraded_ns: int | None = None  # stamp where the current degraded episode began
     estimate_reason: str = ""
     estimate_episodes: int = 0
+    gains: GainsSeen = GainsSeen()
     next_status_ns: int | None = None
     status_wall_s: float | None = None
     signature: tuple | None = None
@@ -354,7 +401,17 @@ class Tick:
     run_ns: int | None = None
 
 
-Event = Sample | Alive | Diag | Tick
+@dataclass(frozen=True)
+class Running:
+    """The gains the controller's diagnostics say it runs (received: adopted from control/gains)."""
+
+    kp: tuple[float, float, float]
+    kd: tuple[float, float, float]
+    received: bool
+    wall_s: float
+
+
+Event = Sample | Alive | Diag | Tick | Running
 
 
 # -- rules ---------------------------------------------------------------------------
@@ -466,7 +523,42 @@ class EstimateRule:
                       degraded=True)
 
 
-RULES = (ThetaRateRule(), CollisionRule(), LivelinessRule(), StalenessRule(), EstimateRule())
+class GainsRule:
+    """Every control/gains is re-checked here, not taken on the controller's word.
+
+    The newest control/gains uncertified: DEGRADED (tag `control/gains:uncertified`): an offer the
+    controller must refuse, which endangers nothing while it does; a STOP here would let any session
+    on the bus stop the robot with one message. The controller reports it runs a received set this
+    monitor found uncertified: STOP (`controller:uncertified_gains`): |θ̇| ≤ a is no longer proven,
+    and the θ̇ rule would only see the consequence. A received set the monitor never saw (its message
+    may still be queued here): DEGRADED (`controller:unverified_gains`).
+    """
+
+    name = "gains"
+
+    def findings(self, st: MonitorState, p: MonitorParams) -> Iterator[Finding]:
+        g = st.gains
+        if g.latest_ok is False:
+            yield Finding(self.name, Action.DEGRADED, "control/gains:uncertified",
+                          f"gains: control/gains from {g.latest_source} is not certified ({g.latest_reason}); "
+                          f"the controller must refuse it", degraded=True)
+        if g.running is None or not g.running[1]:
+            return
+        key = g.running[0]
+        bad = next((u for u in g.uncertified if u[0] == key), None)
+        if bad is not None and key not in g.certified:
+            yield Finding(self.name, Action.STOP, "controller:uncertified_gains",
+                          f"gains: the controller runs uncertified gains from {bad[1]} Kp={key[0]} Kd={key[1]}: "
+                          f"{bad[2]}", degraded=True)
+        elif key not in g.certified:
+            yield Finding(self.name, Action.DEGRADED, "controller:unverified_gains",
+                          f"gains: the controller runs Kp={key[0]} Kd={key[1]}, not seen on control/gains",
+                          degraded=True)
+
+
+RULES = (ThetaRateRule(), CollisionRule(), LivelinessRule(), StalenessRule(), EstimateRule(), GainsRule())
+
+
 
 
 def evaluate(st: MonitorState, p: MonitorParams) -> list[Finding]:
@@ -500,7 +592,7 @@ def _evolve(obj, **changes):
     return new
 
 
-_FIELD_NAMES = {cls: frozenset(f.name for f in fields(cls)) for cls in (MonitorState, ThetaStats)}
+_FIELD_NAMES = {cls: frozenset(f.name for f in fields(cls)) for cls in (MonitorState, ThetaStats, GainsSeen)}
 
 
 def initial_state(params: MonitorParams | None = None) -> MonitorState:
@@ -517,6 +609,10 @@ def step(st: MonitorState, ev: Event, p: MonitorParams) -> tuple[MonitorState, O
             return on_estop(st, ev.msg, p, ev.wall_s)
         if isinstance(ev.msg, StateEstimate):
             return on_estimate(st, ev.msg, p, ev.wall_s, ev.run_ns)
+        if isinstance(ev.msg, Gains):
+            return on_gains(st, ev.msg, p, ev.wall_s)
+        if isinstance(ev.msg, Load):
+            return on_load(st, ev.msg, p, ev.wall_s)
         return on_key(st, ev.rel, ev.msg.stamp_ns, p, ev.wall_s, ev.run_ns)
     if isinstance(ev, Alive):
         return on_alive(st, ev.service, ev.alive, p, ev.wall_s)
@@ -524,6 +620,8 @@ def step(st: MonitorState, ev: Event, p: MonitorParams) -> tuple[MonitorState, O
         return on_diag(st, ev.service, ev.state, p, ev.wall_s)
     if isinstance(ev, Tick):
         return tick_wall(st, ev.wall_s, p, ev.run_ns)
+    if isinstance(ev, Running):
+        return on_running(st, ev, p)
     raise TypeError(f"unknown monitor event {ev!r}")
 
 
@@ -616,6 +714,51 @@ def on_estimate(st: MonitorState, msg: StateEstimate, p: MonitorParams, wall_s: 
     if not events:
         return st, out
     return _conclude(st, p, events)
+
+
+def _gains_key(kp, kd) -> GainsKey:
+    return tuple(float(v) for v in kp), tuple(float(v) for v in kd)
+
+
+def on_gains(st: MonitorState, msg: Gains, p: MonitorParams, wall_s: float) -> tuple[MonitorState, Outputs]:
+    """A control/gains message: re-check its certificate against our own requirements (GainsRule)."""
+    st = _advance(st, wall_s, None)
+    g = st.gains
+    req = p.gain_requirements if g.loads is None else p.gain_requirements.for_loads(g.loads)
+    failures = check_gains(msg, req)
+    key = _gains_key(msg.kp, msg.kd)
+    source = _clip(msg.source)
+    if failures:
+        reason = _clip(failures[0] + (f" (+{len(failures) - 1} more)" if len(failures) > 1 else ""))
+        rest = tuple(u for u in g.uncertified if u[0] != key)
+        g = _evolve(g, latest_ok=False, latest_source=source, latest_reason=reason, refused=g.refused + 1,
+                    uncertified=(*rest, (key, source, reason))[-GAINS_MEMORY:],
+                    certified=tuple(c for c in g.certified if c != key))
+        events = [f"uncertified gains on control/gains from {source} Kp={msg.kp} Kd={msg.kd}: {reason}"]
+    else:
+        g = _evolve(g, latest_ok=True, latest_source=source, latest_reason="",
+                    certified=(*(c for c in g.certified if c != key), key)[-GAINS_MEMORY:],
+                    uncertified=tuple(u for u in g.uncertified if u[0] != key))
+        events = [f"gains from {source} certified (re-checked): Kp={msg.kp} Kd={msg.kd}"]
+    return _conclude(_evolve(st, gains=_evolve(g, checked=g.checked + 1)), p, events)
+
+
+def on_load(st: MonitorState, msg: Load, p: MonitorParams, wall_s: float) -> tuple[MonitorState, Outputs]:
+    """A load report: gain sets from now on must be certified for it (as the controller demands)."""
+    st = _advance(st, wall_s, None)
+    loads = (msg.m_min, msg.m_max) if msg.m_min is not None and msg.m_max is not None else (msg.m, msg.m)
+    if not loads[0] <= loads[1]:
+        return _conclude(st, p, [f"load report with an empty interval {loads} kg ignored"])
+    return _conclude(_evolve(st, gains=_evolve(st.gains, loads=(float(loads[0]), float(loads[1])))), p, [])
+
+
+def on_running(st: MonitorState, ev: Running, p: MonitorParams) -> tuple[MonitorState, Outputs]:
+    """The controller's diagnostics say which gains it runs."""
+    st = _advance(st, ev.wall_s, None)
+    running = (_gains_key(ev.kp, ev.kd), bool(ev.received))
+    if running == st.gains.running:
+        return st, Outputs()
+    return _conclude(_evolve(st, gains=_evolve(st.gains, running=running)), p, [])
 
 
 def on_alive(st: MonitorState, service: str, alive: bool, p: MonitorParams,

@@ -38,7 +38,10 @@ from . import core
 
 SERVICE = "monitor"
 # The plant state last: the inputs judged against it are subscribed before it starts to flow.
-WATCHED = ("safety/estop", "cmd/wheels", "plan/reference", "sense/ranges", "state/estimate", "state/plant")
+WATCHED = ("safety/estop", "control/gains", "control/load", "cmd/wheels", "plan/reference", "sense/ranges",
+           "state/estimate", "state/plant")
+#: The service whose diagnostics name the gains it runs (GainsRule).
+CONTROLLER = "controller"
 TICK_S = 0.02  # wall: tick the core when no input arrived for this long
 TRAIL = 24  # inputs logged with an e-stop
 
@@ -70,6 +73,11 @@ class MonitorNode:
 
     def _on_diag(self, service: str, msg: ServiceStatus) -> None:
         self._put(True, core.Diag(service, msg.state, time.monotonic()))
+        x = msg.extra
+        names = [f"gain_{k}_{a}" for k in ("kp", "kd") for a in ("x", "y", "theta")]
+        if service == CONTROLLER and "gains_received" in x and all(n in x for n in names):
+            self._put(True, core.Running(tuple(x[n] for n in names[:3]), tuple(x[n] for n in names[3:]),
+                                         x["gains_received"] > 0, time.monotonic()))
 
     def _on_alive(self, service: str, alive: bool) -> None:
         self._put(True, core.Alive(service, alive, time.monotonic()))
@@ -79,6 +87,11 @@ class MonitorNode:
         """Adopt an e-stop that is already latched on the bus (e.g. the monitor restarted)."""
         for msg in self.node.get("safety/estop", EStop, timeout=timeout):
             self._on_msg("safety/estop", msg)
+
+    def fetch_gains(self, timeout: float = 0.5) -> None:
+        """Re-check the latched gains already on the bus (the monitor joined after the gain manager)."""
+        for msg in self.node.get("control/gains", timeout=timeout):
+            self._on_msg("control/gains", msg)
 
     def handle(self, ev) -> None:
         """Run one input through the core and carry out its outputs (e-stop first: it matters most)."""
@@ -113,7 +126,8 @@ class MonitorNode:
             peak=th.peak, violations=th.violations, latches=st.latches, resets=st.resets,
             refused_resets=st.refused_resets, reasserts=st.reasserts, collisions=st.collisions,
             duplicates=st.duplicates, estop=float(st.latched), lag_max_ms=1e3 * self.lag_max_s,
-            estimate_degraded_episodes=st.estimate_episodes)
+            estimate_degraded_episodes=st.estimate_episodes, gains_checked=st.gains.checked,
+            gains_uncertified=st.gains.refused)
         fv = th.first_violation_ns
         if fv is not None and fv / 1e6 <= 1e9:  # ServiceStatus.extra is bounded: sim stamps fit, epoch ns do not
             self.node.extra["first_violation_ms"] = fv / 1e6
@@ -133,12 +147,14 @@ def _describe(ev) -> str:
         return f"{ev.rel} {ev.msg.stamp_ns} @{ev.wall_s:.4f}"
     if isinstance(ev, core.Alive):
         return f"alive/{ev.service}={ev.alive} @{ev.wall_s:.4f}"
+    if isinstance(ev, core.Running):
+        return f"diag/controller gains Kp={ev.kp} received={ev.received} @{ev.wall_s:.4f}"
     return f"diag/{ev.service}={ev.state} @{ev.wall_s:.4f}"
 
 
 def _is_warning(text: str) -> bool:
     return any(w in text for w in ("latched", "violation", "collision", "vanished", "refused", "lost", "engaged",
-                                   "does not report", "restarted", "degraded"))
+                                   "does not report", "restarted", "degraded", "uncertified"))
 
 
 def main(argv: list[str]) -> int:
@@ -184,6 +200,7 @@ def main(argv: list[str]) -> int:
     with Node(SERVICE, args.robot, conf, log) as node:
         mon = MonitorNode(node, params, args.clock)
         mon.fetch_latched()
+        mon.fetch_gains()
         node.ready()
         log.info("mode %s: a=%.4f rad/s tolerance=%.4f critical=%s reset by %s", params.mode, params.a,
                  params.tolerance, ",".join(params.critical), ",".join(params.reset_sources))
