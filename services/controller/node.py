@@ -38,6 +38,8 @@ from services.runtime.lockstep import LockstepWait
 from . import core
 
 SERVICE = "controller"
+#: Received gain sets that may wait for their certificate check (more are refused, counted).
+GAINS_INBOX = 16
 
 
 def ref_sample(msg: Reference) -> RefSample:
@@ -68,13 +70,38 @@ class ControllerNode:
         node.subscribe(state_key, self.states.put)
         node.subscribe("plan/reference", self.on_ref)
         node.subscribe("safety/estop", self.on_estop)
+        # Received gains are checked on their own thread, so no number of them delays a command; every
+        # one is checked (none is overwritten unchecked: a forged set must not hide a genuine one).
+        self.gains_inbox: queue.Queue[Gains] = queue.Queue(maxsize=GAINS_INBOX)
         if follow_gains:
+            threading.Thread(target=self._screen_loop, name="gains-check", daemon=True).start()
             node.subscribe("control/gains", self.on_gains)
             node.subscribe("control/load", self.on_load)
 
     def on_gains(self, msg: Gains) -> None:
+        try:
+            self.gains_inbox.put_nowait(msg)
+        except queue.Full:
+            self.node.reject("control/gains", f"more than {GAINS_INBOX} gain sets waiting for their check: dropped")
+
+    def _screen_loop(self) -> None:
+        while True:
+            msg = self.gains_inbox.get()
+            try:
+                self.screen(msg)
+            except Exception as exc:  # noqa: BLE001 - a check that raises refuses the set, the thread lives on
+                self.node.reject("control/gains", f"gains check failed: {exc!r}")
+                self.node.log.exception("gains check failed")
+
+    def screen(self, msg: Gains) -> bool:
+        """Check received gains; a certified set becomes the pending switch, any other is refused."""
+        failures = self.verify(msg)
+        if failures:
+            self.refuse(msg, failures)
+            return False
         with self.cond:
             self.pending_gains = msg
+        return True
 
     def on_load(self, msg: Load) -> None:
         """A load report: gains adopted from now on must be certified for it (the interval, or the point)."""
@@ -134,11 +161,7 @@ class ControllerNode:
         self.node.extra["gains_received"] = 1.0 if received else 0.0
 
     def adopt(self, msg: Gains, t_ns: int) -> None:
-        """Switch to published gains, blended over blend_s (bumpless), once their certificate checks out."""
-        failures = self.verify(msg)
-        if failures:
-            self.refuse(msg, failures)
-            return
+        """Switch to screened gains (their certificate checked out), blended over blend_s (bumpless)."""
         try:
             g = GainSet(kp=msg.kp, kd=msg.kd, source=msg.source)
             self.state = core.switch_gains(self.state, g, t_ns, self.params, self.blend_s)

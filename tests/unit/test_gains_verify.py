@@ -214,25 +214,32 @@ def _controller(answers=()):
     from services.controller.node import ControllerNode
 
     node = FakeNode(answers)
-    return node, ControllerNode(node, ctl.ControllerParams(), "sim", 1.0, follow_gains=True)
+    return node, ControllerNode(node, ctl.ControllerParams(), "sim", 1.0, follow_gains=False)
+
+
+def _offer(c, msg: Gains, t_ns: int) -> None:
+    """What the node does with a received set: screen it (its thread), adopt it at the next tick if certified."""
+    if c.screen(msg):
+        c.adopt(c.pending_gains, t_ns)
+        c.pending_gains = None
 
 
 def test_the_controller_refuses_uncertified_gains_and_keeps_its_own(genuine, narrow):
     node, c = _controller()
-    c.adopt(genuine, 0)
+    _offer(c, genuine, 0)
     assert c.state.gains.kp == genuine.kp and node.extra["gains_received"] == 1.0
     forged = msgspec.structs.replace(genuine, kp=(-1e6,) * 3, kd=(-1e-3,) * 3, source="forged")
     for _ in range(3):
-        c.adopt(forged, 5_000_000)
+        _offer(c, forged, 5_000_000)
     assert c.state.gains.kp == genuine.kp, "the previous good gains stay"
     assert node.extra["gains_refused"] == 3 and node.rejected["control/gains"] == 3
     assert "keeping 'lmi:0-75kg'" in node.events[-1] and "published gains differ" in node.events[-1]
     assert node.extra["gain_kp_theta"] == genuine.kp[2]
     # The narrow set covers a reported 15 kg, not the full range it was told before.
-    c.adopt(narrow, 10_000_000)
+    _offer(c, narrow, 10_000_000)
     assert c.state.gains.kp == genuine.kp and node.extra["gains_refused"] == 4
     c.on_load(Load(stamp_ns=1, m=15.0))
-    c.adopt(narrow, 15_000_000)
+    _offer(c, narrow, 15_000_000)
     assert c.state.gains.kp == narrow.kp and node.extra["gain_switches"] == 2
 
 
