@@ -6,8 +6,10 @@ order, the plant last; a supervisor session watches the bus, waits for the
 plant to finish the scenario, collects every service's diagnostics, stops
 everything with SIGTERM and writes `runs/<name>/summary.json`.
 
-Exit codes: 0 the run completed; 1 the run failed (a service died, a wait
-ran out, a fault was reported); 2 bad arguments or a bad stack file.
+Exit codes (`EXIT_CODES`): 0 the run completed and nothing stopped it; 1 the run failed (a service died
+or froze, the router was lost, the plant's states do not cover the run or have gaps, a wait ran out);
+2 bad arguments or a bad stack file; 3 the run completed but an e-stop was engaged during it (the
+summary's `stopped_by`).
 """
 
 from __future__ import annotations
@@ -27,11 +29,19 @@ from .summary import format_summary, recording_summary, summarize
 from .supervise import BusWatch, supervise
 
 DEFAULT_CALIBRATION = DEPLOY_DIR / "camera" / "roof_camera.toml"
+EXIT_OK, EXIT_FAILED, EXIT_ESTOP = 0, 1, 3
+#: What `cushion run` exits with (2: ConfigError, from services.runtime.config.service_main).
+EXIT_CODES = {EXIT_OK: "the run completed, no e-stop",
+              EXIT_FAILED: "the run failed: a service died or froze, the router was lost, the plant's states do not "
+                           "cover the run or have gaps, a wait ran out (summary: failures, observed)",
+              2: "bad arguments or a bad stack file",
+              EXIT_ESTOP: "the run completed but an e-stop was engaged during it (summary: stopped_by)"}
 
 
 def parser() -> argparse.ArgumentParser:
     """The arguments of `cushion run` (units: s, kg)."""
-    p = _Parser(prog="cushion run", description="Run a scenario on the distributed stack (every service a process).")
+    p = _Parser(prog="cushion run", description="Run a scenario on the distributed stack (every service a process).",
+                epilog="exit codes: " + "; ".join(f"{k} {v}" for k, v in sorted(EXIT_CODES.items())))
     p.add_argument("--scenario", default="eq28",
                    help="eq28 | eq13-step (fixed paths of the paper), a world (paper-sim, paper-experiment, corridor, "
                         "doorway, clutter) or a scenario file")
@@ -179,8 +189,18 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     summary = summarize(args, spec, gains, watch, time.monotonic() - t_wall0, codes, failures, out)
     if any(s.name == "recorder" for s in services):
         summary["recording"] = recording_summary(out, args.robot)
+    code = exit_code(summary)
+    summary["exit_code"] = code
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
-    return (1 if failures else 0), summary
+    return code, summary
+
+
+def exit_code(summary: dict) -> int:
+    """1 if anything failed (the summary's failures, which include what `observed` lacks), else 3 if an e-stop
+    was engaged during the run, else 0: a run stopped by its safety chain is not a clean run."""
+    if summary["failures"]:
+        return EXIT_FAILED
+    return EXIT_ESTOP if summary.get("stopped_by") else EXIT_OK
 
 
 def main(argv: list[str]) -> int:

@@ -26,6 +26,10 @@ def summarize(args: argparse.Namespace, spec, gains, watch: BusWatch, wall_s: fl
     `gains` is the preset the run used (None: lmi); `wall_s` the run's wall time (s).
     """
     met, nav = metrics_from(watch.states, watch.refs, A_SAFE, spec.source if spec.kind == "world" else None)
+    planned_s = args.duration if args.duration is not None else spec.duration_s
+    arrival_s = nav["arrival_t_s"] if nav is not None else None
+    obs = observed(watch, planned_s, arrival_s, codes)
+    failures = failures + observed_failures(obs)
     twin_diag = watch.diags.get("twin")
     rejected = {svc: sum(d.rejected.values()) for svc, d in sorted(watch.diags.items())}
     if spec.kind == "path":
@@ -71,6 +75,7 @@ def summarize(args: argparse.Namespace, spec, gains, watch: BusWatch, wall_s: fl
         "events": {svc: list(d.events) for svc, d in sorted(watch.diags.items()) if d.events},
         "exit_codes": codes,
         "failures": failures,
+        "observed": obs,
     }
     st = watch.safety
     summary["safety"] = {
@@ -81,6 +86,10 @@ def summarize(args: argparse.Namespace, spec, gains, watch: BusWatch, wall_s: fl
         "monitor_peak": st.peak if st else None,
         "monitor_violations": st.violations if st else None,
     }
+    first = next((e for e in watch.estops if e.engaged), None)
+    summary["stopped_by"] = None if first is None else {
+        "source": first.source, "reason": first.reason, "stamp_s": first.stamp_ns / 1e9,
+        "latched_at_end": bool(watch.estops[-1].engaged)}
     if nav is not None:
         summary["planner"] = args.planner
         summary["navigation"] = nav
@@ -90,6 +99,57 @@ def summarize(args: argparse.Namespace, spec, gains, watch: BusWatch, wall_s: fl
         summary["camera"] = {k: int(extra[k]) if k in extra else None
                              for k in ("frames", "dropped_frames", "occluded_frames")}
     return summary
+
+
+def observed(watch: BusWatch, planned_s: float, arrival_s: float | None, codes: dict[str, int | None]) -> dict:
+    """How much of the run the supervisor saw: the run clock's span covered by plant states against what was
+    planned (the duration, or a world run's arrival), the gaps in the state stream, and per service its last
+    reported state, whether it answered at the end, its exit code and how often its token vanished.
+
+    `covered` is the fraction (1.0 = the whole run); the tick period (s) is the median step between states, a
+    gap any step over 1.5 ticks (ticks_missing counts the states it lacks). Times in s from the first state.
+    """
+    stamps = sorted(watch.states)
+    out: dict = {"planned_s": planned_s, "end_s": arrival_s if arrival_s is not None else planned_s,
+                 "states": len(stamps), "first_s": None, "last_s": None, "covered": 0.0, "tick_s": None,
+                 "gaps": [], "ticks_missing": 0}
+    if len(stamps) >= 2:
+        t0 = stamps[0]
+        steps = np.diff(np.array(stamps, dtype=np.int64))
+        tick = int(np.median(steps))
+        gaps = [(stamps[i] - t0, stamps[i + 1] - t0) for i in np.flatnonzero(steps > 1.5 * tick)]
+        last_s = (stamps[-1] - t0) / 1e9
+        out.update(first_s=0.0, last_s=last_s, tick_s=tick / 1e9,
+                   gaps=[{"from_s": a / 1e9, "to_s": b / 1e9} for a, b in gaps[:20]],
+                   ticks_missing=int(sum(round((b - a) / tick) - 1 for a, b in gaps)))
+        gap_s = sum(b - a - tick for a, b in gaps) / 1e9
+        out["covered"] = min(1.0, max(0.0, (last_s - gap_s) / out["end_s"])) if out["end_s"] > 0 else 1.0
+        if last_s + 0.5 * tick / 1e9 >= out["end_s"] and not gaps:
+            out["covered"] = 1.0  # the last tick lands on the end (rounding of the span)
+    with watch.lock:
+        lost: dict[str, int] = {}
+        for _, svc, alive in watch.tokens:
+            if not alive:
+                lost[svc] = lost.get(svc, 0) + 1
+    names = sorted(set(codes) | set(watch.diags))
+    out["services"] = {n: {"state": watch.diags[n].state if n in watch.diags else None, "exit": codes.get(n),
+                           "answered_at_end": n in watch.answered, "tokens_lost": lost.get(n, 0)}
+                       for n in names if n != "router"}
+    return out
+
+
+def observed_failures(obs: dict) -> list[str]:
+    """A run that did not cover what it planned, or whose state stream has gaps, has failed: whatever its
+    processes' exit codes say, nobody saw the plant in between (the supervisor, the recorder, the monitor)."""
+    out = []
+    if obs["gaps"]:
+        g = obs["gaps"][0]
+        out.append(f"the state stream has {len(obs['gaps'])} gap(s), {obs['ticks_missing']} ticks missing "
+                   f"(first from t = {g['from_s']:.3f} s to {g['to_s']:.3f} s): the bus was lost meanwhile")
+    if obs["covered"] < 1.0:
+        last = "no plant state" if obs["last_s"] is None else f"plant states to t = {obs['last_s']:.3f} s"
+        out.append(f"the run covered {obs['covered']:.1%} of its {obs['end_s']:.3f} s ({last})")
+    return out
 
 
 def gains_summary(args: argparse.Namespace, preset, watch: BusWatch) -> dict:
@@ -179,6 +239,7 @@ def format_summary(s: dict) -> str:
         f"  command stale     {s['cmd_stale']['stale_steps']} steps"
         + (f" (first at t = {s['cmd_stale']['first_stale_t_s']:.3f} s)" if s["cmd_stale"]["stale_steps"] else ""),
         f"  rejected messages {s['rejected_messages']}",
+        observed_line(s["observed"]),
         "  messages          " + ", ".join(f"{k} {v}" for k, v in s["messages"].items()),
     ]
     nav = s.get("navigation")
@@ -209,4 +270,15 @@ def format_summary(s: dict) -> str:
                      + (f" and {rec['rrd']}" if rec.get("rrd") else ""))
     for f in s["failures"]:
         lines.append(f"  FAILURE: {f}")
+    if s.get("stopped_by"):
+        e = s["stopped_by"]
+        lines.append(f"  STOPPED BY E-STOP at t = {e['stamp_s']:.3f} s from {e['source']}: {e['reason']}"
+                     + ("" if e["latched_at_end"] else " (reset later)"))
     return "\n".join(lines)
+
+
+def observed_line(obs: dict) -> str:
+    """One line: how much of the planned run the plant's states covered, and the gaps."""
+    gaps = f", {len(obs['gaps'])} gap(s), {obs['ticks_missing']} ticks missing" if obs["gaps"] else ", no gaps"
+    return (f"  observed          {obs['covered']:.1%} of {obs['end_s']:.2f} s ({obs['states']} plant states"
+            f"{gaps})")

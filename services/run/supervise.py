@@ -5,6 +5,10 @@ keeps the states, estimates and references), starts the services in order,
 waits for the plant to finish the scenario (a world run ends when the robot
 has arrived), collects every service's diagnostics and stops everything with
 SIGTERM.
+
+It also keeps what tells an honest run from one that only looks finished: every liveliness token
+appearing and vanishing (wall time), which services answered the final diagnostics query, and whether
+the router it started is the one still running at the end.
 """
 
 from __future__ import annotations
@@ -34,9 +38,11 @@ from schemas import (
     type_for,
 )
 from services.common.limits import REST_SPEED
+from services.common.ticks import TickGrid
 from services.runtime.bus import Node, build_config, wait_alive
 from services.runtime.errors import RunError
 from services.runtime.launch import Stack
+from services.vision.camera import CameraModel
 
 from .stack import Launch
 
@@ -60,7 +66,15 @@ class BusWatch:
     cond: threading.Condition = field(default_factory=threading.Condition)
     goal: tuple[float, float, float] | None = None  # world runs: (x, y, tolerance) in m to detect arrival
     arrived: threading.Event = field(default_factory=threading.Event)
+    tokens: list[tuple[float, str, bool]] = field(default_factory=list)  # (monotonic s, service, alive)
+    answered: set[str] = field(default_factory=set)  # services that answered the final diag query
     _ref_mode: str = "hold"
+
+    def on_alive(self, service: str, alive: bool) -> None:
+        """Keep every liveliness token change (a zenoh callback): a vanished token of a running process is
+        a frozen service or a lost router."""
+        with self.lock:
+            self.tokens.append((time.monotonic(), service, alive))
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         """Count, decode and keep one sample (the subscriber's callback on every key)."""
@@ -128,8 +142,10 @@ def supervise(args: argparse.Namespace, services: list[Launch], watch: BusWatch,
     with Stack(out / "logs", robot=args.robot, endpoint=args.connect) as stack:
         if args.connect is None:
             stack.start_router()
+        router = stack.procs.get("router")
         with Node("run", args.robot, build_config(connect=[stack.endpoint])) as sup:
             sup.session.declare_subscriber(sup.keys.all, watch.on_sample)
+            sup.watch_alive(watch.on_alive)
             for svc in services:
                 if svc.name == plant and args.load_change is not None:
                     threading.Thread(target=report_load, args=(sup, watch, *args.load_change_at), daemon=True).start()
@@ -141,6 +157,8 @@ def supervise(args: argparse.Namespace, services: list[Launch], watch: BusWatch,
             if on_started is not None:
                 on_started(stack, watch)
             code = wait_plant(stack, plant, watch, args.timeout)
+            if args.feedback == "camera" and args.clock == "sim":
+                drain_frames(stack, watch, FRAME_DRAIN_S)
             if code is None:
                 failures.append(f"{plant} did not finish within {args.timeout} s")
             elif code != 0:
@@ -152,12 +170,68 @@ def supervise(args: argparse.Namespace, services: list[Launch], watch: BusWatch,
                 if stack.procs[svc.name].alive():
                     for st in sup.get(f"diag/{svc.name}", ServiceStatus, timeout=2.0):
                         watch.diags[svc.name] = st
+                        watch.answered.add(svc.name)
             watch.wait_diag(plant, timeout=2.0)  # the plant's last word, published as it finished
+            failures += lost_contact(stack, services, watch, router)
         codes = stack.stop_all()
     if "recorder" in stack.procs and codes.get("recorder") not in (0, None):
         failures.append(f"recorder exited with code {codes['recorder']} (lost messages?): "
                         f"{stack.procs['recorder'].tail(3)}")
     return codes, failures
+
+
+FRAME_DRAIN_S = 10.0
+"""Sim, camera feedback: wall bound on waiting, once the plant has finished, for the camera to publish every
+frame of the run and the localiser to answer each one (one render and one locate per frame in flight)."""
+
+
+def run_frames(watch: BusWatch, fps: float = CameraModel.fps) -> int:
+    """The frames the camera takes of the states the supervisor saw: its grid (fps in Hz) over their stamps."""
+    grid = TickGrid.per_second(fps)
+    return sum(grid.offer(t) for t in sorted(watch.states))
+
+
+def drain_frames(stack: Stack, watch: BusWatch, timeout: float) -> bool:
+    """Sim, camera feedback: wait (bounded, wall s) until every frame of the run is on `sense/camera` and each has
+    its outcome (`sense/pose` or `sense/pose_lost`). The estimator fuses a frame 50 ms after it was taken, so no
+    lockstep wait covers the frames of the run's last 50 ms: without this the run ended, and stopped counting,
+    while they were still being rendered or located (a loaded machine lost one: 389 poses for 390 frames)."""
+    want = run_frames(watch)
+
+    def done() -> bool:
+        with watch.lock:
+            frames = watch.counts.get("sense/camera", 0)
+            outcomes = watch.counts.get("sense/pose", 0) + watch.counts.get("sense/pose_lost", 0)
+        return frames >= want and outcomes >= frames
+
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() >= deadline or not all(stack.procs[n].alive() for n in ("camera", "localiser")
+                                                   if n in stack.procs):
+            return done()
+        time.sleep(0.02)  # polling a count, bounded by the deadline
+    return True
+
+
+def lost_contact(stack: Stack, services: list[Launch], watch: BusWatch, router) -> list[str]:
+    """Failures the processes' exit codes do not show: the router this run started died or was replaced (its
+    clients ran on blind meanwhile), and services whose process still runs but that did not answer the final
+    diagnostics query (frozen, or cut off from the router). A dead process is reported as died elsewhere."""
+    out = []
+    with watch.lock:
+        vanished = {svc for _, svc, alive in watch.tokens if not alive}
+    silent = [svc.name for svc in services[:-1] if stack.procs[svc.name].alive() and svc.name not in watch.answered]
+    if router is not None and (stack.procs.get("router") is not router or not router.alive()):
+        restarted = stack.procs.get("router") is not router
+        out.append(f"the router was lost during the run (exit {router.popen.poll()}"
+                   + (", restarted" if restarted else "") + "): every service was cut off from the bus meanwhile"
+                   + (f"; still cut off at the end: {', '.join(silent)}" if silent else ""))
+        return out
+    for name in silent:
+        why = "its liveliness token vanished" if name in vanished else "no liveliness token change seen"
+        out.append(f"{name} did not answer at the end of the run though its process runs "
+                   f"(frozen or cut off from the router; {why})")
+    return out
 
 
 def report_load(sup: Node, watch: BusWatch, t_s: float, kg: float) -> None:

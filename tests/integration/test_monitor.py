@@ -21,7 +21,7 @@ import pytest
 from schemas import EStop, PlantState, SafetyStatus, ServiceStatus
 from services.common.limits import A_SAFE
 from services.monitor.core import REASSERT_PREFIX
-from services.run.cli import run
+from services.run.cli import EXIT_ESTOP, EXIT_FAILED, run
 from services.runtime.bus import Node, build_config, wait_alive
 
 pytestmark = pytest.mark.integration
@@ -102,7 +102,9 @@ def run_with_monitor(run_args, name: str, *argv: str, hook=None, duration: float
 def test_unconstrained_gains_trip_the_monitor_on_the_crossing_sample_and_the_robot_stops(run_args):
     code, s, watch, probe, args = run_with_monitor(
         run_args, "trip", "--scenario", "eq13-step", "--gains", "paper-unconstrained", duration=14.0)
-    assert code == 0, s["failures"]
+    # Completed, but stopped by the monitor's e-stop: not a clean run.
+    assert code == EXIT_ESTOP and not s["failures"], s["failures"]
+    assert s["stopped_by"]["source"] == "monitor" and s["stopped_by"]["latched_at_end"]
     states = ordered(watch)
     first_cross = next(st.stamp_ns for st in states if abs(st.Xdot[2]) > A)
     assert probe.ready_state_ns < first_cross, "the monitor came up after the crossing: test setup too slow"
@@ -172,7 +174,7 @@ def test_killed_controller_latches_the_estop_within_its_deadline(run_args):
 
     code, s, watch, probe, _ = run_with_monitor(
         run_args, "kill", "--scenario", "eq13-step", "--gains", "paper-safe", hook=kill, duration=6.0)
-    assert code == 1 and all("controller died" in f for f in s["failures"]), s["failures"]
+    assert code == EXIT_FAILED and all("controller died" in f for f in s["failures"]), s["failures"]
     assert timing["trip"] is not None, "no e-stop after the controller was killed"
     t_trip, trip = timing["trip"]
     latency = t_trip - timing["kill"]
@@ -220,7 +222,10 @@ def test_cushion_estop_engages_and_resets_and_only_allowed_sources_reset(run_arg
 
     code, s, watch, probe, _ = run_with_monitor(run_args, "hand", "--scenario", "eq13-step", "--gains", "paper-safe",
                                                 hook=by_hand, duration=60.0)
-    assert code == 0, s["failures"]
+    # The hook ends the run early (it stops the twin once the reset is seen): the run did not cover its
+    # 60 s, and that is its only failure; the e-stop it engaged was reset.
+    assert code == EXIT_FAILED and s["failures"] and all("the run covered" in f for f in s["failures"]), s["failures"]
+    assert s["stopped_by"] is not None and not s["stopped_by"]["latched_at_end"]
     e, i, r = out["engage"], out["intruder"], out["reset"]
     assert e.returncode == 0 and e.stdout.count("\n") == 1, (e.stdout, e.stderr)
     assert "engaged by user" in e.stdout and "estop=on" in e.stdout, e.stdout
