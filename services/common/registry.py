@@ -51,6 +51,7 @@ ENTRIES: tuple[Entry, ...] = (
           service="recorder"),
     Entry("report", "services.recorder.report", "paper-style PNG figures and index.md from a run's MCAP file"),
     Entry("replay", "services.recorder.replay", "republish a recorded MCAP file on the bus (and to rerun)"),
+    Entry("recover", "services.recorder.recover", "rewrite a SIGKILLed MCAP recording into a finished file"),
     Entry("monitor", "services.monitor.node", "the safety monitor service: watches |θ̇| ≤ a, latches the e-stop",
           service="monitor", publishes=("safety/status", "safety/estop")),
     Entry("estop", "services.monitor.estop_cli", "engage (or --reset) the latched e-stop"),

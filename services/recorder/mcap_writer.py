@@ -292,3 +292,40 @@ def mcap_counts(path: str | os.PathLike) -> dict[str, int]:
     for m in read_mcap(path):
         counts[m.topic] = counts.get(m.topic, 0) + 1
     return counts
+
+
+def recover_mcap(src: str | os.PathLike, dst: str | os.PathLike) -> dict[str, int]:
+    """Rewrite `src` (finished, or cut off by a SIGKILL) into a finished file `dst` that any MCAP reader opens,
+    `make_reader(f).iter_messages()` included: the same schemas, channels (topic, encoding, metadata),
+    metadata records and messages (times, sequence, bytes), in file order, up to the last complete chunk of a
+    cut-off file, with a summary section and footer. Written to a temporary file beside `dst`, then renamed.
+    Returns {"messages": n, "channels": n, "schemas": n, "metadata": n}."""
+    src, dst = Path(src), Path(dst)
+    tmp = dst.with_name(dst.name + ".part")
+    schemas: dict[int, int] = {}
+    channels: dict[int, int] = {}
+    n = 0
+    with open(tmp, "wb") as out:
+        w = Writer(out, compression=CompressionType.ZSTD)
+        w.start(profile="", library=f"{LIBRARY} (recovered)")
+        meta = read_metadata(src)
+        for name, data in meta.items():
+            w.add_metadata(name, data)
+        with open(src, "rb") as f:
+            it = (make_reader(f) if is_finished(src) else NonSeekingReader(f)).iter_messages(log_time_order=False)
+            while True:
+                try:
+                    schema, channel, msg = next(it)
+                except (StopIteration, *_CUT):  # the cut of a killed file: the messages before it are complete
+                    break
+                if schema is not None and schema.id not in schemas:
+                    schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+                if channel.id not in channels:
+                    channels[channel.id] = w.register_channel(
+                        channel.topic, channel.message_encoding, schemas.get(channel.schema_id, 0),
+                        dict(channel.metadata))
+                w.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+                n += 1
+        w.finish()
+    os.replace(tmp, dst)
+    return {"messages": n, "channels": len(channels), "schemas": len(schemas), "metadata": len(meta)}

@@ -4,7 +4,9 @@
   schema validates its messages (and rejects the garbage we sent on purpose),
   publish_time is the payload's stamp;
 - SIGKILL of the recorder mid-run, 10k messages in, leaves a file that the
-  reader opens and that lacks only the open chunk (< 50 messages);
+  project's reader opens and that lacks only the open chunk (< 50 messages);
+  `cushion recover` rewrites it into a finished file whose messages the stock
+  `mcap` reader yields, the same ones;
 - replay republishes every message of a file, byte for byte, in order per key.
 """
 
@@ -12,6 +14,8 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -207,6 +211,17 @@ def test_sigkill_mid_run_loses_at_most_the_open_chunk(stack, tmp_path):
     for r in rels:  # what was recovered is a gap-free prefix of what was sent, per key
         seqs = [json.loads(m.data)["seq"] for m in got if m.topic == pub.keys[r]]
         assert seqs == list(range(len(seqs)))
+
+    # `cushion recover` makes it a finished file the stock reader opens, with the same messages.
+    fixed = tmp_path / "killed.recovered.mcap"
+    r = subprocess.run([sys.executable, "-m", "services.recorder.recover", str(mcap_path)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert is_finished(fixed)
+    with open(fixed, "rb") as f:
+        stock = [(ch.topic, m.data, m.log_time, m.publish_time)
+                 for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert stock == [(m.topic, m.data, m.log_time, m.publish_time) for m in read_mcap(mcap_path)]
 
 
 def test_replay_republishes_every_message(stack, tmp_path):

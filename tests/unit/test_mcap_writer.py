@@ -208,6 +208,39 @@ def test_sigkill_mid_write_recovers_99_percent(tmp_path):
     assert len(seqs) >= 0.99 * added
 
 
+def test_recover_makes_a_killed_file_one_the_stock_reader_opens(tmp_path):
+    """`cushion recover`: the stock reader fails on a SIGKILLed file; on the recovered one it yields exactly the
+    messages the project's reader recovers (topic, schema, bytes, times, sequence), and the metadata."""
+    from mcap.reader import make_reader
+
+    from services.recorder.mcap_writer import read_metadata, recover_mcap
+
+    path = tmp_path / "killed.mcap"
+    ctx = multiprocessing.get_context("fork")
+    counter = ctx.Value("q", 0, lock=False)
+    child = ctx.Process(target=_writer_child, args=(str(path), 100, counter), daemon=True)
+    child.start()
+    deadline = time.monotonic() + 30.0
+    while counter.value < 5_000 and time.monotonic() < deadline and child.is_alive():
+        time.sleep(0.01)
+    os.kill(child.pid, signal.SIGKILL)
+    child.join(10.0)
+    with open(path, "rb") as f, pytest.raises(Exception):  # noqa: B017 - what the stock reader does with it
+        list(make_reader(f).iter_messages())
+    out = tmp_path / "fixed.mcap"
+    n = recover_mcap(path, out)
+    want = [(m.topic, m.schema_name, m.data, m.log_time, m.publish_time) for m in read_mcap(path)]
+    assert n["messages"] == len(want) >= 4_900
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        got = [(ch.topic, sc.name if sc else "", m.data, m.log_time, m.publish_time)
+               for sc, ch, m in reader.iter_messages(log_time_order=False)]
+        seqs = [m.sequence for _, _, m in reader.iter_messages(log_time_order=False)]
+    assert got == want
+    assert seqs == list(range(len(seqs)))
+    assert read_metadata(out) == read_metadata(path)
+
+
 def test_replay_pacing():
     msgs = [McapMessage("k", "", b"", T0 + dt, 0) for dt in (0, 500_000_000, 400_000_000, 2_000_000_000)]
     assert [d for d, _ in paced(msgs, 1.0)] == [0.0, 0.5, 0.5, 2.0]  # a clock step back never sends earlier
@@ -223,6 +256,9 @@ def test_replay_pacing():
     ("services.recorder.replay", ["JUNK"], "not an MCAP file"),
     ("services.recorder.replay", ["OK", "--rate", "-1"], "--rate"),
     ("services.recorder.report", ["/nonexistent"], "no such run directory"),
+    ("services.recorder.recover", ["/nonexistent.mcap"], "no such MCAP file"),
+    ("services.recorder.recover", ["JUNK"], "not an MCAP file"),
+    ("services.recorder.recover", ["OK", "-o", "OK"], "must not be the input"),
 ])
 def test_clis_refuse_bad_arguments_with_one_line_and_exit_2(module, args, needle, tmp_path):
     (tmp_path / "junk.mcap").write_bytes(b"not mcap")
