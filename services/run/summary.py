@@ -98,6 +98,13 @@ def summarize(args: argparse.Namespace, spec, gains, watch: BusWatch, wall_s: fl
         extra = watch.diags["camera"].extra if "camera" in watch.diags else {}
         summary["camera"] = {k: int(extra[k]) if k in extra else None
                              for k in ("frames", "dropped_frames", "occluded_frames")}
+        if args.clock == "sim":  # every frame of the run, and its outcome (the end of the run waits for them)
+            from .supervise import run_frames
+
+            m = watch.counts
+            summary["camera"]["frames_expected"] = run_frames(watch)
+            summary["camera"]["frames_unanswered"] = (m.get("sense/camera", 0) - m.get("sense/pose", 0)
+                                                      - m.get("sense/pose_lost", 0))
     return summary
 
 
