@@ -38,9 +38,20 @@ class TwinParams:
     encoder_noise: std of the reported wheel rim speeds (m/s, white, per
     wheel; 0 = exact), encoder_seed: its generator's seed (drawn in tick order,
     so a sim run stays repeatable). The gate's own parameters (f_max, cmd_timeout_s,
-    estop_stop_s, hold_after_s: zero force for this long, then hold; brake_c: the hold brake,
-    f = −brake_c · w per wheel) are described in `services.common.gate.GateParams`; `gate()`
-    builds them.
+    estop_stop_s, hold_after_s: with no command to obey, zero force for this long, then hold, 0 = at
+    once; brake_c: the hold brake, f = −brake_c · w per wheel) are described in
+    `services.common.gate.GateParams`; `gate()` builds them.
+
+    The motors (`motor_limit`, taken at every physics step while a wheel is above rim_speed_base):
+    rim_speed_max: each wheel's no-load rim speed at full supply voltage (m/s; math.inf: no motor
+    limit), rim_speed_base: the rim speed up to which the full ±f_max is
+    available (m/s). Above it the back-EMF leaves less: the force a wheel can drive with falls
+    linearly to 0 at rim_speed_max, and beyond rim_speed_max it can only brake, so no command, forged
+    or buggy, drives a wheel much past it. Braking keeps the full f_max. Defaults 2.0 and 3.0 m/s
+    (a ~290 rpm wheel of 0.1 m radius): above every clean run, which the limit never touches
+    (eq. (28) and the paper's hardware keep |θ̇| ≤ 1.8 rad/s and v ≤ 0.6 m/s, so |w| ≤ v + l|θ̇|
+    ≤ 1.41 m/s); what a wheel can reach bounds the twin to |θ̇| ≤ rim_speed_max / l = 6.7 rad/s and
+    v ≤ rim_speed_max / cos 30° = 3.5 m/s.
     """
 
     control_hz: float = float(CONTROL_HZ)
@@ -54,8 +65,10 @@ class TwinParams:
     heartbeat_s: float = 0.5
     encoder_noise: float = 0.005
     encoder_seed: int = 0
-    hold_after_s: float = 0.5
-    brake_c: float = 60.0
+    hold_after_s: float = 0.0
+    brake_c: float = 120.0
+    rim_speed_base: float = 2.0
+    rim_speed_max: float = 3.0
 
     def validate(self) -> None:
         for name in ("control_hz", "physics_hz", "f_max", "cmd_timeout_s", "lockstep_timeout_s", "heartbeat_s"):
@@ -71,6 +84,16 @@ class TwinParams:
             raise ValueError(f"physics_hz ({self.physics_hz}) must be a whole multiple of control_hz "
                              f"({self.control_hz})")
         self.gate().validate()
+        if not (math.isfinite(self.rim_speed_base) and 0 < self.rim_speed_base < self.rim_speed_max):
+            raise ValueError(f"rim speeds must satisfy 0 < rim_speed_base < rim_speed_max (m/s; rim_speed_max may be "
+                             f"inf: no motor limit), got {self.rim_speed_base} and {self.rim_speed_max}")
+        # The fall-off acts like a damper of f_max / (w_max - w_base) per wheel; the physics step must resolve it
+        # on the stiffest axis (the spin, 3 l² / I0) or the motor model itself would oscillate.
+        pl = PlantParams(r0=self.r0, f_max=self.f_max)
+        gap = self.f_max * 3 * pl.l**2 / (pl.I0 * self.physics_hz)
+        if math.isfinite(self.rim_speed_max) and not self.rim_speed_max - self.rim_speed_base > gap:
+            raise ValueError(f"rim_speed_max - rim_speed_base must exceed {gap:.3g} m/s (the force fall-off resolved "
+                             f"at physics_hz), got {self.rim_speed_max - self.rim_speed_base:g}")
         if not (math.isfinite(self.encoder_noise) and 0 <= self.encoder_noise <= 1):
             raise ValueError(f"encoder_noise must be in [0, 1] m/s, got {self.encoder_noise}")
 
@@ -91,12 +114,34 @@ class TwinParams:
                           hold_after_s=self.hold_after_s, brake_c=self.brake_c)
 
 
+def motor_limit(u: np.ndarray, w: np.ndarray, f_max: float, w_base: float,
+                w_max: float) -> tuple[np.ndarray, bool]:
+    """The wheel forces the motors can give (N) for the gate's u (N) at rim speeds w (m/s), and whether any
+    was limited.
+
+    A voltage-limited motor with linear back-EMF: the force along the rim speed is at most
+    f_stall (1 − |w|/w_max), f_stall = f_max · w_max / (w_max − w_base) (so full f_max up to w_base),
+    and at least −f_max (braking is never short of force). Per wheel, in the direction of w:
+    hi = min(f_max, f_stall (1 − w/w_max)), lo = max(−f_max, −f_stall (1 + w/w_max)); beyond w_max
+    hi < 0, a braking force even for u = 0 (the back-EMF exceeds the supply).
+    """
+    if not np.any(np.abs(w) > w_base):
+        return u, False  # the common case: the constant-force region
+    f_stall = f_max * w_max / (w_max - w_base)
+    hi = np.minimum(f_max, f_stall * (1.0 - w / w_max))
+    lo = np.maximum(-f_max, -f_stall * (1.0 + w / w_max))
+    out = np.clip(u, lo, hi)
+    return out, bool(np.any(out != u))
+
+
 @dataclass
 class PlantCore:
     """State X [m, m, rad], Xdot [m/s, m/s, rad/s] of the twin, the gate's inputs, and eq. (1).
 
     cmd: the latest command; estop_since_ns: the e-stop latch (None: not engaged);
     zero_since_ns: the gate's hold timer (start of the current stretch of zero force).
+    saturated_steps: periods the gate clipped or the motors limited (`PlantState.saturated`), of which
+    motor_limited_steps the motors (`motor_limit`); max_rim_speed: the largest |w| seen (m/s).
     """
 
     params: TwinParams
@@ -110,6 +155,8 @@ class PlantCore:
     first_stale_ns: int | None = None
     zero_since_ns: int | None = None
     hold_steps: int = 0
+    motor_limited_steps: int = 0
+    max_rim_speed: float = 0.0
     gate: PlantGate = field(init=False)
     _plant: PlantParams = field(init=False)
     _encoder_rng: np.random.Generator = field(init=False)
@@ -156,8 +203,24 @@ class PlantCore:
         return rep
 
     def step(self) -> GateReport:
-        """Apply force() over one control period with RK4 at physics rate; advance time."""
+        """Apply force(), as the motors can give it, over one control period with RK4 at physics rate; advance
+        time. The report's u_applied is the force applied (N, its mean over the period when the motors
+        limited it) and saturated says the gate clipped it or the motors limited it."""
         rep = self.force()
+        p = self.params
+        h = 1.0 / p.control_hz
+        X, Xdot = integrate(self.X, self.Xdot, rep.u_applied, h, p.substeps, self._plant)
+        if math.isfinite(p.rim_speed_max):
+            # Under rim_speed_base at both ends of the period the motors give the full force: the clean runs
+            # take this path and stay bit for bit what they were without a motor model.
+            w0, w1 = self.rim_speeds(), wheel_speeds(float(X[2]), Xdot, self._plant.l)
+            peak = max(float(np.max(np.abs(w0))), float(np.max(np.abs(w1))))
+            if peak > p.rim_speed_base:
+                X, Xdot, u_mean, limited, peak = self._integrate_motors(rep.u_applied)
+                if limited:
+                    self.motor_limited_steps += 1
+                    rep = rep._replace(u_applied=u_mean, saturated=True)
+            self.max_rim_speed = max(self.max_rim_speed, peak)
         if rep.saturated:
             self.saturated_steps += 1
         self.hold_steps += rep.holding
@@ -165,7 +228,23 @@ class PlantCore:
             self.stale_steps += 1
             if self.first_stale_ns is None:
                 self.first_stale_ns = self.t_ns
-        self.X, self.Xdot = integrate(self.X, self.Xdot, rep.u_applied, 1.0 / self.params.control_hz,
-                                      self.params.substeps, self._plant)
-        self.t_ns += self.params.dt_ns
+        self.X, self.Xdot = X, Xdot
+        self.t_ns += p.dt_ns
         return rep
+
+    def _integrate_motors(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, float]:
+        """One control period with the motor limit taken at every physics step (the back-EMF changes within
+        a period: at f_max a spinning robot gains ~1.8 m/s of rim speed in 5 ms): (X, Ẋ, mean force N,
+        limited, largest |w| m/s)."""
+        p, pl = self.params, self._plant
+        X, Xdot, total, limited, peak = self.X, self.Xdot, np.zeros(3), False, 0.0
+        h = 1.0 / p.physics_hz
+        for _ in range(p.substeps):
+            w = wheel_speeds(float(X[2]), Xdot, pl.l)
+            peak = max(peak, float(np.max(np.abs(w))))
+            f, lim = motor_limit(u, w, p.f_max, p.rim_speed_base, p.rim_speed_max)
+            limited |= lim
+            total += f
+            X, Xdot = integrate(X, Xdot, f, h, 1, pl)
+        peak = max(peak, float(np.max(np.abs(wheel_speeds(float(X[2]), Xdot, pl.l)))))
+        return X, Xdot, total / p.substeps, limited, peak

@@ -12,9 +12,10 @@ B(θ)ᵀ Ẋ, a bridge's encoders); it knows nothing else about the plant. The r
   after the e-stop; after that, zero force whatever arrives. Of a controlled-stop command only
   the wheels that brake (f·w < 0) are obeyed; a wheel whose command would feed the robot energy
   (a wheel at rest included) gets the hold brake instead, so the stop can only take energy out;
-- zero force, then hold: once the gate has given zero force (stale command, or an e-stop past
-  its window) for `hold_after_s`, it holds: every wheel brakes against its own rim speed,
-  f = −brake_c · w, clipped to ±f_max (see `GateParams`);
+- hold: once the gate has no command to obey (stale command, or an e-stop past its window), it
+  gives zero force for `hold_after_s` (default 0: none) and then holds: every wheel brakes
+  against its own rim speed, f = −brake_c · w, clipped to ±f_max (see `GateParams`), so a lost
+  controller stops the robot within the stopping-distance budget instead of letting it coast;
 - saturation: every wheel force is clipped to ±f_max on its own, and that is reported.
 
 The gate keeps no state of its own: the hold timer (`zero_since_ns`) and the e-stop latch
@@ -45,20 +46,25 @@ class GateParams:
 
     f_max: per-wheel force limit (N); cmd_timeout_s: watchdog deadline on the command (s, run
     clock); estop_stop_s: how long after an e-stop controlled-stop commands are still obeyed (s);
-    hold_after_s: once the gate has given zero force for this long (s, run clock; 0 = never), it
-    holds; brake_c: the hold brake's damping (N·s/m), f = −brake_c · w per wheel, clipped to
-    f_max, as shorted motor windings do. Every wheel then only absorbs energy, and since
-    B(θ)B(θ)ᵀ = diag(3/2, 3/2, 3l²) the unclipped brake decays ẋ, ẏ and θ̇ each exponentially
-    (τ = (M+m)/(1.5·brake_c), (I0+m r0²)/(3 l² brake_c)): |θ̇| never grows while the plant holds,
-    and a frictionless plant does not coast for ever. reset_sources: the EStop sources whose
-    reset is obeyed.
+    hold_after_s: with no command to obey, zero force for this long, then hold (s, run clock;
+    0 = hold at once, math.inf = never: the frictionless plant coasts); brake_c: the hold brake's
+    damping (N·s/m), f = −brake_c · w per wheel, clipped to f_max, as shorted motor windings do.
+    Every wheel then only absorbs energy, and since B(θ)B(θ)ᵀ = diag(3/2, 3/2, 3l²) the
+    unclipped brake decays ẋ, ẏ and θ̇ each exponentially (τ = (M+m)/(1.5·brake_c),
+    (I0+m r0²)/(3 l² brake_c)): |θ̇| never grows while the plant holds, and a frictionless plant
+    does not coast for ever. The defaults set the stopping-distance budget (README, Safety): at
+    0.5 m/s and loads 0–75 kg, τ = 0.08–0.50 s, so 50 ms of watchdog at the last command plus the
+    brake's 0.5 m/s · τ stop within 0.30 m; the deceleration, at most 1.5·brake_c·w/(M+m) =
+    6 m/s² empty and 1.2 m/s² at 60 kg, is the brake's only cost. brake_c stays below the rate at
+    which the 5 ms zero-order hold on the brake would overshoot θ̇ (dt/τ_θ < 1 for I0 + m r0² ≥
+    0.67 kg·m²: brake_c < 220 N·s/m). reset_sources: the EStop sources whose reset is obeyed.
     """
 
     f_max: float = DEFAULT_F_MAX
     cmd_timeout_s: float = 0.05
     estop_stop_s: float = 3.0
-    hold_after_s: float = 0.5
-    brake_c: float = 60.0
+    hold_after_s: float = 0.0
+    brake_c: float = 120.0
     reset_sources: tuple[str, ...] = RESET_SOURCES
 
     def validate(self) -> GateParams:
@@ -69,8 +75,9 @@ class GateParams:
             raise ValueError(f"cmd_timeout_s must be a positive number, got {self.cmd_timeout_s}")
         if self.estop_stop_s < 0:
             raise ValueError(f"estop_stop_s must be >= 0, got {self.estop_stop_s}")
-        if not (math.isfinite(self.hold_after_s) and 0 <= self.hold_after_s <= 3600):
-            raise ValueError(f"hold_after_s must be in [0, 3600] s (0 = never hold), got {self.hold_after_s}")
+        if not (self.hold_after_s >= 0 and (self.hold_after_s <= 3600 or self.hold_after_s == math.inf)):
+            raise ValueError(f"hold_after_s must be in [0, 3600] s (0 = hold at once) or inf (never hold), "
+                             f"got {self.hold_after_s}")
         if not (math.isfinite(self.brake_c) and self.brake_c > 0):
             raise ValueError(f"brake_c must be a positive number (N·s/m), got {self.brake_c}")
         if not all(isinstance(s, str) and s for s in self.reset_sources):
@@ -169,9 +176,9 @@ class PlantGate:
 
     def _zero_or_hold(self, t_ns: int, w: RimSpeeds, stale: bool, estop: bool,
                       zero_since_ns: int | None) -> GateReport:
-        """No command to obey: zero force, and after hold_after_s the hold brake."""
+        """No command to obey: zero force, and after hold_after_s (at once by default) the hold brake."""
         since = t_ns if zero_since_ns is None else zero_since_ns
-        if self._hold_ns > 0 and t_ns - since >= self._hold_ns:
+        if t_ns - since >= self._hold_ns:  # inf: never
             u, sat, _ = self._brake(w)
             return GateReport(u, sat, stale, estop, True, since)
         return GateReport(np.zeros(3), False, stale, estop, False, since)

@@ -87,11 +87,16 @@ class SimAdapter:
 
 ADAPTERS = {"twin": TwinAdapter, "sim": SimAdapter}
 
+#: The contract cases below are written for a gate that gives zero force for 0.5 s before it holds,
+#: with a 60 N·s/m brake, so that each rule is seen on its own; the defaults (hold at once, a harder
+#: brake: the stopping-distance budget) are tested by name at the end.
+CASE_GATE = {"hold_after_s": 0.5, "brake_c": 60.0}
+
 
 @pytest.fixture(params=sorted(ADAPTERS))
 def make(request):
     def build(Xdot0=XDOT0, **gate):
-        return ADAPTERS[request.param](GateParams(**gate), np.asarray(Xdot0, dtype=float))
+        return ADAPTERS[request.param](GateParams(**(CASE_GATE | gate)), np.asarray(Xdot0, dtype=float))
     return build
 
 
@@ -149,8 +154,8 @@ def test_stale_command_gives_zero_force_then_holds(make):
     np.testing.assert_array_equal(rep.u_applied, [1.0, 2.0, 3.0])
 
 
-def test_hold_after_zero_never_holds(make):
-    p = make(hold_after_s=0.0)
+def test_hold_after_inf_never_holds(make):
+    p = make(hold_after_s=math.inf)
     reps = [p.step() for _ in range(400)]
     assert all(r.cmd_stale and not r.holding and not r.u_applied.any() for r in reps)
     np.testing.assert_allclose(p.Xdot, XDOT0, atol=1e-12)  # the frictionless plant coasts
@@ -275,7 +280,7 @@ def test_unlimited_force_is_allowed_for_the_batch_simulator():
 
 
 def test_rim_speeds_are_read_only_when_the_gate_brakes():
-    gate = PlantGate()
+    gate = PlantGate(GateParams(**CASE_GATE))
 
     def w():
         raise AssertionError("rim speeds read on the fresh-command path")
@@ -306,3 +311,24 @@ def test_the_simulators_ask_the_gate_every_tick(module, monkeypatch):
         free = Scenario("free", (12.0, 10.0), (3.0, 3.0, 0.0), (8.0, 6.0), (), time_limit=0.05)
         r = mod.simulate_world(free, "fuzzy")
     assert calls == [round(t * 1e9) for t in r.t]
+
+
+def test_by_default_the_gate_holds_at_once_when_the_command_goes_stale(make):
+    """No coasting after a lost controller: the first tick past the watchdog already brakes."""
+    p = make(Xdot0=[0.5, 0.0, 0.0], **{k: getattr(GateParams(), k) for k in CASE_GATE})
+    p.command([0.0, 0.0, 0.0])
+    reps = []
+    for _ in range(12):
+        w = p.rim_speeds()
+        reps.append((p.step(), w))
+    fresh = [r for r, _ in reps if not r.cmd_stale]
+    assert len(fresh) == 11 and all(not r.holding for r in fresh)
+    r, w = reps[11]
+    assert r.cmd_stale and r.holding
+    np.testing.assert_allclose(r.u_applied, -GateParams().brake_c * w, rtol=0, atol=1e-12)
+
+
+def test_hold_after_s_accepts_inf_and_refuses_nan():
+    assert GateParams(hold_after_s=math.inf).validate().hold_after_s == math.inf
+    with pytest.raises(ValueError, match="hold_after_s"):
+        GateParams(hold_after_s=math.nan).validate()
