@@ -18,12 +18,13 @@ from .messages import (
     SafetyStatus,
     ServiceStatus,
     StateEstimate,
+    Verdict,
     WheelForces,
 )
 
 __all__ = [
     "CameraFrame", "DEFAULT_ROBOT", "EStop", "Gains", "Goal", "Keys", "LATCHED", "Load",
     "MESSAGE_TYPES", "Message", "PlantState", "Pose2D", "PoseLost", "Ranges", "Reference", "SafetyStatus",
-    "SchemaError", "ServiceStatus", "StateEstimate", "TOPICS", "WheelForces", "decode", "encode", "key_for",
+    "SchemaError", "ServiceStatus", "StateEstimate", "TOPICS", "Verdict", "WheelForces", "decode", "encode", "key_for",
     "relative", "type_for", "validate",
 ]

@@ -273,6 +273,18 @@ class EStop(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     source: Name = "user"
 
 
+class Verdict(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The enforcing monitor's verdict on one plant state (`safety/verdict`, one per `state/plant`).
+
+    stamp_ns is the judged state's stamp; engaged: the monitor's e-stop is latched once that state
+    (and everything before it) has been judged. On the sim clock the twin waits for it before the
+    next tick, so a latch acts at the next tick. It can only engage the plant's e-stop, never reset it.
+    """
+
+    engaged: bool
+    source: Name = "monitor"
+
+
 class ServiceStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Diagnostics of one service (`diag/<service>`, latched, and on change).
 
@@ -307,6 +319,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         PoseLost,
         SafetyStatus,
         EStop,
+        Verdict,
         ServiceStatus,
     )
 }
@@ -328,6 +341,7 @@ __all__ = [
     "ServiceStatus",
     "StateEstimate",
     "U64_MAX",
+    "Verdict",
     "WheelForces",
     "msgspec",
 ]

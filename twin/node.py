@@ -9,6 +9,13 @@ nothing upstream knows which one it drives. Clocks (DESIGN §4):
   lost (the watchdog zeroes the force once the last command is older than
   its deadline) and the twin stops waiting until commands come back. The
   loss of the commander's liveliness token ends the wait at once.
+  With `--verdicts-from monitor` (an enforcing monitor in the stack) the tick
+  also waits, bounded (`verdict_timeout_s`), for the monitor's verdict on the
+  state it just published (`safety/verdict`, it travels while the controller
+  computes), and an engaged e-stop in it is applied before integrating: a
+  latch acts at the next tick, and e-stop runs are repeatable. A lost monitor
+  (token gone, or a wait that ran out) is logged once and no longer waited for,
+  so it cannot stall the run; its next verdict resumes the wait.
 - wall: ticks on real time; the latest command is used, subject to the
   same watchdog.
 """
@@ -20,7 +27,7 @@ import time
 
 import numpy as np
 
-from schemas import EStop, PlantState, WheelForces
+from schemas import EStop, PlantState, Verdict, WheelForces
 from services.runtime.lockstep import LockstepWait
 
 from .catalog import UnknownScenario, resolve
@@ -31,7 +38,7 @@ SERVICE = "twin"
 
 class TwinNode:
     def __init__(self, node, core: PlantCore, clock: str, t_end_ns: int, commander: str = "controller", world=None,
-                 load_at: tuple[int, float] | None = None):
+                 load_at: tuple[int, float] | None = None, judge: str | None = None):
         self.node, self.core, self.clock, self.t_end_ns = node, core, clock, t_end_ns
         self.load_at = load_at
         self.world = world
@@ -45,6 +52,17 @@ class TwinNode:
                                      source="command source", resumed="commands", heartbeat_s=p.heartbeat_s,
                                      alive=lambda: self.commander_alive or self.core.cmd is None,
                                      not_alive="commander not alive")
+        self.judge = judge if clock == "sim" else None  # whose per-state verdict each tick waits for
+        self.verdicts: dict[int, Verdict] = {}
+        self.verdicts_seen, self.judge_alive, self.verdict_estops = 0, False, 0
+        self.verdict_wait = None
+        if self.judge is not None:  # the judge's loss ends a wait at once (not before its first verdict)
+            self.verdict_wait = LockstepWait(node, self.cond, p.verdict_timeout_s, sample="verdict on state",
+                                             source=f"{self.judge} verdicts", resumed="verdicts",
+                                             alive=lambda: self.judge_alive or self.verdicts_seen == 0,
+                                             not_alive=f"{self.judge} not alive", progress=lambda: self.verdicts_seen)
+            node.subscribe("safety/verdict", self.on_verdict)
+            node.watch_alive(self._on_judge_alive)
         self.pub = node.publisher("state/plant")
         node.subscribe("cmd/wheels", self.on_cmd)
         node.subscribe("safety/estop", self.on_estop)
@@ -60,6 +78,25 @@ class TwinNode:
                 if len(self.cmds) > 64:  # late or duplicate commands must not pile up
                     for k in sorted(self.cmds)[:-32]:
                         del self.cmds[k]
+            self.cond.notify_all()
+
+    def on_verdict(self, msg: Verdict) -> None:
+        if msg.source != self.judge:
+            self.node.reject("safety/verdict", f"verdict from {msg.source!r}, not the judge {self.judge!r}")
+            return
+        with self.cond:
+            self.verdicts[msg.stamp_ns] = msg
+            self.verdicts_seen += 1
+            if len(self.verdicts) > 64:  # verdicts on states no tick waits for any more must not pile up
+                for k in sorted(self.verdicts)[:-32]:
+                    del self.verdicts[k]
+            self.cond.notify_all()
+
+    def _on_judge_alive(self, service: str, alive: bool) -> None:
+        if service != self.judge:
+            return
+        with self.cond:
+            self.judge_alive = alive
             self.cond.notify_all()
 
     def on_estop(self, msg: EStop) -> None:
@@ -105,6 +142,25 @@ class TwinNode:
                 return self.cmds.pop(t)
             return None
 
+    def wait_verdict(self, stop: threading.Event) -> None:
+        """Sim clock with a judge: its verdict on the state stamped now (bounded, unless the judge is lost); an
+        engaged e-stop in it latches the plant's e-stop before this tick is integrated."""
+        if self.verdict_wait is None:
+            return
+        c = self.core
+        t = c.t_ns
+        with self.cond:
+            if not self.verdict_wait.wait(lambda: t in self.verdicts, t, stop=stop):
+                return
+            v = self.verdicts.pop(t)
+            engage = v.engaged and c.estop_since_ns is None
+            if engage:
+                c.set_estop(True, v.source)  # engaging is obeyed from anyone; a verdict never resets
+                self.verdict_estops += 1
+        if engage:
+            self.node.event(f"e-stop engaged by {v.source}'s verdict on the state t={t / 1e9:.3f} s, "
+                            "applied from this tick")
+
     def run(self, stop: threading.Event) -> None:
         c = self.core
         period = 1.0 / c.params.control_hz
@@ -119,6 +175,7 @@ class TwinNode:
                 break
             if self.clock == "sim":
                 msg = self.wait_command(stop)
+                self.wait_verdict(stop)
             else:
                 with self.cond:
                     msg, self.latest = self.latest, None
@@ -137,7 +194,10 @@ class TwinNode:
             first_stale = -1.0 if c.first_stale_ns is None else (c.first_stale_ns - t_start) / 1e9
             self.node.extra.update(saturated_steps=c.saturated_steps, stale_steps=c.stale_steps,
                                    hold_steps=c.hold_steps, lockstep_timeouts=self.commands.timeouts,
-                                   first_stale_t_s=first_stale)
+                                   first_stale_t_s=first_stale, motor_limited_steps=c.motor_limited_steps,
+                                   max_rim_speed=c.max_rim_speed)
+            if self.verdict_wait is not None:
+                self.node.extra.update(verdict_timeouts=self.verdict_wait.timeouts, verdict_estops=self.verdict_estops)
             if self.clock == "wall":
                 t0_wall += period
                 time.sleep(max(0.0, t0_wall - time.monotonic()))
@@ -155,6 +215,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--duration", type=float, help="run length (s, run clock); default: the scenario's")
     p.add_argument("--wait-for", default="controller", help="comma-separated services that must be alive first")
     p.add_argument("--commander", default="controller", help="service whose commands the twin waits for (sim)")
+    p.add_argument("--verdicts-from", metavar="SERVICE", help="sim: also wait (bounded) for this enforcing monitor's "
+                   "verdict on each state and obey an engaged e-stop from the next tick")
     p.add_argument("--start-timeout", type=float, default=60.0, help="bound on waiting for --wait-for (s)")
     p.add_argument("--load-at", metavar="T:KG", help="the true load becomes KG at run time T (s)")
     args = p.parse_args(argv)
@@ -182,7 +244,8 @@ def main(argv: list[str]) -> int:
     core = PlantCore(params, np.asarray(X0), np.asarray(Xdot0))
     with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
         world = scenario.source.world() if scenario.kind == "world" else None
-        twin = TwinNode(node, core, args.clock, round(duration * 1e9), args.commander, world, load_at)
+        twin = TwinNode(node, core, args.clock, round(duration * 1e9), args.commander, world, load_at,
+                        args.verdicts_from)
         for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
             twin.on_estop(e)
         node.ready()

@@ -35,6 +35,9 @@ class TwinParams:
     upstream is reported by the service that sees it, not mistaken for a lost
     controller; heartbeat_s: while waiting, the twin publishes its diagnostics
     this often (s, wall), so a monitor can tell a waiting plant from a dead one;
+    verdict_timeout_s: sim clock with an enforcing monitor (`--verdicts-from`), wall-time bound on
+    each wait for the monitor's verdict on the state just published (s); the verdict travels while
+    the controller computes, so this only bounds a stalled monitor (then no longer waited for);
     encoder_noise: std of the reported wheel rim speeds (m/s, white, per
     wheel; 0 = exact), encoder_seed: its generator's seed (drawn in tick order,
     so a sim run stays repeatable). The gate's own parameters (f_max, cmd_timeout_s,
@@ -63,6 +66,7 @@ class TwinParams:
     estop_stop_s: float = 3.0
     lockstep_timeout_s: float = default_timeout("twin")  # its nesting: services.common.timeouts.NESTING
     heartbeat_s: float = 0.5
+    verdict_timeout_s: float = 1.0
     encoder_noise: float = 0.005
     encoder_seed: int = 0
     hold_after_s: float = 0.0
@@ -71,7 +75,8 @@ class TwinParams:
     rim_speed_max: float = 3.0
 
     def validate(self) -> None:
-        for name in ("control_hz", "physics_hz", "f_max", "cmd_timeout_s", "lockstep_timeout_s", "heartbeat_s"):
+        for name in ("control_hz", "physics_hz", "f_max", "cmd_timeout_s", "lockstep_timeout_s", "heartbeat_s",
+                     "verdict_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v}")

@@ -52,7 +52,7 @@ ENTRIES: tuple[Entry, ...] = (
     Entry("report", "services.recorder.report", "paper-style PNG figures and index.md from a run's MCAP file"),
     Entry("replay", "services.recorder.replay", "republish a recorded MCAP file on the bus (and to rerun)"),
     Entry("monitor", "services.monitor.node", "the safety monitor service: watches |θ̇| ≤ a, latches the e-stop",
-          service="monitor", publishes=("safety/status", "safety/estop")),
+          service="monitor", publishes=("safety/status", "safety/estop", "safety/verdict")),
     Entry("estop", "services.monitor.estop_cli", "engage (or --reset) the latched e-stop"),
     Entry("camera", "twin.camera_node", "the twin's synthetic roof camera (sense/camera, 30 Hz)",
           service="camera", publishes=("sense/camera",)),

@@ -35,13 +35,14 @@ CASES = [
         'controller --gains lmi --clock sim',
         'reference --scenario eq28 --clock sim',
         'twin --scenario eq28 --clock sim --load-kg 60.0 --wait-for '
-        'recorder,monitor,gains,controller,reference',
+        'recorder,monitor,gains,controller,reference --verdicts-from monitor',
     ]),
     ('--gains paper-safe --no-record', [
         'monitor --mode enforce --clock sim --critical twin,controller --feedback state',
         'controller --gains paper-safe --clock sim',
         'reference --scenario eq28 --clock sim',
-        'twin --scenario eq28 --clock sim --load-kg 60.0 --wait-for monitor,controller,reference',
+        'twin --scenario eq28 --clock sim --load-kg 60.0 --wait-for monitor,controller,reference '
+        '--verdicts-from monitor',
     ]),
     ('--view --duration 5 --monitor observe', [
         'recorder --mcap OUT/run.mcap --rrd OUT/run.rrd --scenario eq28 --recording-id NAME --meta '
@@ -61,13 +62,14 @@ CASES = [
         'controller --gains lmi --clock wall',
         'reference --scenario eq28 --clock wall',
         'twin --scenario eq28 --clock wall --load-kg 0.0 --wait-for '
-        'recorder,monitor,gains,controller,reference --load-at 20:15',
+        'recorder,monitor,gains,controller,reference --verdicts-from monitor --load-at 20:15',
     ]),
     ('--scenario eq13-step --gains paper-unconstrained --no-record', [
         'monitor --mode enforce --clock sim --critical twin,controller --feedback state',
         'controller --gains paper-unconstrained --clock sim',
         'reference --scenario eq13-step --clock sim',
-        'twin --scenario eq13-step --clock sim --load-kg 60.0 --wait-for monitor,controller,reference',
+        'twin --scenario eq13-step --clock sim --load-kg 60.0 --wait-for monitor,controller,reference '
+        '--verdicts-from monitor',
     ]),
     ('--scenario paper-sim', [
         'recorder --mcap OUT/run.mcap --rrd OUT/run.rrd --scenario paper-sim --recording-id NAME --meta '
@@ -79,7 +81,7 @@ CASES = [
         'ultrasonics --scenario paper-sim --clock sim',
         'planner --scenario paper-sim --clock sim --planner fuzzy --gains-wait 60',
         'twin --scenario paper-sim --clock sim --load-kg 60.0 --wait-for '
-        'recorder,monitor,gains,controller,ultrasonics,planner',
+        'recorder,monitor,gains,controller,ultrasonics,planner --verdicts-from monitor',
     ]),
     ('--scenario paper-sim --gains paper-safe --planner apf --no-record --view', [
         'monitor --mode enforce --clock sim --critical twin,controller,planner,ultrasonics --feedback '
@@ -88,7 +90,7 @@ CASES = [
         'ultrasonics --scenario paper-sim --clock sim',
         'planner --scenario paper-sim --clock sim --planner apf',
         'twin --scenario paper-sim --clock sim --load-kg 60.0 --wait-for '
-        'monitor,controller,ultrasonics,planner',
+        'monitor,controller,ultrasonics,planner --verdicts-from monitor',
     ]),
     ('--scenario corridor --load-change 10:30 --duration 30', [
         'recorder --mcap OUT/run.mcap --rrd OUT/run.rrd --scenario corridor --recording-id NAME --meta '
@@ -100,7 +102,7 @@ CASES = [
         'ultrasonics --scenario corridor --clock sim',
         'planner --scenario corridor --clock sim --planner fuzzy --gains-wait 60',
         'twin --scenario corridor --clock sim --load-kg 60.0 --wait-for '
-        'recorder,monitor,gains,controller,ultrasonics,planner --duration 30.0 --load-at 10:30',
+        'recorder,monitor,gains,controller,ultrasonics,planner --verdicts-from monitor --duration 30.0 --load-at 10:30',
     ]),
     ('--scenario eq28-room --feedback camera', [
         'recorder --mcap OUT/run.mcap --rrd OUT/run.rrd --scenario eq28-room --recording-id NAME --meta '
@@ -113,7 +115,7 @@ CASES = [
         'localiser --clock sim --calibration CAL',
         'estimator --clock sim --no-estimate-load',
         'twin --scenario eq28-room --clock sim --load-kg 60.0 --wait-for '
-        'recorder,monitor,gains,controller,reference,camera,localiser,estimator',
+        'recorder,monitor,gains,controller,reference,camera,localiser,estimator --verdicts-from monitor',
     ]),
     ('--scenario eq28-room --feedback camera --gains paper-safe --no-odometry --occlude 3:1.5', [
         'recorder --mcap OUT/run.mcap --rrd OUT/run.rrd --scenario eq28-room --recording-id NAME --meta '
@@ -125,7 +127,7 @@ CASES = [
         'localiser --clock sim --calibration CAL',
         'estimator --clock sim --no-odometry --estimate-load',
         'twin --scenario eq28-room --clock sim --load-kg 60.0 --wait-for '
-        'recorder,monitor,controller,reference,camera,localiser,estimator',
+        'recorder,monitor,controller,reference,camera,localiser,estimator --verdicts-from monitor',
     ]),
     ('--scenario eq28-room --feedback camera --estimate-load --duration 5 --no-record', [
         'monitor --mode enforce --clock sim --critical twin,controller,estimator --feedback camera',
@@ -136,7 +138,7 @@ CASES = [
         'localiser --clock sim --calibration CAL',
         'estimator --clock sim --estimate-load',
         'twin --scenario eq28-room --clock sim --load-kg 60.0 --wait-for '
-        'monitor,gains,controller,reference,camera,localiser,estimator --duration 5.0',
+        'monitor,gains,controller,reference,camera,localiser,estimator --verdicts-from monitor --duration 5.0',
     ]),
     ("--scenario eq28-room --feedback camera --no-odometry --no-estimate-load --calibration ''", [
         'recorder --mcap OUT/run.mcap --rrd OUT/run.rrd --scenario eq28-room --recording-id NAME --meta '
@@ -149,7 +151,7 @@ CASES = [
         'localiser --clock sim',
         'estimator --clock sim --no-odometry --no-estimate-load',
         'twin --scenario eq28-room --clock sim --load-kg 60.0 --wait-for '
-        'recorder,monitor,gains,controller,reference,camera,localiser,estimator',
+        'recorder,monitor,gains,controller,reference,camera,localiser,estimator --verdicts-from monitor',
     ]),
     ('--scenario clutter --feedback camera --gains paper-safe --view', [
         'recorder --mcap OUT/run.mcap --rrd OUT/run.rrd --scenario clutter --recording-id NAME --meta '
@@ -163,7 +165,7 @@ CASES = [
         'localiser --clock sim --calibration CAL',
         'estimator --clock sim --no-estimate-load',
         'twin --scenario clutter --clock sim --load-kg 60.0 --wait-for '
-        'recorder,monitor,controller,ultrasonics,planner,camera,localiser,estimator',
+        'recorder,monitor,controller,ultrasonics,planner,camera,localiser,estimator --verdicts-from monitor',
     ]),
     ('--scenario eq28-room --feedback camera --camera-fit --occlude 2:1', [
         'recorder --mcap OUT/run.mcap --rrd OUT/run.rrd --scenario eq28-room --recording-id NAME --meta '
@@ -177,7 +179,7 @@ CASES = [
         'localiser --clock sim --marker-size 0.2 --calibration OUT/camera.toml',
         'estimator --clock sim --no-estimate-load',
         'twin --scenario eq28-room --clock sim --load-kg 60.0 --wait-for '
-        'recorder,monitor,gains,controller,reference,camera,localiser,estimator',
+        'recorder,monitor,gains,controller,reference,camera,localiser,estimator --verdicts-from monitor',
     ]),
     ('--scenario eq13-step --feedback camera --camera-fit', [
         'recorder --mcap OUT/run.mcap --rrd OUT/run.rrd --scenario eq13-step --recording-id NAME --meta '
@@ -190,7 +192,7 @@ CASES = [
         'localiser --clock sim --marker-size 0.2 --calibration OUT/camera.toml',
         'estimator --clock sim --no-estimate-load',
         'twin --scenario eq13-step --clock sim --load-kg 60.0 --wait-for '
-        'recorder,monitor,gains,controller,reference,camera,localiser,estimator',
+        'recorder,monitor,gains,controller,reference,camera,localiser,estimator --verdicts-from monitor',
     ]),
     ('--scenario paper-sim --feedback camera --camera-fit --no-record', [
         'monitor --mode enforce --clock sim --critical twin,controller,planner,ultrasonics,estimator '
@@ -204,7 +206,7 @@ CASES = [
         'localiser --clock sim --marker-size 0.335 --calibration OUT/camera.toml',
         'estimator --clock sim --no-estimate-load',
         'twin --scenario paper-sim --clock sim --load-kg 60.0 --wait-for '
-        'monitor,gains,controller,ultrasonics,planner,camera,localiser,estimator',
+        'monitor,gains,controller,ultrasonics,planner,camera,localiser,estimator --verdicts-from monitor',
     ]),
 ]
 
