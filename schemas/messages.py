@@ -276,9 +276,10 @@ class EStop(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
 class Verdict(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """The enforcing monitor's verdict on one plant state (`safety/verdict`, one per `state/plant`).
 
-    stamp_ns is the judged state's stamp; engaged: the monitor's e-stop is latched once that state
-    (and everything before it) has been judged. On the sim clock the twin waits for it before the
-    next tick, so a latch acts at the next tick. It can only engage the plant's e-stop, never reset it.
+    stamp_ns is the judged state's stamp; engaged: the monitor latched its e-stop since its previous
+    verdict (judging this state, or any input before it). On the sim clock the twin waits for it
+    before the next tick, so a latch acts at the next tick. It can only engage the plant's e-stop,
+    never reset it; the e-stop itself still travels on `safety/estop`.
     """
 
     engaged: bool

@@ -14,10 +14,11 @@ Subscriptions and the liveliness watcher are declared, and the latched
 e-stop (if anyone serves one) is fetched, before the node's own liveliness
 token: once `alive/monitor` shows, the monitor sees everything.
 
-In enforce mode the monitor answers every plant state with a `safety/verdict` (stamped as the
-state, after judging it: is the e-stop latched?); on the sim clock the twin waits for it before
-its next tick, so a latch acts at the next tick. The e-stop is latched with `Node.latch` (reliable BLOCK
-publisher plus a queryable, so a late joiner gets it); the monitor also
+In enforce mode the monitor answers every plant state with a `safety/verdict`
+(stamped as the state, after judging it: has the e-stop latched since the
+previous verdict?); on the sim clock the twin waits for it before its next
+tick, so a latch acts at the next tick. The e-stop is latched with
+`Node.latch` (reliable BLOCK publisher plus a queryable, so a late joiner gets it); the monitor also
 re-latches an e-stop engaged by someone else (`cushion estop`), whose own
 process is gone a moment later. The diagnostics count rejected messages
 (undecodable ones, and resets from sources that may not reset) and carry
@@ -56,6 +57,7 @@ class MonitorNode:
         self.status_pub = node.publisher("safety/status")
         # Enforcing: one verdict per plant state, after judging it, so a sim-clock twin obeys a latch at its next tick.
         self.verdict_pub = node.publisher("safety/verdict") if params.mode == "enforce" else None
+        self._verdict_latches = 0  # latches already told in a verdict
         for rel in WATCHED:
             node.subscribe(rel, partial(self._on_msg, rel))
         for svc in params.watched_services:
@@ -93,7 +95,11 @@ class MonitorNode:
         if out.status is not None:
             self.status_pub.put(out.status)
         if self.verdict_pub is not None and isinstance(ev, core.Sample) and ev.rel == "state/plant":
-            self.verdict_pub.put(Verdict(stamp_ns=ev.msg.stamp_ns, engaged=self.state.latched, source=self.params.name))
+            # Only a latch not yet told: a verdict on a state judged before a reset, arriving after it, must not
+            # engage the plant again (the reset itself travels on safety/estop).
+            new = self.state.latched and self.state.latches > self._verdict_latches
+            self._verdict_latches = self.state.latches
+            self.verdict_pub.put(Verdict(stamp_ns=ev.msg.stamp_ns, engaged=new, source=self.params.name))
         done = time.monotonic()
         if isinstance(ev, core.Sample):
             self.lag_max_s = max(self.lag_max_s, done - ev.wall_s)
