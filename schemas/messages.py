@@ -331,6 +331,19 @@ class EStop(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     source: Name = "user"
 
 
+class Verdict(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The enforcing monitor's verdict on one plant state (`safety/verdict`, one per `state/plant`).
+
+    stamp_ns is the judged state's stamp; engaged: the monitor latched its e-stop since its previous
+    verdict (judging this state, or any input before it). On the sim clock the twin waits for it
+    before the next tick, so a latch acts at the next tick. It can only engage the plant's e-stop,
+    never reset it; the e-stop itself still travels on `safety/estop`.
+    """
+
+    engaged: bool
+    source: Name = "monitor"
+
+
 class ServiceStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Diagnostics of one service (`diag/<service>`, latched, and on change).
 
@@ -365,6 +378,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         PoseLost,
         SafetyStatus,
         EStop,
+        Verdict,
         ServiceStatus,
     )
 }
@@ -388,6 +402,7 @@ __all__ = [
     "ServiceStatus",
     "StateEstimate",
     "U64_MAX",
+    "Verdict",
     "WheelForces",
     "msgspec",
 ]
