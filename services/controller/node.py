@@ -30,6 +30,7 @@ from services.common.gains import GAIN_PRESETS
 from services.common.gains import Gains as GainSet
 from services.common.gate import RESET_SOURCES
 from services.common.reference import RefSample
+from services.common.stamps import STATE_HORIZON_S, state_rejection
 from services.common.timeouts import default_timeout
 from services.runtime.lockstep import LockstepWait
 
@@ -56,6 +57,7 @@ class ControllerNode:
                                       source="reference source", resumed="reference")
         self.estop = False
         self.answered: dict[int, WheelForces] = {}
+        self.state_key, self.last_answered_ns = state_key, None  # newest state answered (ns): see answer()
         self.pub = node.publisher("cmd/wheels")
         node.subscribe(state_key, self.states.put)
         node.subscribe("plan/reference", self.on_ref)
@@ -116,6 +118,14 @@ class ControllerNode:
         if t in self.answered:  # the twin re-sent a state it is still waiting on
             self.pub.put(self.answered[t])
             return
+        # One state stamped far ahead must not be answered: in sim lockstep the node would wait (its
+        # lockstep bound, 2 s of wall time) for a reference at that stamp and stall the loop.
+        last = self.last_answered_ns
+        why = state_rejection(t, last, self.clock, time.time_ns(), STATE_HORIZON_S)
+        if why is not None:
+            self.node.reject(self.state_key, why)
+            return
+        self.last_answered_ns = t if last is None else max(last, t)
         ref = self.reference_for(t)
         with self.cond:
             estop = self.estop

@@ -8,7 +8,8 @@ replaces this node behind the same key.
 
 Since its clock follows `state/plant`, one state stamped in the far future would move
 that clock there for good (every genuine state after it is "older", and nothing more is
-published). So a state is judged before it moves the clock (`state_rejection`): on the sim
+published). So a state is judged before it moves the clock (`services.common.stamps.state_rejection`,
+shared with the controller, the monitor and the run's supervisor): on the sim
 clock it may lie at most `horizon_s` ahead of the last accepted state, on the wall clock at
 most `horizon_s` ahead of this machine's clock (the skew bound). A rejected state is counted
 in `diag/reference` (rejected["state/plant"]) and logged, and the source keeps following the
@@ -21,35 +22,11 @@ import threading
 import time
 
 from schemas import PlantState, Reference
+from services.common.stamps import STATE_HORIZON_S, state_rejection
 
 from .core import REF_PERIOD_S, ReferenceSource
 
 SERVICE = "reference"
-
-#: Default bound (s) on how far a state's stamp may lie ahead: of the last accepted state
-#: (sim clock; consecutive states are one control tick, 5 ms, apart) or of this machine's
-#: clock (wall clock: the skew allowed between the plant's clock and ours).
-STATE_HORIZON_S = 0.25
-
-
-def state_rejection(stamp_ns: int, last_ns: int | None, clock: str, now_ns: int, horizon_s: float) -> str | None:
-    """Why a `state/plant` stamped stamp_ns (ns) must not drive the source's clock, or None if it may.
-
-    clock "sim": reject if more than horizon_s (s) after last_ns, the newest accepted state's
-    stamp (None: nothing accepted yet, anything goes; the first state sets path time 0).
-    clock "wall": reject if more than horizon_s after now_ns, this machine's time (ns).
-    Older stamps are not rejected: they move nothing (the source only publishes when due).
-    """
-    h = int(round(horizon_s * 1e9))
-    if clock == "wall":
-        if stamp_ns > now_ns + h:
-            return (f"state stamped {stamp_ns / 1e9:.3f} s is more than {horizon_s:g} s ahead of the wall clock "
-                    f"({now_ns / 1e9:.3f} s)")
-        return None
-    if last_ns is not None and stamp_ns > last_ns + h:
-        return (f"state stamped {stamp_ns / 1e9:.3f} s is more than {horizon_s:g} s ahead of the last accepted "
-                f"state ({last_ns / 1e9:.3f} s, sim clock)")
-    return None
 
 
 class ReferenceNode:

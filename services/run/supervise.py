@@ -34,6 +34,7 @@ from schemas import (
     type_for,
 )
 from services.common.limits import REST_SPEED
+from services.common.stamps import STATE_HORIZON_S, state_rejection
 from services.runtime.bus import Node, build_config, wait_alive
 from services.runtime.errors import RunError
 from services.runtime.launch import Stack
@@ -77,6 +78,14 @@ class BusWatch:
                 self.bad[rel] = self.bad.get(rel, 0) + 1
             return
         if isinstance(msg, PlantState):
+            # One state stamped far ahead of the newest kept is a lie, not the run's clock: the summary
+            # (sim time, metrics) would take it. Counted as bad. (Run clocks start at 0 or at wall ns:
+            # judged against the newest state, as on the sim clock.)
+            if state_rejection(msg.stamp_ns, self.last_state_ns if self.states else None, "sim", 0,
+                               STATE_HORIZON_S) is not None:
+                with self.lock:
+                    self.bad[rel] = self.bad.get(rel, 0) + 1
+                return
             self.states[msg.stamp_ns] = msg  # a re-sent state has the same stamp: keep one
             if self.goal is not None and self._ref_mode == "arrived":
                 gx, gy, tol = self.goal

@@ -40,10 +40,13 @@ T = TypeVar("T", bound=Message)
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
-# Loopback only and no multicast scouting unless a deploy file says otherwise.
+# Loopback only and no multicast scouting unless a deploy file says otherwise; and the lease of
+# deploy/zenoh/client.json5 (ms): a frozen (SIGSTOP) service's liveliness token vanishes when the
+# lease it advertised runs out, ~1 s, not zenoh's default 10 s.
 _SAFE_DEFAULTS = {
     "scouting/multicast/enabled": "false",
     "scouting/gossip/enabled": "false",
+    "transport/link/tx/lease": "1000",
 }
 
 
