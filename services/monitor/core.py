@@ -1,4 +1,4 @@
-"""Safety monitor core: sources, rules and the latched e-stop, with no I/O (DESIGN §6).
+"""Safety monitor core: sources, rules and the latched e-stop, with no I/O.
 
 Modelled on nav2's collision monitor: the monitor holds *sources* (the
 newest plant state, the newest stamp of every watched key, the liveliness
@@ -20,7 +20,13 @@ wins:
   reordered in bursts; see MonitorParams.stale_wall_slack_s); and for the plant
   state itself a wall-clock deadline: no plant state (re-sends included) for
   longer than `state_wall_timeout_s` of wall time means the plant is gone
-  and the monitor is blind, which is "invalid source" and a stop. A key
+  and the monitor is blind, which is "invalid source" and a stop. On the
+  sim clock a silent plant is usually a stalled loop, not a dead plant: the
+  twin waits for the command of its newest tick, the controller for the
+  reference sample its source promised, so the reason names the first link
+  of that chain whose sample is missing (the promised `plan/reference`, the
+  `state/estimate` of the tick with camera feedback, the `cmd/wheels` of the
+  tick), and "plant gone" only when every one of them is there. A key
   whose producer is critical must flow once the plant runs (judged from
   the first plant state, after `missing_grace_s` of wall time for a key
   never seen, so a monitor joining a running bus is not fooled by its own
@@ -29,12 +35,38 @@ wins:
 - LivelinessRule: a critical service whose liveliness token vanishes is
   lost at once (a plant after `finish_grace_s`, see MonitorParams). A
   token proves the zenoh runtime, not the Python loop: the data deadlines
-  above are the real heartbeat, tokens give fast notice of a crash
-  (TECH-NOTES §1.5). A critical service never seen alive within
+  above are the real heartbeat, tokens give fast notice of a crash (and,
+  with the services' 1 s zenoh lease, of a frozen process within ~1 s).
+  Zenoh aggregates tokens of one name: while a second session (a stranger's)
+  holds `alive/controller`, the real controller's death shows no vanished
+  token at all, so the data deadlines and the stalled-loop diagnosis above
+  are what catch it. A critical service never seen alive within
   `missing_grace_s` of wall time after the plant started is missing. A
   service that declared itself "done" (its diagnostics) before its token
   went has finished, not been lost; once the plant has finished nothing can
   move, and losses are reported but no longer stop.
+- TrackingRule: the lie the data tells when every message is fresh: the
+  state against the reference the controller tracks (the newest
+  `plan/reference`, extrapolated to the state's stamp with `reference_at`,
+  as the controller does). |(x, y) − (x_d, y_d)|, |wrap(θ − θ_d)| and their
+  rates beyond a bound (`Tracking`): DEGRADED at once, STOP once beyond for
+  longer than `Tracking.hold_s` on the run's clock; the reason names the
+  error and the bound. Forged gains (Kp = Kd ≈ 0) or a controller that
+  ignores its references leave the robot off the path with every deadline
+  met. Judged only while the reference is fresh, not "stop", and no e-stop
+  is latched or reported by the plant; where judging resumes (after a stop
+  the reference has moved on and the controller re-anchors, see
+  `services/controller/core.py` Anchor) each bound is widened by twice the
+  error at the resume until every error is back within its own bound.
+- EstimateRule: the estimator coasts (camera feedback), see MonitorParams.
+
+Stamps are judged before they move anything (`services.common.stamps`):
+one `state/plant` stamped more than `state_horizon_s` ahead of the newest
+state (sim; wall clock: of the receipt time) is rejected and counted, and
+only a second state that continues from it moves the run's clock there (a
+genuine jump); any other input stamped beyond the horizon of the run's clock
+is rejected too (it would stay "fresh" for ever), and so is a reference that
+promises its next sample beyond it.
 
 Actions: OK < DEGRADED < STOP. In `enforce` mode a STOP latches the e-stop
 with the reason of the first STOP finding (rules in the order above); only
@@ -66,9 +98,11 @@ from enum import IntEnum
 from functools import cached_property
 from typing import Literal
 
-from schemas import EStop, Message, PlantState, SafetyStatus, StateEstimate
+from schemas import EStop, Message, PlantState, Reference, SafetyStatus, StateEstimate
 from services.common import registry
 from services.common.limits import A_SAFE
+from services.common.reference import RefSample, wrap_angle
+from services.common.stamps import STATE_HORIZON_S, state_rejection
 from services.common.timeouts import default_timeout
 
 #: Which services produce which input key (a key is critical if any producer is), from the registry;
@@ -123,6 +157,54 @@ class Deadlines:
 
 
 @dataclass(frozen=True)
+class Tracking:
+    """Bounds of the tracking-error rule (TrackingRule), on the errors e = X − X_d and ė = Ẋ − Ẋ_d.
+
+    position_m: |(e_x, e_y)| (m); heading_rad: |wrap(e_θ)| (rad); position_rate_mps: |(ė_x, ė_y)| (m/s);
+    heading_rate_radps: |ė_θ| (rad/s); 0 switches one off. Beyond a bound: DEGRADED at once, STOP once
+    beyond it for longer than hold_s on the run's clock (s). ref_age_s: the rule judges only while the
+    newest reference is this fresh: the state's stamp at most ref_age_s past the reference's stamp or the
+    sample it promised (s); a staler reference is the staleness rule's, and the controller stops then.
+
+    The defaults, against the peaks of clean runs on the sim clock (the same four errors, the state
+    against the newest reference before it): eq28 --gains paper-safe 0.055 m, 0.219 rad (the heading step
+    at 35 s), 0.50 m/s (the speed step at the path's end), 0.090 rad/s; eq13-step paper-safe 0.649 rad
+    (its heading step, above 0.5 rad for 0.65 s; in-process simulator); paper-sim and clutter (fuzzy
+    planner) 0.6 mm, ~0 rad, 0.0024 m/s, ~0 rad/s. So 0.25 m, 0.75 rad, 1 m/s, 1 rad/s held for 1 s
+    leave a clean run a margin of 4.5x, 1.15x (on a step that lasts 0.65 s), 2x, 11x; forged gains
+    Kp = Kd ≈ 0 on eq28 leave the robot 1.66 m off the path.
+    """
+
+    position_m: float = 0.25
+    heading_rad: float = 0.75
+    position_rate_mps: float = 1.0
+    heading_rate_radps: float = 1.0
+    hold_s: float = 1.0
+    ref_age_s: float = 0.3
+
+    def validate(self) -> None:
+        for name, hi in (("position_m", 100.0), ("heading_rad", math.pi), ("position_rate_mps", 100.0),
+                         ("heading_rate_radps", 100.0)):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v <= hi):
+                raise ValueError(f"tracking.{name} must be in [0, {hi:g}] (0 = off), got {v}")
+        for name in ("hold_s", "ref_age_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 < v <= 60):
+                raise ValueError(f"tracking.{name} must be in (0, 60] s, got {v}")
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """The four bounds in TRACK_ERRORS order."""
+        return (self.position_m, self.heading_rad, self.position_rate_mps, self.heading_rate_radps)
+
+
+#: The tracking errors, in the order of Tracking.bounds: (tag, what, unit).
+TRACK_ERRORS = (("position", "|(x, y) − (x_d, y_d)|", "m"), ("heading", "|θ − θ_d|", "rad"),
+                ("position_rate", "|(ẋ, ẏ) − (ẋ_d, ẏ_d)|", "m/s"), ("heading_rate", "|θ̇ − θ̇_d|", "rad/s"))
+
+
+@dataclass(frozen=True)
 class MonitorParams:
     """Safety monitor parameters (defaults: the paper's a, fail-safe enforce).
 
@@ -134,7 +216,7 @@ class MonitorParams:
     status at least this often in wall time while the run's clock stands
     still (s); state_wall_timeout_s: no plant state for this long in wall
     time = the plant is gone (s): above the twin's 0.25 s re-send period
-    plus the VM stalls of TECH-NOTES §1.9 (up to ~0.2 s); stale_wall_slack_s:
+    plus the stalls seen on a loaded two-core VM (up to ~0.2 s); stale_wall_slack_s:
     an input is stale only when it is past its run-clock deadline *and*
     nothing newer has arrived for this long in wall time (s): under
     backpressure the router delivers one publisher's samples in a burst
@@ -157,7 +239,9 @@ class MonitorParams:
     max_degraded_s: the estimator's state (`state/estimate`, camera
     feedback) may be degraded (coasting without camera poses) for this long
     on the run's clock before it counts as lost and stops (s); until then it
-    is reported as a degraded source.
+    is reported as a degraded source; state_horizon_s: how far ahead of the
+    run's clock a stamp may lie (s, `services.common.stamps`); tracking: the
+    tracking-error rule's bounds (`Tracking`).
     """
 
     a: float = A_SAFE
@@ -175,7 +259,9 @@ class MonitorParams:
     finish_grace_s: float = 0.1
     name: str = "monitor"
     max_degraded_s: float = 2.0
+    state_horizon_s: float = STATE_HORIZON_S
     deadlines: Deadlines = field(default_factory=Deadlines)
+    tracking: Tracking = field(default_factory=Tracking)
 
     def validate(self) -> MonitorParams:
         if not (math.isfinite(self.a) and 0 < self.a <= 10):
@@ -195,7 +281,7 @@ class MonitorParams:
         if self.name in self.reset_sources:
             raise ValueError(f"the monitor ({self.name!r}) cannot be one of its own reset_sources")
         for name in ("status_period_s", "heartbeat_wall_s", "state_wall_timeout_s", "stale_wall_slack_s",
-                     "missing_grace_s", "clock_restart_s", "max_degraded_s"):
+                     "missing_grace_s", "clock_restart_s", "max_degraded_s", "state_horizon_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 < v <= 3600):
                 raise ValueError(f"{name} must be in (0, 3600] s, got {v}")
@@ -204,7 +290,13 @@ class MonitorParams:
         if not (math.isfinite(self.estop_confirm_s) and 0 <= self.estop_confirm_s <= 3600):
             raise ValueError(f"estop_confirm_s must be in [0, 3600] s (0 = off), got {self.estop_confirm_s}")
         self.deadlines.validate()
+        self.tracking.validate()
         return self
+
+    @cached_property
+    def horizon_ns(self) -> int:
+        """state_horizon_s in ns."""
+        return round(self.state_horizon_s * 1e9)
 
     @property
     def limit(self) -> float:
@@ -251,6 +343,24 @@ class ThetaStats:
 
 
 @dataclass(frozen=True)
+class TrackStats:
+    """The tracking rule's figures, each a tuple in TRACK_ERRORS order (units m, rad, m/s, rad/s).
+
+    errors: the newest state's errors (None: not judged at that state, see TrackingRule); stamp_ns:
+    that state's stamp; since_ns: where each error's current episode beyond its bound began (run
+    clock ns, None: within); widen: added to each bound while resuming (None: not resuming); peaks:
+    the largest error judged; episodes: episodes that began (any error crossing its bound).
+    """
+
+    errors: tuple[float, float, float, float] | None = None
+    stamp_ns: int | None = None
+    since_ns: tuple[int | None, ...] = (None, None, None, None)
+    widen: tuple[float, float, float, float] | None = None
+    peaks: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    episodes: int = 0
+
+
+@dataclass(frozen=True)
 class MonitorState:
     """Everything the monitor knows; replaced, never mutated, by the step functions."""
 
@@ -290,6 +400,10 @@ class MonitorState:
     next_status_ns: int | None = None
     status_wall_s: float | None = None
     signature: tuple | None = None
+    ref: RefSample | None = None          # the newest accepted reference (tracking rule, stalled-loop diagnosis)
+    track: TrackStats = TrackStats()
+    jump_ns: int | None = None            # a state rejected as beyond the horizon: a second one after it confirms
+    rejected_future: int = 0              # inputs rejected as stamped beyond the horizon
 
     @property
     def plant_finished(self) -> bool:
@@ -303,6 +417,7 @@ class Outputs:
     status: SafetyStatus | None = None
     estop: EStop | None = None
     events: tuple[str, ...] = ()
+    rejected: tuple[tuple[str, str], ...] = ()  # (key, why) per input refused: the node counts them
 
 
 @dataclass(frozen=True)
@@ -426,9 +541,18 @@ class StalenessRule:
     def findings(self, st: MonitorState, p: MonitorParams) -> Iterator[Finding]:
         if (st.state_wall_s is not None and st.wall_s is not None
                 and st.wall_s - st.state_wall_s > p.state_wall_timeout_s):
-            yield Finding(self.name, Action.STOP, "state/plant:stale",
-                          f"staleness: no state/plant for {st.wall_s - st.state_wall_s:.2f} s of wall time "
-                          f"(deadline {p.state_wall_timeout_s:g} s): plant gone, monitor blind", degraded=True)
+            silent = (f"no state/plant for {st.wall_s - st.state_wall_s:.2f} s of wall time "
+                      f"(deadline {p.state_wall_timeout_s:g} s)")
+            cause = stalled_on(st, p)
+            if cause is None:
+                yield Finding(self.name, Action.STOP, "state/plant:stale",
+                              f"staleness: {silent}: plant gone, monitor blind", degraded=True)
+            else:
+                rel, what = cause
+                who = "/".join(PRODUCERS.get(rel, ())) or "?"
+                yield Finding(self.name, Action.STOP, f"{rel}:stale",
+                              f"staleness: {rel} ({who}) silent: {what}; the loop waits for it, {silent}",
+                              degraded=True)
             return
         if st.now_ns is None:
             return
@@ -451,6 +575,50 @@ class StalenessRule:
                               f"(deadline {deadline:g} s)", degraded=True)
 
 
+def stalled_on(st: MonitorState, p: MonitorParams) -> tuple[str, str] | None:
+    """Which input a stalled sim loop waits for: (key, what is missing), or None (every one is there).
+
+    Upstream first, as the waits nest: the controller waits for the reference sample its source
+    promised before it answers a tick, and (camera feedback) answers the estimator's state of the
+    tick, not the plant's; the twin waits for the command of its newest tick.
+    """
+    t = st.newest_state_ns
+    if t is None:
+        return None
+    ref = st.ref
+    if ref is not None and 0 < ref.next_ns <= t:
+        return "plan/reference", f"its sample promised for stamp_ns={ref.next_ns} has not come"
+    if p.deadlines.state_estimate > 0 and st.last_ns.get("state/estimate", -1) < t:
+        return "state/estimate", f"no state/estimate for the plant's tick stamp_ns={t}"
+    last_cmd = st.last_ns.get("cmd/wheels")
+    if last_cmd is None or last_cmd < t:
+        newest = "none seen" if last_cmd is None else f"newest stamp_ns={last_cmd}"
+        return "cmd/wheels", f"no command for the plant's tick stamp_ns={t} ({newest})"
+    return None
+
+
+class TrackingRule:
+    """The state off the reference the controller tracks, beyond a bound: DEGRADED; for longer than hold_s: STOP.
+
+    See the module docstring and `Tracking` for what is judged, when, and the bounds.
+    """
+
+    name = "tracking"
+
+    def findings(self, st: MonitorState, p: MonitorParams) -> Iterator[Finding]:
+        tr, T = st.track, p.tracking
+        if tr.errors is None:
+            return
+        for i, since in enumerate(tr.since_ns):
+            if since is None:
+                continue
+            tag, what, unit = TRACK_ERRORS[i]
+            held = (tr.stamp_ns - since) / 1e9
+            yield Finding(self.name, Action.STOP if held > T.hold_s else Action.DEGRADED, f"tracking:{tag}",
+                          f"tracking: {what} {tr.errors[i]:.3f} {unit} > bound {_bound(T, tr.widen, i):.3f} {unit} "
+                          f"for {held:.3f} s (hold {T.hold_s:g} s) from stamp_ns={since}", degraded=True)
+
+
 class EstimateRule:
     """The estimator coasts without camera poses: DEGRADED; for longer than max_degraded_s: STOP."""
 
@@ -466,7 +634,8 @@ class EstimateRule:
                       degraded=True)
 
 
-RULES = (ThetaRateRule(), CollisionRule(), LivelinessRule(), StalenessRule(), EstimateRule())
+# Order matters: the first STOP names the latch. A stale or degraded source explains a tracking error.
+RULES = (ThetaRateRule(), CollisionRule(), LivelinessRule(), StalenessRule(), EstimateRule(), TrackingRule())
 
 
 def evaluate(st: MonitorState, p: MonitorParams) -> list[Finding]:
@@ -500,7 +669,7 @@ def _evolve(obj, **changes):
     return new
 
 
-_FIELD_NAMES = {cls: frozenset(f.name for f in fields(cls)) for cls in (MonitorState, ThetaStats)}
+_FIELD_NAMES = {cls: frozenset(f.name for f in fields(cls)) for cls in (MonitorState, ThetaStats, TrackStats)}
 
 
 def initial_state(params: MonitorParams | None = None) -> MonitorState:
@@ -517,6 +686,8 @@ def step(st: MonitorState, ev: Event, p: MonitorParams) -> tuple[MonitorState, O
             return on_estop(st, ev.msg, p, ev.wall_s)
         if isinstance(ev.msg, StateEstimate):
             return on_estimate(st, ev.msg, p, ev.wall_s, ev.run_ns)
+        if isinstance(ev.msg, Reference):
+            return on_reference(st, ev.msg, p, ev.wall_s, ev.run_ns)
         return on_key(st, ev.rel, ev.msg.stamp_ns, p, ev.wall_s, ev.run_ns)
     if isinstance(ev, Alive):
         return on_alive(st, ev.service, ev.alive, p, ev.wall_s)
@@ -545,23 +716,42 @@ def step_state(st: MonitorState, msg: PlantState, p: MonitorParams, wall_s: floa
     but is not counted again. A stamp more than clock_restart_s behind starts
     a new run clock (a new run on the same bus): deadlines start afresh, the
     latch holds, and peak and counts are the monitor's lifetime figures.
+    A stamp more than state_horizon_s ahead (of the newest state; wall clock:
+    of run_ns, the receipt time) is rejected and proves nothing; only a second
+    one continuing from it (within the horizon) moves the clock there, as a
+    restart does: one forged state captures nothing.
     """
     events: list[str] = []
     t = msg.stamp_ns
     st = _advance(st, wall_s, run_ns)
+    restart = None
+    if run_ns is not None:
+        why = state_rejection(t, None, "wall", run_ns, p.state_horizon_s)
+    else:
+        why = state_rejection(t, st.newest_state_ns, "sim", 0, p.state_horizon_s)
+        if why is not None and st.jump_ns is not None and st.jump_ns < t <= st.jump_ns + p.horizon_ns:
+            why, restart = None, f"run clock jumped ahead: stamp_ns={t} after {st.newest_state_ns}, confirmed"
+    if why is not None:
+        st = _evolve(st, jump_ns=t if run_ns is None else None, rejected_future=st.rejected_future + 1)
+        state, out = _conclude(st, p, events)
+        return state, replace(out, rejected=(("state/plant", why),))
     st = _evolve(st, state_wall_s=wall_s if st.state_wall_s is None else max(st.state_wall_s, wall_s),
                  first_state_wall_s=wall_s if st.first_state_wall_s is None else st.first_state_wall_s)
-    if st.newest_state_ns is not None and t <= st.newest_state_ns:
+    if restart is None and st.newest_state_ns is not None and t <= st.newest_state_ns:
         if st.newest_state_ns - t <= round(p.clock_restart_s * 1e9):
             # A re-send of the newest tick may carry news (the e-stop arrived while the plant waited).
             pe = msg.estop if t == st.newest_state_ns else st.plant_estop
             return _conclude(_evolve(st, duplicates=st.duplicates + 1, plant_estop=pe), p, events)
-        events.append(f"run clock restarted: stamp_ns={t} after {st.newest_state_ns}")
+        restart = f"run clock restarted: stamp_ns={t} after {st.newest_state_ns}"
+    if restart is not None:
+        events.append(restart)
         st = _evolve(st, now_ns=None, first_state_ns=None, newest_state_ns=None, last_ns={}, last_wall_s={},
                      first_state_wall_s=wall_s, next_status_ns=None, theta=_evolve(st.theta, over=False),
-                     collision=False, assert_ns=None, assert_wall_s=None, clock_restarts=st.clock_restarts + 1)
+                     collision=False, assert_ns=None, assert_wall_s=None, clock_restarts=st.clock_restarts + 1,
+                     ref=None, track=_evolve(st.track, errors=None, since_ns=(None,) * 4, widen=None))
     st = _evolve(st, newest_state_ns=t, now_ns=t if st.now_ns is None else max(st.now_ns, t),
-                 first_state_ns=t if st.first_state_ns is None else st.first_state_ns, plant_estop=msg.estop)
+                 first_state_ns=t if st.first_state_ns is None else st.first_state_ns, plant_estop=msg.estop,
+                 jump_ns=None)
     # θ̇ from the best source: state/plant is the only one today.
     th = st.theta
     v = float(msg.Xdot[2])
@@ -583,18 +773,89 @@ def step_state(st: MonitorState, msg: PlantState, p: MonitorParams, wall_s: floa
         st = _evolve(st, collision=True, collision_clearance=msg.clearance, collisions=st.collisions + 1)
     elif st.collision:
         st = _evolve(st, collision=False)
+    st = _evolve(st, track=_track(st, msg, p, events))
     return _conclude(st, p, events)
+
+
+def _track(st: MonitorState, msg: PlantState, p: MonitorParams, events: list[str]) -> TrackStats:
+    """The tracking errors of the plant state `msg` against the newest reference (see TrackingRule)."""
+    tr, T, ref, t = st.track, p.tracking, st.ref, msg.stamp_ns
+    if (ref is None or ref.mode == "stop" or st.latched or msg.estop
+            or t - max(ref.stamp_ns, ref.next_ns) > round(T.ref_age_s * 1e9)):
+        # Not judged: the next judged state resumes (the controller re-anchors after a stop).
+        return _evolve(tr, errors=None, stamp_ns=t, since_ns=(None,) * 4, widen=None)
+    dt = (t - ref.stamp_ns) / 1e9  # reference_at, in floats: the monitor runs at control rate
+    xd, yd, thd = (ref.Xd[i] + ref.Xd_dot[i] * dt + 0.5 * ref.Xd_ddot[i] * dt * dt for i in range(3))
+    vx, vy, vth = (ref.Xd_dot[i] + ref.Xd_ddot[i] * dt for i in range(3))
+    X, V = msg.X, msg.Xdot
+    errors = (math.hypot(X[0] - xd, X[1] - yd), abs(wrap_angle(X[2] - thd)),
+              math.hypot(V[0] - vx, V[1] - vy), abs(V[2] - vth))
+    widen = tr.widen
+    if tr.errors is None:  # resuming: the gap may first grow (~1.3x) before the controller closes it
+        widen = tuple(2.0 * e for e in errors)
+    if widen is not None and all(b == 0 or e <= b for e, b in zip(errors, T.bounds, strict=True)):
+        widen = None
+    since, began = [], []
+    for i, (e, b) in enumerate(zip(errors, T.bounds, strict=True)):
+        over = b > 0 and e > b + (widen[i] if widen is not None else 0.0)
+        since.append((tr.since_ns[i] if tr.since_ns[i] is not None else t) if over else None)
+        if over and tr.since_ns[i] is None:
+            began.append(i)
+    episodes = tr.episodes
+    if began and all(x is None for x in tr.since_ns):
+        episodes += 1
+    for i in began:
+        tag, what, unit = TRACK_ERRORS[i]
+        events.append(f"tracking degraded: {what} {errors[i]:.3f} {unit} > {_bound(T, widen, i):.3f} {unit} "
+                      f"at stamp_ns={t}")
+    peaks = tuple(max(a, b) for a, b in zip(tr.peaks, errors, strict=True))
+    return TrackStats(errors=errors, stamp_ns=t, since_ns=tuple(since), widen=widen, peaks=peaks,
+                      episodes=episodes)
+
+
+def _bound(T: Tracking, widen: tuple[float, ...] | None, i: int) -> float:
+    return T.bounds[i] + (widen[i] if widen is not None else 0.0)
 
 
 def on_key(st: MonitorState, rel: str, stamp_ns: int, p: MonitorParams, wall_s: float,
            run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
-    """A message on a watched key other than the plant state: its freshness on the run's clock."""
+    """A message on a watched key other than the plant state: its freshness on the run's clock.
+
+    A stamp more than state_horizon_s ahead of the run's clock is rejected: it would keep the key
+    "fresh" for ever, hiding its producer's death.
+    """
     st = _advance(st, wall_s, run_ns)
+    if st.now_ns is not None and stamp_ns > st.now_ns + p.horizon_ns:
+        st = _evolve(st, rejected_future=st.rejected_future + 1)
+        state, out = _conclude(st, p, [])
+        why = (f"stamped {stamp_ns / 1e9:.3f} s, more than {p.state_horizon_s:g} s ahead of the run's clock "
+               f"({st.now_ns / 1e9:.3f} s)")
+        return state, replace(out, rejected=((rel, why),))
     last = dict(st.last_ns)
     if rel not in last or stamp_ns > last[rel]:
         last[rel] = stamp_ns
         st = _evolve(st, last_ns=last, last_wall_s={**st.last_wall_s, rel: wall_s})
     return _conclude(st, p, [])
+
+
+def on_reference(st: MonitorState, msg: Reference, p: MonitorParams, wall_s: float,
+                 run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
+    """A reference sample: its freshness like any key, and the newest one kept for the tracking rule.
+
+    A sample that promises its next one more than state_horizon_s after its own stamp is rejected (the
+    promise would keep it fresh, and stall nothing, for that long), as the controller rejects it.
+    """
+    if msg.next_ns and msg.next_ns > msg.stamp_ns + p.horizon_ns:
+        st = _evolve(_advance(st, wall_s, run_ns), rejected_future=st.rejected_future + 1)
+        state, out = _conclude(st, p, [])
+        why = (f"reference stamped {msg.stamp_ns / 1e9:.3f} s promises its next sample at {msg.next_ns / 1e9:.3f} s, "
+               f"beyond the {p.state_horizon_s:g} s horizon")
+        return state, replace(out, rejected=(("plan/reference", why),))
+    st, out = on_key(st, "plan/reference", msg.stamp_ns, p, wall_s, run_ns)
+    if out.rejected or (st.ref is not None and msg.stamp_ns <= st.ref.stamp_ns):
+        return st, out
+    ref = RefSample(msg.stamp_ns, msg.Xd, msg.Xd_dot, msg.Xd_ddot, msg.next_ns, msg.mode)
+    return _evolve(st, ref=ref), out
 
 
 def on_estimate(st: MonitorState, msg: StateEstimate, p: MonitorParams, wall_s: float,

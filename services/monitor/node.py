@@ -102,6 +102,8 @@ class MonitorNode:
                                lag, "; ".join(self.trail))
         if self.state.refused_resets > refused:
             self.node.reject("safety/estop", f"reset from {ev.msg.source!r} refused")
+        for rel, why in out.rejected:  # stamped beyond the horizon of the run's clock
+            self.node.reject(rel, why)
         if out.events or out.estop is not None:
             self._update_extra()
             self.node.publish_status()
@@ -113,7 +115,10 @@ class MonitorNode:
             peak=th.peak, violations=th.violations, latches=st.latches, resets=st.resets,
             refused_resets=st.refused_resets, reasserts=st.reasserts, collisions=st.collisions,
             duplicates=st.duplicates, estop=float(st.latched), lag_max_ms=1e3 * self.lag_max_s,
-            estimate_degraded_episodes=st.estimate_episodes)
+            estimate_degraded_episodes=st.estimate_episodes, rejected_future=st.rejected_future,
+            tracking_episodes=st.track.episodes, **{f"tracking_peak_{tag}": v
+                                                    for (tag, _, _), v in zip(core.TRACK_ERRORS, st.track.peaks,
+                                                                              strict=True)})
         fv = th.first_violation_ns
         if fv is not None and fv / 1e6 <= 1e9:  # ServiceStatus.extra is bounded: sim stamps fit, epoch ns do not
             self.node.extra["first_violation_ms"] = fv / 1e6
