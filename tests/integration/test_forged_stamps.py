@@ -5,9 +5,11 @@ ignore every genuine reference afterwards ("older") and park off the path; one `
 stamped 1e18 ns stopped the reference source for good. Here each is injected 3 s into a 10 s
 eq. (28) run with the paper's safe gains, and the service it targeted rejects and counts it.
 
-Not covered by these horizons (see the second test): the controller node also answers every
-`state/plant`, the forged one too, and in sim lockstep waits (2 s of wall time) for a reference
-at its stamp; the monitor then sees no plant state for 1 s and stops the robot.
+The forged state is rejected (and counted) by every service that follows the plant's clock, with
+the one rule of `services.common.stamps`: the reference source, the controller (measured before:
+it answered the state and, in sim lockstep, waited 2 s of wall time for a reference at its stamp,
+so the monitor saw no plant state for 1 s and stopped the robot), the monitor (before: "run clock
+restarted") and the run's supervisor (before: a summary sim_time_s of ~1e9 s).
 """
 
 import math
@@ -75,7 +77,7 @@ def test_a_forged_future_reference_is_rejected_and_tracking_is_that_of_a_clean_r
     assert np.isfinite(met["max_abs_theta_dot"]) and met["max_abs_theta_dot"] < s["a"]
 
 
-def test_a_forged_future_state_does_not_stop_the_reference_source(run_args):
+def test_a_forged_future_state_captures_no_service_and_the_run_is_a_clean_one(run_args):
     st = PlantState(stamp_ns=FORGED_NS, X=(5.0, 5.0, 0.0), Xdot=(0.0, 0.0, 0.0), source="twin")
     code, s, watch = _run_with(run_args, "forged-state", {"state/plant": st})
     assert code == 0, s["failures"]
@@ -85,3 +87,16 @@ def test_a_forged_future_state_does_not_stop_the_reference_source(run_args):
     assert genuine == [k * 50_000_000 for k in range(round(DURATION_S * 20) + 1)], \
         "the source published its whole grid after the forged state"
     assert FORGED_NS not in watch.refs
+    # Nobody else is captured either: no e-stop, the summary is a clean run's.
+    for svc in ("controller", "monitor"):
+        assert s["rejected_by_service"].get(svc) == 1, s["rejected_by_service"]
+    assert not any("restarted" in e for e in s["events"].get("monitor", [])), s["events"].get("monitor")
+    assert not s["safety"]["estop_engaged"], s["safety"]
+    assert FORGED_NS not in watch.states and watch.bad.get("state/plant") == 1
+    assert s["sim_time_s"] == pytest.approx(DURATION_S)
+    met, _ = metrics_from(watch.states, watch.refs, s["a"])
+    clean = simulate("eq28", t_end=DURATION_S).metrics
+    print(f"rmse with a forged state {met['rmse']}, clean {clean['rmse']}")
+    for axis in ("x", "y", "theta"):  # bound: as in the test above
+        assert met["rmse"][axis] == pytest.approx(clean["rmse"][axis], rel=1e-6, abs=1e-3)
+    assert met["max_abs_theta_dot"] == pytest.approx(clean["max_abs_theta_dot"], rel=1e-6, abs=1e-3)
