@@ -780,8 +780,11 @@ def step_state(st: MonitorState, msg: PlantState, p: MonitorParams, wall_s: floa
 def _track(st: MonitorState, msg: PlantState, p: MonitorParams, events: list[str]) -> TrackStats:
     """The tracking errors of the plant state `msg` against the newest reference (see TrackingRule)."""
     tr, T, ref, t = st.track, p.tracking, st.ref, msg.stamp_ns
+    # Stale like any input: past ref_age_s on the run's clock and nothing newer for the wall slack (a burst
+    # of states ahead of the references is not a stale reference).
     if (ref is None or ref.mode == "stop" or st.latched or msg.estop
-            or t - max(ref.stamp_ns, ref.next_ns) > round(T.ref_age_s * 1e9)):
+            or (t - max(ref.stamp_ns, ref.next_ns) > round(T.ref_age_s * 1e9)
+                and st.wall_s - st.last_wall_s.get("plan/reference", st.wall_s) > p.stale_wall_slack_s)):
         # Not judged: the next judged state resumes (the controller re-anchors after a stop).
         return _evolve(tr, errors=None, stamp_ns=t, since_ns=(None,) * 4, widen=None)
     dt = (t - ref.stamp_ns) / 1e9  # reference_at, in floats: the monitor runs at control rate
@@ -821,11 +824,16 @@ def on_key(st: MonitorState, rel: str, stamp_ns: int, p: MonitorParams, wall_s: 
            run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
     """A message on a watched key other than the plant state: its freshness on the run's clock.
 
-    A stamp more than state_horizon_s ahead of the run's clock is rejected: it would keep the key
-    "fresh" for ever, hiding its producer's death.
+    A stamp more than state_horizon_s ahead of the run's clock *and* of the key's own newest stamp is
+    rejected: it would keep the key "fresh" for ever, hiding its producer's death. Either alone is
+    no lie: under backpressure one publisher's samples arrive in a burst ahead of the plant's states
+    (seen: commands 0.26 s of run clock ahead), but one publisher's samples arrive in order, a few ms
+    apart; and a producer that resumes after a gap resumes at the run's clock.
     """
     st = _advance(st, wall_s, run_ns)
-    if st.now_ns is not None and stamp_ns > st.now_ns + p.horizon_ns:
+    own = st.last_ns.get(rel)
+    if (st.now_ns is not None and stamp_ns > st.now_ns + p.horizon_ns
+            and (own is None or stamp_ns > own + p.horizon_ns)):
         st = _evolve(st, rejected_future=st.rejected_future + 1)
         state, out = _conclude(st, p, [])
         why = (f"stamped {stamp_ns / 1e9:.3f} s, more than {p.state_horizon_s:g} s ahead of the run's clock "

@@ -302,3 +302,30 @@ def test_rejections_reach_the_nodes_counter():
     f.tick(0, 0.0)
     out = f.ev(Sample("state/plant", PlantState(stamp_ns=10**18, X=(0.0,) * 3, Xdot=(0.0,) * 3), wall(1)))
     assert out.rejected and all(fd.action < Action.STOP for fd in evaluate(f.st, f.p))
+
+
+def test_a_burst_of_one_publisher_ahead_of_the_states_is_no_lie():
+    # Seen on a loaded VM: commands and references delivered 0.26 s of run clock ahead of the states.
+    f = Loop()
+    for k in range(200):
+        f.tick(k * 5.0, V * k * 5.0 / 1e3)
+    for k in range(200, 300):  # 0.5 s of commands and references first, then the states
+        f.cmd(k * 5.0)
+        if k % 10 == 0:
+            f.ref(k * 5.0)
+    for k in range(200, 300):
+        f.state(k * 5.0, V * k * 5.0 / 1e3)
+    assert f.rejected == [] and not f.st.latched
+    assert f.st.last_ns["cmd/wheels"] == 1495 * MS and f.st.ref.stamp_ns == 1450 * MS
+
+
+def test_a_burst_of_states_ahead_of_the_references_keeps_the_tracking_judged():
+    f = Loop()
+    for k in range(200):
+        f.tick(k * 5.0, V * k * 5.0 / 1e3)
+    for k in range(200, 300):  # 0.5 s of states (and commands) in one wall instant, the references after
+        f.ev(Sample("state/plant", PlantState(stamp_ns=k * 5 * MS, X=(V * k * 5.0 / 1e3 - 0.3, 0.0, 0.0),
+                                              Xdot=(V, 0.0, 0.0)), wall(1000)))
+        f.ev(Sample("cmd/wheels", WheelForces(stamp_ns=k * 5 * MS, f1=0.0, f2=0.0, f3=0.0), wall(1000)))
+    assert f.st.track.errors is not None and f.st.track.widen is None, "judged through the burst"
+    assert f.st.track.since_ns[0] == 1000 * MS
