@@ -39,6 +39,8 @@ Seq = Annotated[int, Meta(ge=0, description="per-publisher sequence number, u64"
 Count = Annotated[int, Meta(ge=0)]
 Name = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:/-]+$")]
 Text = Annotated[str, Meta(max_length=512)]
+Tag = Annotated[str, Meta(max_length=64, pattern=r"^([0-9a-f]{64})?$",
+                          description="HMAC-SHA256 (hex) with the deployment key, or empty (services.common.auth)")]
 
 Vec3 = tuple[Finite, Finite, Finite]
 """A 3-vector [x, y, θ] (or its derivatives); units given per field."""
@@ -266,18 +268,25 @@ class SafetyStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=Tru
 
 
 class EStop(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """Emergency stop (`safety/estop`, latched): engaged or reset, with why and by whom."""
+    """Emergency stop (`safety/estop`, latched): engaged or reset, with why and by whom.
+
+    auth: the HMAC tag over the fields (`services.common.auth.estop_fields`); a reset is obeyed only
+    with a valid, fresh one; engaging needs none.
+    """
 
     engaged: bool
     reason: Text = ""
     source: Name = "user"
+    auth: Tag = ""
 
 
 class ServiceStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Diagnostics of one service (`diag/<service>`, latched, and on change).
 
     Counts per key expression (relative to the robot prefix); `events` is
-    the recent human-readable fault log (newest last).
+    the recent human-readable fault log (newest last). auth: the service's HMAC tag over its
+    identity, state and stamp (`services.common.auth.status_fields`); the monitor honours "done"
+    only with a valid one.
     """
 
     service: Name
@@ -288,6 +297,7 @@ class ServiceStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=Tr
     stale_events: Count = 0
     events: tuple[Text, ...] = ()
     extra: dict[str, Finite] = {}
+    auth: Tag = ""
 
 
 #: Every message type, by name (used for schema export and the recorder).

@@ -144,9 +144,10 @@ class PlantCore:
         """Hold a new command (the caller has already checked it decodes and is finite)."""
         self.cmd = Command(stamp_ns, np.asarray(u, dtype=float), mode)
 
-    def set_estop(self, engaged: bool, source: str) -> bool:
-        """An EStop from `source` now; False if the gate refused it (a reset from a source not allowed)."""
-        self.estop_since_ns, obeyed = self.gate.estop(self.t_ns, self.estop_since_ns, engaged, source)
+    def set_estop(self, engaged: bool, source: str, authentic: bool = False) -> bool:
+        """An EStop from `source` now; False if the gate refused it (a reset not authentic, or from a source
+        not allowed)."""
+        self.estop_since_ns, obeyed = self.gate.estop(self.t_ns, self.estop_since_ns, engaged, source, authentic)
         return obeyed
 
     def force(self) -> GateReport:

@@ -7,7 +7,9 @@ B(θ)ᵀ Ẋ, a bridge's encoders); it knows nothing else about the plant. The r
 
 - watchdog: a command older than `cmd_timeout_s` (or stamped in the future, or none at all) is
   stale, and the gate gives zero force, and says so, until a fresh one arrives;
-- e-stop: engaged by anyone, latched until a reset from one of `reset_sources`. While engaged
+- e-stop: engaged by anyone, latched until an authenticated reset from one of `reset_sources`
+  (the caller checks the reset's tag and freshness, `services.common.auth.check_reset`, and says
+  whether it holds; a name alone proves nothing, since any session may claim one). While engaged
   only controlled-stop commands (mode "stop_estop") are obeyed, for at most `estop_stop_s`
   after the e-stop; after that, zero force whatever arrives. Of a controlled-stop command only
   the wheels that brake (f·w < 0) are obeyed; a wheel whose command would feed the robot energy
@@ -125,20 +127,21 @@ class PlantGate:
         self._reset = frozenset(p.reset_sources)
 
     # -- e-stop latch ------------------------------------------------------------------
-    def may_reset(self, source: str) -> bool:
-        """Whether an e-stop reset from `source` is obeyed."""
-        return source in self._reset
+    def may_reset(self, source: str, authentic: bool = False) -> bool:
+        """Whether an e-stop reset from `source` is obeyed: an allowed source, and authenticated."""
+        return authentic and source in self._reset
 
     def estop(self, t_ns: int, estop_since_ns: int | None, engaged: bool,
-              source: str) -> tuple[int | None, bool]:
+              source: str, authentic: bool = False) -> tuple[int | None, bool]:
         """The e-stop latch after an EStop message at t_ns: (estop_since_ns, obeyed).
 
         Engaging is obeyed from anyone and latches at the first engagement (engaging again does
-        not restart the controlled-stop window); a reset is obeyed only from `reset_sources`.
+        not restart the controlled-stop window); a reset is obeyed only from `reset_sources` and
+        only when `authentic` (its tag verified and fresh).
         """
         if engaged:
             return (t_ns if estop_since_ns is None else estop_since_ns), True
-        if source not in self._reset:
+        if not self.may_reset(source, authentic):
             return estop_since_ns, False
         return None, True
 

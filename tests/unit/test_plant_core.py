@@ -87,7 +87,8 @@ def test_estop_obeys_only_stop_commands_for_a_bounded_time_then_zero():
     c.set_estop(True, "user")  # latched: engaging again does not restart the grace period
     c.command(c.t_ns, [5.0, 5.0, 5.0], mode="stop_estop")
     assert not c.step().u_applied.any()
-    c.set_estop(False, "user")
+    assert not c.set_estop(False, "user"), "a reset that is not authenticated is refused"
+    c.set_estop(False, "user", authentic=True)
     c.command(c.t_ns, [5.0, 5.0, 5.0])
     assert c.step().u_applied.any()
 

@@ -47,8 +47,8 @@ class TwinAdapter:
     def command(self, u, mode: str = "track", stamp_ns: int | None = None) -> None:
         self.core.command(self.t_ns if stamp_ns is None else stamp_ns, u, mode)
 
-    def estop(self, engaged: bool, source: str) -> bool:
-        return self.core.set_estop(engaged, source)
+    def estop(self, engaged: bool, source: str, authentic: bool = True) -> bool:
+        return self.core.set_estop(engaged, source, authentic)
 
     def step(self) -> GateReport:
         return self.core.step()
@@ -72,8 +72,8 @@ class SimAdapter:
     def command(self, u, mode: str = "track", stamp_ns: int | None = None) -> None:
         self.cmd = Command(self.t_ns if stamp_ns is None else stamp_ns, np.asarray(u, dtype=float), mode)
 
-    def estop(self, engaged: bool, source: str) -> bool:
-        self.estop_since_ns, obeyed = self.gate.estop(self.t_ns, self.estop_since_ns, engaged, source)
+    def estop(self, engaged: bool, source: str, authentic: bool = True) -> bool:
+        self.estop_since_ns, obeyed = self.gate.estop(self.t_ns, self.estop_since_ns, engaged, source, authentic)
         return obeyed
 
     def step(self) -> GateReport:
@@ -239,6 +239,17 @@ def test_reset_from_an_allowed_source_restores_command_following(make, source):
     rep = p.step()
     assert not rep.estop
     np.testing.assert_array_equal(rep.u_applied, [5.0, 5.0, 5.0])
+
+
+@pytest.mark.parametrize("source", RESET_SOURCES)
+def test_reset_from_an_allowed_source_without_a_valid_authenticator_is_refused(make, source):
+    p = make()
+    p.estop(True, "user")
+    assert p.estop(False, source, authentic=False) is False, "a name proves nothing: any session may claim it"
+    p.command([5.0, 5.0, 5.0])
+    rep = p.step()
+    assert rep.estop and not rep.u_applied.any(), "still engaged"
+    assert PlantGate().may_reset(source, authentic=True) and not PlantGate().may_reset(source)
 
 
 # -- the gate's parameters and who uses it ---------------------------------------------------------------
