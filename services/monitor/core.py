@@ -30,19 +30,27 @@ wins:
   lost at once (a plant after `finish_grace_s`, see MonitorParams). A
   token proves the zenoh runtime, not the Python loop: the data deadlines
   above are the real heartbeat, tokens give fast notice of a crash
-  (TECH-NOTES §1.5). A critical service never seen alive within
+  (a crashed process's session closes at once; a hung one is caught by the data
+  deadlines). A critical service never seen alive within
   `missing_grace_s` of wall time after the plant started is missing. A
   service that declared itself "done" (its diagnostics) before its token
   went has finished, not been lost; once the plant has finished nothing can
-  move, and losses are reported but no longer stop.
+  move, and losses are reported but no longer stop. A "done" is an
+  exemption, so it must be proven (`on_diag`): the node verifies its tag
+  (the deployment key, `services.common.auth`) and says so (`Diag.verified`);
+  a plant's "done" counts once its stamp is the run's end (the monitor has
+  seen the plant's states up to it, and it is within `auth.HORIZON_S` of the
+  run's clock), anyone else's only after the plant's.
 
 Actions: OK < DEGRADED < STOP. In `enforce` mode a STOP latches the e-stop
 with the reason of the first STOP finding (rules in the order above); only
-an explicit reset from an allowed source (`reset_sources`, default
-["user"]) clears it, and if the cause persists it latches again at once.
-A reset from any other source is refused, counted, and (enforce) answered
-by re-publishing the engaged e-stop, because the plant and the controller
-obey any reset message they see. In `observe` mode the monitor reports the
+an explicit, authenticated reset from an allowed source (`reset_sources`,
+default ["user"]; `Sample.verified`: the node checked its tag and freshness)
+clears it, and if the cause persists it latches again at once. Any other
+reset (not authenticated, or from another source, the monitor's own name
+included) is refused, counted, and (enforce) answered by re-publishing the
+engaged e-stop, so that a receiver that saw the reset sees the e-stop again.
+The monitor tells its own echo by its tag (`Sample.own`), never by name. In `observe` mode the monitor reports the
 same findings and never publishes an e-stop; its `estop` field then shows
 the bus e-stop as the monitor accepts it (engaged by anyone, reset only by
 an allowed source).
@@ -68,6 +76,7 @@ from typing import Literal
 
 from schemas import EStop, Message, PlantState, SafetyStatus, StateEstimate
 from services.common import registry
+from services.common.auth import HORIZON_S
 from services.common.limits import A_SAFE
 from services.common.timeouts import default_timeout
 
@@ -270,6 +279,7 @@ class MonitorState:
     last_wall_s: Mapping[str, float] = field(default_factory=dict)  # wall time it arrived
     alive: Mapping[str, bool] = field(default_factory=dict)
     finished: frozenset[str] = frozenset()
+    pending_done: Mapping[str, int] = field(default_factory=dict)  # a plant's proven "done" ahead of its states
     lost_wall_s: Mapping[str, float] = field(default_factory=dict)  # wall time each token vanished
     latched: bool = False
     latch_reason: str = ""
@@ -320,12 +330,18 @@ class Finding:
 
 @dataclass(frozen=True)
 class Sample:
-    """A decoded message on relative key `rel`, received at wall_s; run_ns: wall-clock runs only."""
+    """A decoded message on relative key `rel`, received at wall_s; run_ns: wall-clock runs only.
+
+    For an EStop the node's verdict on its tag: verified (a valid, fresh tag under the deployment
+    key), own (a tag this monitor produced: its own echo).
+    """
 
     rel: str
     msg: Message
     wall_s: float
     run_ns: int | None = None
+    verified: bool = False
+    own: bool = False
 
 
 @dataclass(frozen=True)
@@ -339,11 +355,14 @@ class Alive:
 
 @dataclass(frozen=True)
 class Diag:
-    """A service's diagnostics state (`ServiceStatus.state`)."""
+    """A service's diagnostics state (`ServiceStatus.state`); verified: its tag is valid under the
+    deployment key (the node checks); stamp_ns: its stamp (the service's clock, ns)."""
 
     service: str
     state: str
     wall_s: float
+    verified: bool = False
+    stamp_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -514,14 +533,14 @@ def step(st: MonitorState, ev: Event, p: MonitorParams) -> tuple[MonitorState, O
         if isinstance(ev.msg, PlantState):
             return step_state(st, ev.msg, p, ev.wall_s, ev.run_ns)
         if isinstance(ev.msg, EStop):
-            return on_estop(st, ev.msg, p, ev.wall_s)
+            return on_estop(st, ev.msg, p, ev.wall_s, ev.verified, ev.own)
         if isinstance(ev.msg, StateEstimate):
             return on_estimate(st, ev.msg, p, ev.wall_s, ev.run_ns)
         return on_key(st, ev.rel, ev.msg.stamp_ns, p, ev.wall_s, ev.run_ns)
     if isinstance(ev, Alive):
         return on_alive(st, ev.service, ev.alive, p, ev.wall_s)
     if isinstance(ev, Diag):
-        return on_diag(st, ev.service, ev.state, p, ev.wall_s)
+        return on_diag(st, ev.service, ev.state, p, ev.wall_s, ev.verified, ev.stamp_ns)
     if isinstance(ev, Tick):
         return tick_wall(st, ev.wall_s, p, ev.run_ns)
     raise TypeError(f"unknown monitor event {ev!r}")
@@ -635,15 +654,45 @@ def on_alive(st: MonitorState, service: str, alive: bool, p: MonitorParams,
     return _conclude(st, p, events)
 
 
-def on_diag(st: MonitorState, service: str, state: str, p: MonitorParams,
-            wall_s: float) -> tuple[MonitorState, Outputs]:
-    """A service's diagnostics: "done" before its token goes means it finished, not crashed."""
+def on_diag(st: MonitorState, service: str, state: str, p: MonitorParams, wall_s: float,
+            verified: bool = False, stamp_ns: int = 0) -> tuple[MonitorState, Outputs]:
+    """A service's diagnostics: "done" before its token goes means it finished, not crashed.
+
+    "done" exempts a service from the loss rules, so it is honoured only when `verified` (its tag,
+    checked by the node) and only at the run's end: a plant's when its stamp is the end of the
+    states the monitor has seen (held until they arrive: the status overtakes them) and within
+    HORIZON_S of the run's clock (not a recording played back); any other service's only once the
+    plant has finished (before that, a service that goes is lost, whatever it said).
+    """
     st = _advance(st, wall_s, None)
     events = []
     if state == "done" and service not in st.finished and service in p.watched_services:
-        events.append(f"{service}: finished")
-        st = _evolve(st, finished=st.finished | {service})
+        if not verified:
+            events.append(f"{service}: 'done' not authenticated: refused (no exemption)")
+        elif service in PLANT_PRODUCERS:
+            if st.now_ns is not None and st.now_ns - stamp_ns > round(HORIZON_S * 1e9):
+                events.append(f"{service}: 'done' stamped {stamp_ns / 1e9:.3f} s, over {HORIZON_S:g} s before the "
+                              "run's clock: refused (no exemption)")
+            else:
+                st = _evolve(st, pending_done={**st.pending_done, service: stamp_ns})
+                st = _finish_pending(st, events)
+        elif st.plant_finished:
+            events.append(f"{service}: finished")
+            st = _evolve(st, finished=st.finished | {service})
+        else:
+            events.append(f"{service}: 'done' before the plant's end: refused (no exemption)")
     return _conclude(st, p, events)
+
+
+def _finish_pending(st: MonitorState, events: list[str]) -> MonitorState:
+    """A plant's proven "done" counts once the monitor has seen its states up to the done's stamp."""
+    newest = st.newest_state_ns if st.newest_state_ns is not None else -1
+    due = {svc for svc, t in st.pending_done.items() if t <= newest}
+    if not due:
+        return st
+    events.extend(f"{svc}: finished" for svc in sorted(due))
+    return _evolve(st, finished=st.finished | due,
+                   pending_done={k: v for k, v in st.pending_done.items() if k not in due})
 
 
 def tick_wall(st: MonitorState, wall_s: float, p: MonitorParams,
@@ -652,13 +701,15 @@ def tick_wall(st: MonitorState, wall_s: float, p: MonitorParams,
     return _conclude(_advance(st, wall_s, run_ns), p, [])
 
 
-def on_estop(st: MonitorState, msg: EStop, p: MonitorParams, wall_s: float) -> tuple[MonitorState, Outputs]:
-    """An EStop on the bus from someone else (our own echo is ignored)."""
-    if msg.source == p.name:
+def on_estop(st: MonitorState, msg: EStop, p: MonitorParams, wall_s: float, verified: bool = False,
+             own: bool = False) -> tuple[MonitorState, Outputs]:
+    """An EStop on the bus: our own echo (told by its tag, `own`) is ignored; anyone may engage;
+    a reset counts only when `verified` (see `reset`)."""
+    if own:
         return st, Outputs()
     if msg.engaged:
         return engage(st, msg.source, msg.reason, p, wall_s)
-    return reset(st, msg.source, p, msg.reason, wall_s)
+    return reset(st, msg.source, p, msg.reason, wall_s, verified)
 
 
 def engage(st: MonitorState, source: str, reason: str, p: MonitorParams,
@@ -675,12 +726,14 @@ def engage(st: MonitorState, source: str, reason: str, p: MonitorParams,
 
 
 def reset(st: MonitorState, source: str, p: MonitorParams, reason: str = "",
-          wall_s: float | None = None) -> tuple[MonitorState, Outputs]:
-    """A reset request from `source`: honoured only from reset_sources; a persisting cause re-latches."""
+          wall_s: float | None = None, verified: bool = False) -> tuple[MonitorState, Outputs]:
+    """A reset request from `source`: honoured only when verified (its tag valid and fresh) and from
+    reset_sources; a persisting cause re-latches."""
     st = _advance(st, wall_s, None)
-    if source not in p.reset_sources:
+    if not verified or source not in p.reset_sources:
         st = _evolve(st, refused_resets=st.refused_resets + 1)
-        text = f"{refusal_prefix(source)} (allowed: {', '.join(p.reset_sources)})"
+        text = (f"{refusal_prefix(source)} (allowed: {', '.join(p.reset_sources)})" if verified
+                else f"{refusal_prefix(source)}: not authenticated")
         estop = None
         if st.latched and p.mode == "enforce":
             estop = EStop(stamp_ns=_now(st), engaged=True, reason=_clip(f"{text}; still latched: {st.latch_reason}"),
@@ -718,8 +771,10 @@ def _clip(text: str) -> str:
 def _conclude(st: MonitorState, p: MonitorParams, events: list[str],
               estop: EStop | None = None) -> tuple[MonitorState, Outputs]:
     """Evaluate the rules, latch on STOP (enforce), confirm the plant obeys, emit status when due."""
-    findings = evaluate(st, p)
     events = list(events)
+    if st.pending_done:
+        st = _finish_pending(st, events)
+    findings = evaluate(st, p)
     now = _now(st)
     stops = [f for f in findings if f.action is Action.STOP]
     if p.mode == "enforce" and stops and not st.latched:

@@ -13,7 +13,10 @@ and one `Node` class gives every service the same habits:
 - latched values (gains, e-stop, goal) are published and also served by a
   queryable on the same key, so a late joiner gets them with `get`;
 - a liveliness token `alive/<service>` once the node is ready, and its
-  diagnostics (`diag/<service>`, a ServiceStatus) served the same way.
+  diagnostics (`diag/<service>`, a ServiceStatus) served the same way;
+- with the deployment key (`auth_key`, `--auth-key`) the diagnostics carry
+  the service's HMAC tag, stamped on the service's clock (`Node.clock`), and
+  e-stops can be signed (`sign_estop`) and verified (`services.common.auth`).
 
 A node holds no algorithm: it decodes, calls a core, publishes.
 """
@@ -33,6 +36,7 @@ import msgspec
 import zenoh
 
 from schemas import Keys, Message, SchemaError, ServiceStatus, codec, type_for
+from services.common import auth
 
 from .errors import ConfigError
 
@@ -99,13 +103,14 @@ class TypedPublisher:
         self._seq = 0
         self._lock = threading.Lock()
 
-    def put(self, msg: Message) -> Message:
-        """Validate, number and send `msg`; return the message as sent."""
+    def put(self, msg: Message, sign: Callable[[Message], Message] | None = None) -> Message:
+        """Validate, number and send `msg` (`sign`: adds its tag once numbered); return the message as sent."""
         if type(msg) is not self.tp:
             raise TypeError(f"{self.rel} carries {self.tp.__name__}, not {type(msg).__name__}")
         with self._lock:
             self._seq += 1
-            msg = codec.validate(msgspec.structs.replace(msg, seq=self._seq))
+            msg = msgspec.structs.replace(msg, seq=self._seq)
+            msg = codec.validate(sign(msg) if sign is not None else msg)
             self._pub.put(codec.encode(msg, check=False))
         self._node._count("published", self.rel)
         return msg
@@ -125,8 +130,13 @@ class Node:
     LOG_FIRST_REJECTS = 5
 
     def __init__(self, name: str, robot: str = "r1", config: zenoh.Config | None = None,
-                 logger: logging.Logger | None = None):
+                 logger: logging.Logger | None = None, auth_key: bytes | None = None):
         self.name = name
+        self.robot = robot
+        self.auth_key = auth_key
+        #: The service's clock for its diagnostics' stamp (ns, run clock); None: stamp 0.
+        self.clock: Callable[[], int] | None = None
+        self._status_seq = 0
         self.keys = Keys(robot)
         self._config = config if config is not None else build_config()
         self.log = logger or logging.getLogger(f"cushion.{name}")
@@ -201,12 +211,30 @@ class Node:
             self.event(f"rejected #{n} on {rel}: {reason}")
 
     def status(self) -> ServiceStatus:
+        """The diagnostics now, signed when the node holds the deployment key."""
+        stamp = max(0, int(self.clock())) if self.clock is not None else 0
         with self._lock:
-            return ServiceStatus(
-                stamp_ns=0, service=self.name, state=self.state, received=dict(self.received),
-                published=dict(self.published), rejected=dict(self.rejected),
+            self._status_seq += 1
+            st = ServiceStatus(
+                stamp_ns=stamp, seq=self._status_seq, service=self.name, state=self.state,
+                received=dict(self.received), published=dict(self.published), rejected=dict(self.rejected),
                 stale_events=self.stale_events, events=tuple(self.events),
                 extra={k: float(v) for k, v in self.extra.items()})
+        if self.auth_key is None:
+            return st
+        return msgspec.structs.replace(st, auth=auth.sign(self.auth_key, auth.status_fields(self.robot, st)))
+
+    # -- the deployment key ------------------------------------------------------------
+    def sign_estop(self, msg: Message) -> Message:
+        """`msg` (an EStop, numbered) with its tag; unchanged without a key (then no reset it carries is obeyed)."""
+        if self.auth_key is None:
+            return msg
+        return msgspec.structs.replace(msg, auth=auth.sign(self.auth_key, auth.estop_fields(self.robot, msg)))
+
+    def verified(self, msg: Message) -> bool:
+        """Whether an EStop or ServiceStatus carries a valid tag under this node's key (no freshness)."""
+        fields = auth.status_fields if isinstance(msg, ServiceStatus) else auth.estop_fields
+        return auth.verify(self.auth_key, fields(self.robot, msg), getattr(msg, "auth", ""))
 
     def publish_status(self) -> None:
         if self._diag_pub is not None:
@@ -252,18 +280,25 @@ class Node:
 
         self._entities.append(self.session.declare_subscriber(self.keys[rel], on_sample))
 
-    def latch(self, rel: str, msg: Message, publisher: TypedPublisher | None = None) -> Message:
-        """Publish `msg` and serve it to late joiners from a queryable on the same key."""
+    def latch(self, rel: str, msg: Message, publisher: TypedPublisher | None = None,
+              sign: Callable[[Message], Message] | None = None) -> Message:
+        """Publish `msg` (`sign`: see TypedPublisher.put), and serve it to late joiners from a queryable on its key."""
+        pub = publisher or self._latch_pub(rel, type(msg))
+        sent = pub.put(msg, sign)
+        self.serve(rel, sent)
+        return sent
+
+    def serve(self, rel: str, msg: Message) -> None:
+        """Serve `msg` as it is (a message this node received and holds, e.g. the e-stop it obeys) from a
+        queryable on `rel`, without publishing it: a late joiner's `get` finds it while this node runs."""
         if rel not in self._latched:
-            def on_query(query: zenoh.Query, rel=rel) -> None:
+            def on_query(query: zenoh.Query, rel=rel, tp=type(msg)) -> None:
                 data = self._latched.get(rel)
                 if data is not None:
-                    query.reply(query.key_expr, data, encoding=_encoding(type(msg)))
+                    query.reply(query.key_expr, data, encoding=_encoding(tp))
+            self._latched[rel] = codec.encode(msg, check=False)
             self._entities.append(self.session.declare_queryable(self.keys[rel], on_query, complete=True))
-        pub = publisher or self._latch_pub(rel, type(msg))
-        sent = pub.put(msg)
-        self._latched[rel] = codec.encode(sent, check=False)
-        return sent
+        self._latched[rel] = codec.encode(msg, check=False)
 
     def _latch_pub(self, rel: str, tp: type[Message]) -> TypedPublisher:
         name = f"_latch_pub_{rel}"

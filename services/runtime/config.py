@@ -147,6 +147,8 @@ def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on")
     g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE", help="zenoh config override (JSON5)")
     p.add_argument("--params", help="service parameter file (TOML)")
+    p.add_argument("--auth-key", metavar="FILE", help="the deployment key (hex, mode 0600; `cushion run` makes one "
+                   "per run): signs this service's diagnostics, and e-stop resets are obeyed only with its tag")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -156,6 +158,19 @@ def zenoh_config(args: argparse.Namespace):
 
     return build_config(args.config, mode=args.mode, connect=args.connect, listen=args.listen,
                         overrides=args.cfg)
+
+
+def auth_key(args: argparse.Namespace) -> bytes | None:
+    """The deployment key named by --auth-key (None without one); a bad key file is a ConfigError."""
+    from services.common.auth import KeyError_, load_key
+
+    path = getattr(args, "auth_key", None)
+    if path is None:
+        return None
+    try:
+        return load_key(path)
+    except KeyError_ as exc:
+        raise ConfigError(f"--auth-key: {exc}") from None
 
 
 def setup_logging(name: str, level: str = "INFO") -> logging.Logger:

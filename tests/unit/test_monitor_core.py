@@ -91,9 +91,10 @@ class Feed:
     def alive(self, svc, up=True, wall_ms=0.0):
         return self.ev(Alive(svc, up, wall(wall_ms)))
 
-    def estop_msg(self, engaged, source, reason="", wall_ms=0.0):
+    def estop_msg(self, engaged, source, reason="", wall_ms=0.0, verified=True):
+        """An EStop; verified: the node found its tag valid and fresh (the core trusts that verdict)."""
         return self.ev(Sample("safety/estop", EStop(stamp_ns=0, engaged=engaged, reason=reason, source=source),
-                              wall(wall_ms)))
+                              wall(wall_ms), verified=verified))
 
     def up(self):
         for svc in self.p.critical:
@@ -247,7 +248,7 @@ def test_only_an_allowed_source_resets():
 
 def test_monitor_ignores_its_own_echo():
     f = _latched_feed()
-    f.ev(Sample("safety/estop", EStop(stamp_ns=0, engaged=False, source="monitor"), wall(100)))
+    f.ev(Sample("safety/estop", EStop(stamp_ns=0, engaged=False, source="monitor"), wall(100), own=True))
     assert f.st.latched and f.st.refused_resets == 0
 
 
@@ -283,9 +284,9 @@ def test_engage_and_reset_functions_directly():
     p = MonitorParams().validate()
     s, out = engage(initial_state(p), "user", "", p, wall_s=1.0)
     assert s.latched and out.estop.engaged and s.latch_reason == "engaged by user"
-    s, out = reset(s, "user", p, wall_s=1.0)
+    s, out = reset(s, "user", p, wall_s=1.0, verified=True)
     assert not s.latched and out.estop is not None and not out.estop.engaged
-    s, out = reset(s, "user", p, wall_s=1.0)
+    s, out = reset(s, "user", p, wall_s=1.0, verified=True)
     assert out.estop is None and "nothing latched" in out.events[0]
 
 
@@ -462,7 +463,7 @@ def test_finished_services_are_not_lost_and_a_finished_plant_stops_nothing():
     f = Feed().up()
     for k in range(10):
         f.loop(k * 5)
-    f.ev(Diag("twin", "done", wall(50)))
+    f.ev(Diag("twin", "done", verified=True, wall_s=wall(50)))
     f.alive("twin", False, wall_ms=50)
     assert not f.st.latched
     f.alive("controller", False, wall_ms=51)  # end of run: the services are stopped
@@ -475,7 +476,7 @@ def test_finished_services_are_not_lost_and_a_finished_plant_stops_nothing():
 def test_a_restarted_plant_is_judged_again():
     f = Feed().up()
     f.loop(0)
-    f.ev(Diag("twin", "done", wall(1)))
+    f.ev(Diag("twin", "done", verified=True, wall_s=wall(1)))
     f.alive("twin", False, wall_ms=1)
     f.alive("twin", True, wall_ms=2)
     f.alive("twin", False, wall_ms=3)
@@ -490,7 +491,7 @@ def test_a_vanished_plant_waits_finish_grace_for_its_done_status():
     f.alive("twin", False, wall_ms=10)
     f.ev(Tick(wall(60)))
     assert not f.st.latched and "twin:lost" in f.statuses[-1].degraded
-    f.ev(Diag("twin", "done", wall(70)))
+    f.ev(Diag("twin", "done", verified=True, wall_s=wall(70)))
     f.ev(Tick(wall(500)))
     assert not f.st.latched and "twin:done" in f.statuses[-1].degraded
     # Without the status, the loss stops the robot once the grace is over.
@@ -642,3 +643,61 @@ def test_stale_estimate_is_critical_with_camera_feedback():
 
 def make_status_tags(f: Feed) -> tuple[str, ...]:
     return core.make_status(f.st, f.p).degraded
+
+
+# -- proofs: resets and "done" (the node verifies tags, the core applies the verdict) ---------------
+
+def test_a_reset_without_a_valid_tag_is_refused_even_from_an_allowed_source_and_answered():
+    f = _latched_feed()
+    out = f.estop_msg(False, "user", "let me go", wall_ms=100, verified=False)
+    assert f.st.latched and f.st.refused_resets == 1 and f.st.resets == 0
+    assert out.estop.engaged and out.estop.reason.startswith(core.refusal_prefix("user"))
+    assert "not authenticated" in out.estop.reason
+
+
+def test_a_reset_naming_the_monitor_that_is_not_its_own_echo_is_refused():
+    f = _latched_feed()
+    for verified in (False, True):  # a forgery, or another key holder speaking for the monitor
+        out = f.estop_msg(False, "monitor", "forged", wall_ms=100, verified=verified)
+        assert f.st.latched and out.estop.engaged and "refused" in out.estop.reason
+    assert f.st.refused_resets == 2
+
+
+def test_a_done_that_is_not_authenticated_exempts_nothing():
+    f = Feed().up()
+    for k in range(10):
+        f.loop(k * 5)
+    out = f.ev(Diag("controller", "done", wall(50)))
+    assert "not authenticated" in out.events[0] and "controller" not in f.st.finished
+    f.alive("controller", False, wall_ms=51)
+    assert f.st.latched and "controller" in f.st.latch_reason
+    g = Feed().up()
+    g.loop(0)
+    g.ev(Diag("twin", "done", wall(1)))  # a forged plant "done" downgrades nothing
+    g.alive("twin", False, wall_ms=1)
+    g.ev(Tick(wall(200)))
+    assert g.st.latched and "twin" in g.st.latch_reason
+
+
+def test_an_authenticated_done_before_the_plants_end_exempts_nothing():
+    f = Feed().up()
+    f.loop(0)
+    out = f.ev(Diag("controller", "done", wall(1), verified=True))
+    assert "before the plant's end" in out.events[0]
+    f.alive("controller", False, wall_ms=2)
+    assert f.st.latched and "controller" in f.st.latch_reason
+
+
+def test_a_plants_done_counts_once_its_states_up_to_its_stamp_are_seen_and_not_from_long_ago():
+    f = Feed().up()
+    f.loop(0)
+    f.ev(Diag("twin", "done", wall(1), verified=True, stamp_ns=20 * MS))  # overtook its last states
+    assert "twin" not in f.st.finished and f.st.pending_done == {"twin": 20 * MS}
+    for k in range(1, 5):
+        f.loop(k * 5)
+    assert "twin" in f.st.finished and not f.st.pending_done
+    g = Feed().up()
+    for k in range(0, 1300, 200):  # 6 s of run clock
+        g.loop(k * 5)
+    out = g.ev(Diag("twin", "done", wall(2), verified=True, stamp_ns=0))  # a genuine "done" played back
+    assert "refused" in out.events[0] and "twin" not in g.st.finished
