@@ -11,6 +11,15 @@ nothing upstream knows which one it drives. Clocks (DESIGN §4):
   loss of the commander's liveliness token ends the wait at once.
 - wall: ticks on real time; the latest command is used, subject to the
   same watchdog.
+
+E-stop: engaged by anyone; a reset is obeyed only with a valid, fresh tag
+(the deployment key, `--auth-key`; `services.common.auth`) from an allowed
+source, else refused and counted. The twin serves the e-stop it obeys on
+`safety/estop` (a queryable), so the latch outlives any one process: a
+monitor or controller started later finds it. At start it adopts an engaged
+e-stop that anyone serves. With `--monitor-timeout S` (enforcing stacks) a
+lost safety monitor is an e-stop too (`services.runtime.monitor_watch`): the
+twin engages, publishes and serves it.
 """
 
 from __future__ import annotations
@@ -21,7 +30,9 @@ import time
 import numpy as np
 
 from schemas import EStop, PlantState, WheelForces
+from services.common import auth
 from services.runtime.lockstep import LockstepWait
+from services.runtime.monitor_watch import MonitorWatch
 
 from .catalog import UnknownScenario, resolve
 from .plant import PlantCore, TwinParams
@@ -50,6 +61,10 @@ class TwinNode:
         node.subscribe("safety/estop", self.on_estop)
         node.watch_alive(self.on_alive)
         self.report = None
+        self.fresh = auth.Freshness()
+        self.watch: MonitorWatch | None = None
+        self.finished = threading.Event()
+        node.clock = lambda: self.core.t_ns  # the diagnostics' stamp: a "done" is stamped with the run's end
 
     # -- callbacks (zenoh threads): hand over, nothing else ------------------------------
     def on_cmd(self, msg: WheelForces) -> None:
@@ -63,15 +78,51 @@ class TwinNode:
             self.cond.notify_all()
 
     def on_estop(self, msg: EStop) -> None:
-        """Hand the e-stop to the core's gate: engage from anyone, reset only from an allowed source
-        (`GateParams.reset_sources`; a refused reset is counted)."""
+        """Hand the e-stop to the core's gate: engage from anyone, reset only with a valid, fresh tag from an
+        allowed source (`GateParams.reset_sources`; a refused reset is counted); serve what is obeyed."""
+        why = None
         with self.cond:
-            obeyed = self.core.set_estop(msg.engaged, msg.source)
+            was = self.core.estop_since_ns is not None
+            if not msg.engaged:
+                why = auth.check_reset(self.node.auth_key, self.node.robot, msg, self.fresh, self.core.t_ns)
+            obeyed = self.core.set_estop(msg.engaged, msg.source, why is None)
         if not obeyed:
             allowed = sorted(self.core.gate.params.reset_sources)
-            self.node.reject("safety/estop", f"reset from {msg.source!r} refused (allowed: {allowed})")
+            self.node.reject("safety/estop", f"reset from {msg.source!r} refused ({why or f'allowed: {allowed}'})")
             return
+        self.node.serve("safety/estop", msg)
+        if not msg.engaged and self.watch is not None:
+            self.watch.rearm()
+        if msg.engaged and was:
+            return  # latched already (our own e-stop's echo, the monitor adopting it): nothing new
         self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
+
+    def on_monitor_lost(self, why: str) -> None:
+        """A lost safety monitor: engage the e-stop, publish it (signed) and serve it."""
+        with self.cond:
+            self.core.set_estop(True, SERVICE)
+            t = self.core.t_ns
+        self.node.event(f"e-stop engaged at t={t / 1e9:.3f} s: {why}")
+        self.node.extra["monitor_losses"] = float(self.watch.losses if self.watch else 1)
+        self.node.latch("safety/estop", EStop(stamp_ns=t, engaged=True, source=SERVICE, reason=why[:512]),
+                        sign=self.node.sign_estop)
+
+    def watch_monitor(self, bound_s: float, stop: threading.Event) -> None:
+        """Watch the safety monitor (see services.runtime.monitor_watch) from a thread, every 20 ms of wall."""
+        # The controller paces the lockstep to the monitor's status (bound_s); the twin runs a tick ahead of
+        # it and sees the statuses by another path: 50 ms of run clock and 0.5 s of wall more before it judges.
+        self.watch = MonitorWatch(self.node, bound_s, self.clock, self.on_monitor_lost, slack_s=0.5, lead_s=0.05)
+
+        def loop() -> None:
+            while not (stop.wait(0.02) or self.finished.is_set()):
+                self.watch.check(self.core.t_ns)
+
+        self.watch_thread = threading.Thread(target=loop, name="monitor-watch", daemon=True)
+
+    def start_watch(self) -> None:
+        if self.watch is not None:
+            self.watch.arm(self.core.t_ns)
+            self.watch_thread.start()
 
     def on_alive(self, service: str, alive: bool) -> None:
         if service != self.commander:
@@ -145,8 +196,9 @@ class TwinNode:
 
 def main(argv: list[str]) -> int:
     from services.runtime.bus import Node, wait_alive
-    from services.runtime.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.config import auth_key, load_params, service_parser, setup_logging, stop_event, zenoh_config
     from services.runtime.errors import ConfigError
+    from services.runtime.monitor_watch import check_bound
 
     p = service_parser("cushion twin", "The plant twin: eq. (1) with RK4, watchdog, e-stop, saturation.")
     p.add_argument("--scenario", default="eq28", help="scenario name or file (start pose and duration)")
@@ -157,7 +209,14 @@ def main(argv: list[str]) -> int:
     p.add_argument("--commander", default="controller", help="service whose commands the twin waits for (sim)")
     p.add_argument("--start-timeout", type=float, default=60.0, help="bound on waiting for --wait-for (s)")
     p.add_argument("--load-at", metavar="T:KG", help="the true load becomes KG at run time T (s)")
+    p.add_argument("--monitor-timeout", type=float, default=0.0, metavar="S",
+                   help="a lost safety monitor (token gone, or safety/status older than S s of the run's clock) "
+                        "is an e-stop; 0 (default): not watched")
     args = p.parse_args(argv)
+    try:
+        check_bound(args.monitor_timeout)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     try:
         scenario = resolve(args.scenario)
     except UnknownScenario as exc:
@@ -177,14 +236,18 @@ def main(argv: list[str]) -> int:
         if not (t_s >= 0 and 0 <= kg <= 500):
             raise ConfigError(f"--load-at needs T >= 0 s and 0 <= KG <= 500 kg, got {args.load_at!r}")
         load_at = (round(t_s * 1e9), kg)
+    key = auth_key(args)
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
     core = PlantCore(params, np.asarray(X0), np.asarray(Xdot0))
-    with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
+    with Node(SERVICE, args.robot, zenoh_config(args), log, auth_key=key) as node:
         world = scenario.source.world() if scenario.kind == "world" else None
         twin = TwinNode(node, core, args.clock, round(duration * 1e9), args.commander, world, load_at)
+        if args.monitor_timeout > 0:
+            twin.watch_monitor(args.monitor_timeout, stop)
         for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
-            twin.on_estop(e)
+            if e.engaged:  # (a served reset is history: whoever serves an engaged one wins)
+                twin.on_estop(e)
         node.ready()
         want = [s for s in args.wait_for.split(",") if s]
         missing = wait_alive(node, want, args.start_timeout, stop)
@@ -193,7 +256,11 @@ def main(argv: list[str]) -> int:
             node.event(f"services not alive after {args.start_timeout} s: {', '.join(sorted(missing))}")
             return 1
         log.info("start: clock=%s load=%.1f kg duration=%.1f s", args.clock, params.load_kg, duration)
-        twin.run(stop)
+        twin.start_watch()
+        try:
+            twin.run(stop)
+        finally:
+            twin.finished.set()
         node.state = "done"
         node.publish_status()
     return 0

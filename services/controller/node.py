@@ -13,6 +13,18 @@ runs out is logged and counted, the reference is then treated as lost and
 the core's staleness deadline brings the robot to a controlled stop
 (`services.runtime.lockstep.LockstepWait`; its bound, 2 s by default, nests
 between the monitor's and the twin's, see `services.common.timeouts.WAITS`).
+
+E-stop: engaged by anyone; a reset is obeyed only with a valid, fresh tag (the
+deployment key, `--auth-key`; `services.common.auth`) from one of the plant
+gate's reset sources, else refused and counted. The controller serves the
+e-stop it obeys on `safety/estop` (a queryable), and at start adopts an
+engaged one that anyone serves, so a controller started after an e-stop
+starts stopped. With `--monitor-timeout S` (enforcing stacks) a lost safety
+monitor is an e-stop (`services.runtime.monitor_watch`); on the sim clock the
+controller first waits, at most MONITOR_WAIT_S of wall time, for the
+monitor's status to come within S of the tick, so the lockstep never runs
+ahead of the monitor (that wait follows the reference wait: 2 s + 1 s stays
+under the twin's 4 s wait for the command, `services.common.timeouts.WAITS`).
 """
 
 from __future__ import annotations
@@ -26,16 +38,19 @@ from dataclasses import replace
 import numpy as np
 
 from schemas import EStop, Gains, PlantState, Reference, WheelForces
+from services.common import auth
 from services.common.gains import GAIN_PRESETS
 from services.common.gains import Gains as GainSet
 from services.common.gate import RESET_SOURCES
 from services.common.reference import RefSample
 from services.common.timeouts import default_timeout
 from services.runtime.lockstep import LockstepWait
+from services.runtime.monitor_watch import MonitorWatch
 
 from . import core
 
 SERVICE = "controller"
+MONITOR_WAIT_S = 1.0  # sim: wall bound on waiting for the monitor's status to catch up with a tick
 
 
 def ref_sample(msg: Reference) -> RefSample:
@@ -55,6 +70,9 @@ class ControllerNode:
         self.reference = LockstepWait(node, self.cond, lockstep_timeout_s, sample="reference for",
                                       source="reference source", resumed="reference")
         self.estop = False
+        self.fresh = auth.Freshness()
+        self.t_ns: int | None = None  # the newest state's stamp: this node's clock
+        self.watch: MonitorWatch | None = None
         self.answered: dict[int, WheelForces] = {}
         self.pub = node.publisher("cmd/wheels")
         node.subscribe(state_key, self.states.put)
@@ -88,17 +106,42 @@ class ControllerNode:
             self.cond.notify_all()
 
     def on_estop(self, msg: EStop) -> None:
-        """Engage from anyone; reset only from an allowed source (a refused reset is counted)."""
-        if not msg.engaged and msg.source not in RESET_SOURCES:
-            self.node.reject("safety/estop", f"reset from {msg.source!r} refused (allowed: {list(RESET_SOURCES)})")
-            return
+        """Engage from anyone; reset only with a valid, fresh tag from an allowed source (a refused reset is
+        counted); serve the e-stop obeyed."""
+        if not msg.engaged:
+            if msg.source not in RESET_SOURCES:
+                why = f"allowed: {list(RESET_SOURCES)}"
+            else:
+                with self.cond:
+                    why = auth.check_reset(self.node.auth_key, self.node.robot, msg, self.fresh, self.t_ns)
+            if why is not None:
+                self.node.reject("safety/estop", f"reset from {msg.source!r} refused ({why})")
+                return
         with self.cond:
+            was = self.estop
             if msg.engaged:
                 self.estop = True
             else:
                 self.estop = False
                 self.state = core.reset_estop(self.state)
-        self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
+        self.node.serve("safety/estop", msg)
+        if not msg.engaged and self.watch is not None:
+            self.watch.rearm()
+        if not (msg.engaged and was):  # engaged again (the monitor adopting it): nothing new
+            self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
+
+    def watch_monitor(self, bound_s: float) -> None:
+        """Treat a lost safety monitor as an e-stop (see services.runtime.monitor_watch)."""
+        self.watch = MonitorWatch(self.node, bound_s, self.clock, self.on_monitor_lost)
+
+    def on_monitor_lost(self, why: str) -> None:
+        with self.cond:
+            self.estop = True
+            t = self.t_ns or 0
+        self.node.event(f"e-stop engaged at t={t / 1e9:.3f} s: {why}")
+        self.node.extra["monitor_losses"] = float(self.watch.losses if self.watch else 1)
+        self.node.serve("safety/estop", self.node.sign_estop(EStop(stamp_ns=t, engaged=True, source=SERVICE,
+                                                                    reason=why[:512])))
 
     def reference_for(self, t_ns: int) -> RefSample | None:
         """Sim lockstep: the reference valid at t_ns, waiting (bounded) for a promised sample."""
@@ -116,7 +159,14 @@ class ControllerNode:
         if t in self.answered:  # the twin re-sent a state it is still waiting on
             self.pub.put(self.answered[t])
             return
+        with self.cond:
+            self.t_ns = t if self.t_ns is None else max(self.t_ns, t)
         ref = self.reference_for(t)
+        if self.watch is not None:
+            if self.clock == "sim":
+                self.watch.wait_fresh(t, MONITOR_WAIT_S)
+            else:
+                self.watch.check(t)
         with self.cond:
             estop = self.estop
             pending, self.pending_gains = self.pending_gains, None
@@ -145,6 +195,8 @@ class ControllerNode:
                     with self.cond:
                         estop = self.estop
                     t = time.time_ns()
+                    if self.watch is not None and self.watch.check(t) is not None:
+                        estop = True
                     self.state, u, mode = core.stale_state_step(self.state, t, estop, self.params)
                     self.publish(t, u, mode, prev)
                 continue
@@ -153,8 +205,9 @@ class ControllerNode:
 
 def main(argv: list[str]) -> int:
     from services.runtime.bus import Node
-    from services.runtime.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.config import auth_key, load_params, service_parser, setup_logging, stop_event, zenoh_config
     from services.runtime.errors import ConfigError
+    from services.runtime.monitor_watch import check_bound
 
     p = service_parser("cushion controller", "Computed-torque controller, eq. (6) of Sun & Yu.")
     p.add_argument("--gains", help="gain preset (" + ", ".join(GAIN_PRESETS) + ") or `lmi`: wait for the "
@@ -167,7 +220,14 @@ def main(argv: list[str]) -> int:
                    help="feedback: the plant's state (default) or the estimator's (camera)")
     p.add_argument("--lockstep-timeout", type=float, default=default_timeout(SERVICE),
                    help="sim: wall bound on waiting for a reference (s, default %(default)g)")
+    p.add_argument("--monitor-timeout", type=float, default=0.0, metavar="S",
+                   help="a lost safety monitor (token gone, or safety/status older than S s of the run's clock) "
+                        "is an e-stop; 0 (default): not watched")
     args = p.parse_args(argv)
+    try:
+        check_bound(args.monitor_timeout)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     params = load_params(core.ControllerParams, args.params, {"m_nom": args.m_nom})
     if args.gains is not None and args.gains != "lmi":
         if args.gains not in GAIN_PRESETS:
@@ -177,9 +237,10 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"--blend must be in [0, 10] s, got {args.blend:g}")
     if not (args.lockstep_timeout > 0):
         raise ConfigError("--lockstep-timeout must be positive")
+    key = auth_key(args)
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
-    with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
+    with Node(SERVICE, args.robot, zenoh_config(args), log, auth_key=key) as node:
         lmi = args.gains == "lmi"
         ctl = ControllerNode(node, params, args.clock, args.lockstep_timeout, args.blend, follow_gains=lmi,
                              state_key=args.state_key)
@@ -197,9 +258,14 @@ def main(argv: list[str]) -> int:
             ctl.params = params
             ctl.pending_gains = None  # the latched value is the starting set, not a switch
             node.event(f"starting with gains from {g.source}: certified |θ̇| ≤ {g.certified_bound}", logging.INFO)
+        if args.monitor_timeout > 0:
+            ctl.watch_monitor(args.monitor_timeout)
         for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
-            ctl.on_estop(e)
+            if e.engaged:  # (a served reset is history: whoever serves an engaged one wins)
+                ctl.on_estop(e)
         node.ready()
+        if ctl.watch is not None:
+            ctl.watch.arm()
         log.info("gains %s: Kp=%s Kd=%s, m_nom=%.1f kg", args.gains or "config", params.gains.kp, params.gains.kd,
                  params.m_nom)
         ctl.run(stop)

@@ -3,8 +3,12 @@
 Engaging publishes `EStop(engaged=True)` on `safety/estop` (latched: this
 process serves it to late joiners while it runs, and an enforcing monitor
 adopts it and serves it from then on); `--reset` publishes
-`EStop(engaged=False)`, which the monitor honours only from its allowed
-reset sources. The command then waits, bounded by `--timeout`, for proof:
+`EStop(engaged=False)`, which the monitor, the plant and the controller
+honour only from an allowed source and only with a valid tag: the HMAC with
+the deployment key (`--auth-key FILE`, the run directory's `auth.key` for
+`cushion run`; `services.common.auth`), over a stamp on the run's clock (a
+reset is refused when replayed, or made for another moment). Engaging needs
+no key (it is signed when one is given). The command then waits, bounded by `--timeout`, for proof:
 
 1. delivery: a second session, subscribed through the router, receives the
    very message sent (so it left this process and the router forwarded it);
@@ -90,7 +94,7 @@ def _same(a: EStop, b: EStop) -> bool:
 
 def main(argv: list[str]) -> int:
     from services.runtime.bus import Node
-    from services.runtime.config import service_parser, zenoh_config
+    from services.runtime.config import auth_key, service_parser, zenoh_config
     from services.runtime.errors import ConfigError
 
     p = service_parser("cushion estop", "Engage (default) or --reset the latched e-stop on safety/estop.")
@@ -107,12 +111,13 @@ def main(argv: list[str]) -> int:
     if not (0 < args.timeout <= 600):
         raise ConfigError(f"--timeout must be in (0, 600] s, got {args.timeout:g}")
     conf = zenoh_config(args)
+    key = auth_key(args)
     engage = not args.reset
     what = "engaged" if engage else "reset"
     reason = args.reason or ("manual e-stop" if engage else "manual reset")
     w = _Watch()
     try:
-        with Node("estop_probe", args.robot, conf) as probe, Node("estop", args.robot, conf) as node:
+        with Node("estop_probe", args.robot, conf) as probe, Node("estop", args.robot, conf, auth_key=key) as node:
             probe.subscribe("safety/status", w.on_status)
             probe.subscribe("safety/estop", w.on_estop)
             # Round trips through the router after the probe's declarations, so the publisher knows of
@@ -124,7 +129,7 @@ def main(argv: list[str]) -> int:
                 w.cond.wait_for(lambda: w.status is not None, timeout=min(CLOCK_WAIT_S, args.timeout / 4))
                 stamp = w.status.stamp_ns if w.status is not None else time.time_ns()
                 w.sent = EStop(stamp_ns=stamp, engaged=engage, reason=reason, source=args.source)
-            node.latch("safety/estop", w.sent)
+            node.latch("safety/estop", w.sent, sign=node.sign_estop)
             with w.cond:
                 w.cond.wait_for(lambda: w.delivered and w.verdict(engage, args.source) is not None,
                                 timeout=max(0.0, deadline - time.monotonic()))
@@ -137,7 +142,8 @@ def main(argv: list[str]) -> int:
     if verdict is not None:
         kind, detail = verdict
         if kind == "refused":
-            print(f"{head}: REFUSED by the monitor: {detail}")
+            hint = "" if key is not None or engage else " (no --auth-key: a reset needs the deployment key)"
+            print(f"{head}: REFUSED by the monitor: {detail}{hint}")
             return 1
         if kind == "relatched":
             print(f"{head}: accepted, but the monitor latched again at once: {detail}")

@@ -17,13 +17,21 @@ token: once `alive/monitor` shows, the monitor sees everything.
 In enforce mode the e-stop is latched with `Node.latch` (reliable BLOCK
 publisher plus a queryable, so a late joiner gets it); the monitor also
 re-latches an e-stop engaged by someone else (`cushion estop`), whose own
-process is gone a moment later. The diagnostics count rejected messages
-(undecodable ones, and resets from sources that may not reset) and carry
-the monitor's figures.
+process is gone a moment later, and on start re-asserts one that the plant
+or the controller still holds (they serve the e-stop they obey). The diagnostics count rejected messages
+(undecodable ones, resets that are not authenticated, fresh and from an allowed source, and "done"
+statuses that are not authenticated) and carry the monitor's figures.
+
+Proofs (`services.common.auth`, the deployment key of `--auth-key`): the
+node checks every reset's tag and freshness and every "done" status's tag,
+and hands the core the verdict (`Sample.verified`, `Diag.verified`); it signs
+every e-stop it publishes and keeps the tags, so that it tells its own echo
+by its tag (`Sample.own`): a message naming the monitor proves nothing.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import queue
@@ -33,6 +41,7 @@ from collections import deque
 from functools import partial
 
 from schemas import EStop, ServiceStatus
+from services.common import auth
 
 from . import core
 
@@ -41,6 +50,7 @@ SERVICE = "monitor"
 WATCHED = ("safety/estop", "cmd/wheels", "plan/reference", "sense/ranges", "state/estimate", "state/plant")
 TICK_S = 0.02  # wall: tick the core when no input arrived for this long
 TRAIL = 24  # inputs logged with an e-stop
+OWN_TAGS = 256  # tags of the e-stops this monitor published, to tell its own echo
 
 
 class MonitorNode:
@@ -51,6 +61,9 @@ class MonitorNode:
         self._seq = itertools.count()
         self.lag_max_s = 0.0
         self.trail: deque[str] = deque(maxlen=TRAIL)  # the inputs before a latch, for the log
+        self.own_tags: deque[str] = deque(maxlen=OWN_TAGS)
+        self.fresh = auth.Freshness()
+        self.refusal = ""  # why the node refused the last reset (its tag or freshness)
         self.status_pub = node.publisher("safety/status")
         for rel in WATCHED:
             node.subscribe(rel, partial(self._on_msg, rel))
@@ -69,23 +82,49 @@ class MonitorNode:
         self._put(rel == "safety/estop", core.Sample(rel, msg, time.monotonic(), self._run_ns()))
 
     def _on_diag(self, service: str, msg: ServiceStatus) -> None:
-        self._put(True, core.Diag(service, msg.state, time.monotonic()))
+        # Verified here (cheap, stateless): the tag must name this service, on this robot, with this state.
+        ok = msg.service == service and self.node.verified(msg)
+        self._put(True, core.Diag(service, msg.state, time.monotonic(), ok, msg.stamp_ns))
 
     def _on_alive(self, service: str, alive: bool) -> None:
         self._put(True, core.Alive(service, alive, time.monotonic()))
 
     # -- main thread ---------------------------------------------------------------------
     def fetch_latched(self, timeout: float = 0.5) -> None:
-        """Adopt an e-stop that is already latched on the bus (e.g. the monitor restarted)."""
+        """Adopt an e-stop that is already latched on the bus (e.g. the monitor restarted: the plant and the
+        controller serve the one they obey). Only engaged ones: a served reset is history, not a request."""
         for msg in self.node.get("safety/estop", EStop, timeout=timeout):
-            self._on_msg("safety/estop", msg)
+            if msg.engaged:
+                self._on_msg("safety/estop", msg)
+
+    def _sign(self, msg: EStop) -> EStop:
+        signed = self.node.sign_estop(msg)
+        if signed.auth:
+            self.own_tags.append(signed.auth)
+        return signed
+
+    def _verdict(self, ev: core.Sample) -> core.Sample:
+        """An EStop's proofs: our own echo (its tag is one we made), and for a reset a valid, fresh tag."""
+        msg = ev.msg
+        if msg.auth and msg.auth in self.own_tags:
+            return dataclasses.replace(ev, own=True)
+        if msg.engaged:
+            return ev
+        now = ev.run_ns if ev.run_ns is not None else self.state.now_ns
+        why = auth.check_reset(self.node.auth_key, self.node.robot, msg, self.fresh, now)
+        self.refusal = why or ""
+        return dataclasses.replace(ev, verified=why is None)
 
     def handle(self, ev) -> None:
         """Run one input through the core and carry out its outputs (e-stop first: it matters most)."""
         refused = self.state.refused_resets
+        if isinstance(ev, core.Sample) and isinstance(ev.msg, EStop):
+            ev = self._verdict(ev)
+        if isinstance(ev, core.Diag) and ev.state == "done" and not ev.verified:
+            self.node.reject(f"diag/{ev.service}", "'done' without a valid authenticator: no exemption")
         self.state, out = core.step(self.state, ev, self.params)
         if out.estop is not None:
-            self.node.latch("safety/estop", out.estop)
+            self.node.latch("safety/estop", out.estop, sign=self._sign)
         if out.status is not None:
             self.status_pub.put(out.status)
         done = time.monotonic()
@@ -101,7 +140,8 @@ class MonitorNode:
             self.node.log.info("e-stop sent %.2f ms after its input arrived; inputs before it (oldest first): %s",
                                lag, "; ".join(self.trail))
         if self.state.refused_resets > refused:
-            self.node.reject("safety/estop", f"reset from {ev.msg.source!r} refused")
+            why = f": {self.refusal}" if self.refusal else ""
+            self.node.reject("safety/estop", f"reset from {ev.msg.source!r} refused{why}")
         if out.events or out.estop is not None:
             self._update_extra()
             self.node.publish_status()
@@ -143,7 +183,7 @@ def _is_warning(text: str) -> bool:
 
 def main(argv: list[str]) -> int:
     from services.runtime.bus import Node, build_config
-    from services.runtime.config import _Parser, load_params, service_parser, setup_logging, stop_event
+    from services.runtime.config import _Parser, auth_key, load_params, service_parser, setup_logging, stop_event
 
     prog, about = "cushion monitor", ("Live safety monitor: |θ̇| ≤ a, collisions, lost or stale critical services; "
                                       "latches safety/estop in enforce mode.")
@@ -179,10 +219,13 @@ def main(argv: list[str]) -> int:
         params = replace(params, deadlines=replace(params.deadlines, state_estimate=0.1)).validate()
     conf = build_config(args.config, mode=args.zenoh_mode, connect=args.connect, listen=args.listen,
                         overrides=args.cfg)
+    key = auth_key(args)
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
-    with Node(SERVICE, args.robot, conf, log) as node:
+    with Node(SERVICE, args.robot, conf, log, auth_key=key) as node:
         mon = MonitorNode(node, params, args.clock)
+        if key is None:
+            log.warning("no deployment key (--auth-key): no reset and no 'done' can be verified; e-stops stay latched")
         mon.fetch_latched()
         node.ready()
         log.info("mode %s: a=%.4f rad/s tolerance=%.4f critical=%s reset by %s", params.mode, params.a,

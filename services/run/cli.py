@@ -22,7 +22,7 @@ from services.runtime.config import DEPLOY_DIR, _Parser
 from services.runtime.errors import ConfigError
 
 from .camera_fit import check_camera_view
-from .stack import DEFAULT_STACK, build, load_stack, run_values
+from .stack import AUTH_KEY_FILE, DEFAULT_STACK, build, load_stack, run_values
 from .summary import format_summary, recording_summary, summarize
 from .supervise import BusWatch, supervise
 
@@ -165,11 +165,21 @@ def run_dir(args: argparse.Namespace, spec) -> Path:
     return out
 
 
+def new_key(path: Path) -> None:
+    """A fresh deployment key for this run (a key left by an earlier run in the same directory is replaced:
+    resets signed for that run must not work in this one)."""
+    from services.common.auth import create_key
+
+    path.unlink(missing_ok=True)
+    create_key(path)
+
+
 def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     """Run the stack; return (exit code, summary). `on_started(stack, watch)` is a test hook."""
     spec, gains = check_args(args)
     stack = load_stack(args.stack)
     out = run_dir(args, spec)
+    new_key(out / AUTH_KEY_FILE)
     t_wall0 = time.monotonic()
     watch = BusWatch(args.robot)
     if spec.kind == "world":

@@ -39,6 +39,7 @@ from services.runtime.config import DEPLOY_DIR
 from services.runtime.errors import ConfigError
 
 DEFAULT_STACK = DEPLOY_DIR / "stacks" / "twin.toml"
+AUTH_KEY_FILE = "auth.key"  # in the run directory: `cushion run` writes a fresh one (services.common.auth)
 
 #: The run values a stack may name in a placeholder or a condition (units where they have one).
 VARIABLES: dict[str, str] = {
@@ -53,6 +54,8 @@ VARIABLES: dict[str, str] = {
     "load_change": "--load-change T:KG as given (s:kg), unset without it",
     "duration": "--duration (s on the run's clock), unset without it",
     "monitor_mode": "enforce | observe",
+    "enforce": "true with --monitor enforce (the plant and the controller then require a live monitor)",
+    "auth_key": "the run's deployment key file (made fresh in the run directory, mode 0600)",
     "feedback": "state | camera",
     "camera": "true with --feedback camera",
     "record": "true unless --no-record",
@@ -229,7 +232,8 @@ def run_values(args: argparse.Namespace, spec, out: Path) -> dict[str, object]:
         "record": args.record, "view": args.view, "run_dir": str(out), "run_name": out.name,
         "calibration": args.calibration, "marker_size": args.marker_size, "occlude": args.occlude,
         "occlude_from": occlude[0], "occlude_for": occlude[1], "odometry": args.odometry,
-        "estimate_load": args.estimate_load,
+        "estimate_load": args.estimate_load, "enforce": args.monitor == "enforce",
+        "auth_key": str(out / AUTH_KEY_FILE),
     }
 
 

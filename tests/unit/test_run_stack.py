@@ -209,6 +209,22 @@ CASES = [
 ]
 
 
+#: Arguments added after the capture, checked on their own (test_the_key_and_the_monitor_watch_go_to_...).
+SAFETY_ARGS = ("--auth-key", "--monitor-timeout")
+
+
+def without_safety_args(argv: list[str]) -> list[str]:
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a in SAFETY_ARGS:
+            skip = True
+        else:
+            out.append(a)
+    return out
+
+
 def started(argv: str, out) -> list[list[str]]:
     """[name, *args] of every service the run starts, in order, from the default stack file."""
     args = parser().parse_args([*shlex.split(argv), "--out", str(out)])
@@ -222,7 +238,21 @@ def test_services_and_arguments_are_the_captured_ones(argv, expected, tmp_path):
     out = tmp_path / "OUT"
     want = [line.replace("OUT/", f"{out}/").replace(" NAME ", f" {out.name} ").replace("CAL", CAL).split(" ")
             for line in expected]
-    assert started(argv, out) == want
+    assert [without_safety_args(s) for s in started(argv, out)] == want
+
+
+@pytest.mark.parametrize("argv", [c[0] for c in CASES], ids=[c[0] or "defaults" for c in CASES])
+def test_the_key_and_the_monitor_watch_go_to_the_monitor_the_controller_and_the_twin(argv, tmp_path):
+    out = tmp_path / "OUT"
+    enforce = "--monitor observe" not in argv
+    for name, *args in started(argv, out):
+        pairs = {a: args[i + 1] for i, a in enumerate(args) if a in SAFETY_ARGS}
+        want = {}
+        if name in ("monitor", "controller", "twin"):
+            want["--auth-key"] = str(out / "auth.key")
+        if name in ("controller", "twin") and enforce:
+            want["--monitor-timeout"] = "0.3"
+        assert pairs == want, (name, args)
 
 
 def write(tmp_path, text: str):
