@@ -90,20 +90,23 @@ class TwinNode:
             allowed = sorted(self.core.gate.params.reset_sources)
             self.node.reject("safety/estop", f"reset from {msg.source!r} refused ({why or f'allowed: {allowed}'})")
             return
+        if msg.engaged and was:
+            return  # latched already (our own e-stop's echo, the monitor adopting it): keep serving the cause
         self.node.serve("safety/estop", msg)
         if not msg.engaged and self.watch is not None:
             self.watch.rearm()
-        if msg.engaged and was:
-            return  # latched already (our own e-stop's echo, the monitor adopting it): nothing new
         self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
 
     def on_monitor_lost(self, why: str) -> None:
         """A lost safety monitor: engage the e-stop, publish it (signed) and serve it."""
         with self.cond:
+            was = self.core.estop_since_ns is not None
             self.core.set_estop(True, SERVICE)
             t = self.core.t_ns
-        self.node.event(f"e-stop engaged at t={t / 1e9:.3f} s: {why}")
+        self.node.event(f"e-stop {'still engaged' if was else 'engaged'} at t={t / 1e9:.3f} s: {why}")
         self.node.extra["monitor_losses"] = float(self.watch.losses if self.watch else 1)
+        if was:
+            return  # stopped already: keep serving the e-stop's cause
         self.node.latch("safety/estop", EStop(stamp_ns=t, engaged=True, source=SERVICE, reason=why[:512]),
                         sign=self.node.sign_estop)
 

@@ -124,11 +124,12 @@ class ControllerNode:
             else:
                 self.estop = False
                 self.state = core.reset_estop(self.state)
+        if msg.engaged and was:
+            return  # engaged again (the monitor adopting it): keep serving the cause
         self.node.serve("safety/estop", msg)
         if not msg.engaged and self.watch is not None:
             self.watch.rearm()
-        if not (msg.engaged and was):  # engaged again (the monitor adopting it): nothing new
-            self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
+        self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
 
     def watch_monitor(self, bound_s: float) -> None:
         """Treat a lost safety monitor as an e-stop (see services.runtime.monitor_watch)."""
@@ -136,10 +137,12 @@ class ControllerNode:
 
     def on_monitor_lost(self, why: str) -> None:
         with self.cond:
-            self.estop = True
+            was, self.estop = self.estop, True
             t = self.t_ns or 0
-        self.node.event(f"e-stop engaged at t={t / 1e9:.3f} s: {why}")
+        self.node.event(f"e-stop {'still engaged' if was else 'engaged'} at t={t / 1e9:.3f} s: {why}")
         self.node.extra["monitor_losses"] = float(self.watch.losses if self.watch else 1)
+        if was:
+            return  # stopped already: keep serving the e-stop's cause
         self.node.serve("safety/estop", self.node.sign_estop(EStop(stamp_ns=t, engaged=True, source=SERVICE,
                                                                     reason=why[:512])))
 

@@ -309,7 +309,7 @@ class Node:
         return pub
 
     def get(self, rel: str, tp: type[T] | None = None, timeout: float = 1.0, wait: bool = False) -> list[T]:
-        """Fetch a latched value (or any queryable's answers), strictly decoded.
+        """Fetch a latched value (or any queryable's answers: every server's), strictly decoded.
 
         wait=True retries until some answer arrives or `timeout` passes: a queryable
         declared just before may not have reached the router yet.
@@ -318,7 +318,11 @@ class Node:
         deadline = time.monotonic() + timeout
         while True:
             out = []
-            for reply in self.session.get(self.keys[rel], timeout=max(0.01, deadline - time.monotonic())):
+            # Every server's answer, unconsolidated: the e-stop is served by the monitor, the plant and the
+            # controller, and a late joiner must see an engaged one whoever else answers.
+            for reply in self.session.get(self.keys[rel], target=zenoh.QueryTarget.ALL,
+                                          consolidation=zenoh.ConsolidationMode.NONE,
+                                          timeout=max(0.01, deadline - time.monotonic())):
                 if reply.ok is None:
                     continue
                 try:

@@ -211,7 +211,8 @@ def test_cushion_estop_engages_and_resets_and_only_allowed_sources_reset(run_arg
         out["intruder"] = estop_cli(stack.endpoint, "--reset", "--source", "intruder")
         out["still"] = probe.statuses[-1][1]
         t_before_reset = watch.last_state_ns
-        out["reset"] = estop_cli(stack.endpoint, "--reset")
+        key = str(stack.log_dir.parent / "auth.key")  # the run's deployment key: resets need it
+        out["reset"] = estop_cli(stack.endpoint, "--reset", "--auth-key", key)
         t_reset = watch.last_state_ns
         assert watch.wait_state(t_reset + 200_000_000, timeout=30)
         out["window"] = (t_engaged, t_before_reset)
