@@ -64,7 +64,8 @@ class TwinNode:
         self.fresh = auth.Freshness()
         self.watch: MonitorWatch | None = None
         self.finished = threading.Event()
-        node.clock = lambda: self.core.t_ns  # the diagnostics' stamp: a "done" is stamped with the run's end
+        self.published_ns = 0  # the newest state published: the diagnostics' stamp, so a "done" names the
+        node.clock = lambda: self.published_ns  # last state the monitor can have seen (the run's end)
 
     # -- callbacks (zenoh threads): hand over, nothing else ------------------------------
     def on_cmd(self, msg: WheelForces) -> None:
@@ -150,6 +151,7 @@ class TwinNode:
             cmd_stale=bool(rep.cmd_stale) if rep else False,
             estop=c.estop_since_ns is not None, collision=collision, clearance=clearance,
             wheel_speeds=tuple(map(float, c.wheel_speeds())), source="twin"))
+        self.published_ns = c.t_ns
 
     def wait_command(self, stop: threading.Event) -> WheelForces | None:
         """Sim clock: the command stamped for this tick, waiting (bounded, heartbeat) unless the source is lost."""
