@@ -1,7 +1,7 @@
 """The plant twin node: subscribes `cmd/wheels` and `safety/estop`, publishes `state/plant`.
 
 It presents the plant contract that the motor bridge presents too, so
-nothing upstream knows which one it drives. Clocks (DESIGN §4):
+nothing upstream knows which one it drives. Clocks (see the README, "Clocks"):
 
 - sim: the twin owns time. Each tick it publishes the state stamped t and
   waits, bounded in wall time, for the command stamped t. A wait that runs

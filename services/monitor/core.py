@@ -1,4 +1,4 @@
-"""Safety monitor core: sources, rules and the latched e-stop, with no I/O (DESIGN §6).
+"""Safety monitor core: sources, rules and the latched e-stop, with no I/O.
 
 Modelled on nav2's collision monitor: the monitor holds *sources* (the
 newest plant state, the newest stamp of every watched key, the liveliness

@@ -121,7 +121,7 @@ def main(argv: list[str]) -> int:
             probe.subscribe("safety/status", w.on_status)
             probe.subscribe("safety/estop", w.on_estop)
             # Round trips through the router after the probe's declarations, so the publisher knows of
-            # the probe's subscription before the message goes out (TECH-NOTES §1.4: ~0.5 ms each).
+            # the probe's subscription before the message goes out (~0.5 ms each on loopback).
             probe.alive_services(timeout=1.0)
             node.alive_services(timeout=1.0)
             deadline = time.monotonic() + args.timeout
