@@ -158,7 +158,7 @@ def test_after_a_reset_the_gap_may_close_but_not_grow():
         for k in range(200, 600):  # 2 s stopped under the e-stop: 1 m behind
             f.tick(k * 5.0, 0.5, vx=0.0, estop=True)
         assert f.st.latched and not any(e.reason.startswith("tracking") for e in f.estops)
-        f.ev(Sample("safety/estop", _estop(False, "user"), wall(3000)))
+        f.ev(Sample("safety/estop", _estop(False, "user"), wall(3000), verified=True))
         x, vx = 0.5, 0.0
         for k in range(600, 2600):  # the controller re-anchors and closes the 1 m gap within ~4 s
             t = k * 5.0
