@@ -3,7 +3,7 @@
 Decoding rejects wrong types, missing or unknown fields, wrong vector
 lengths, NaN and infinity (JSON cannot carry them, and `null` is not a
 float) with a SchemaError that says where. Encoding validates too: msgspec
-would silently write NaN as `null` (TECH-NOTES §4), so an outgoing message
+would silently write NaN as `null` (docs/libraries.md), so an outgoing message
 is converted back through its type before it leaves, and a bad one is
 refused at the sender, where the bug is.
 """

@@ -1,4 +1,4 @@
-"""Key expressions: every key is `cushion/<robot>/<group>/<name>` (DESIGN §3).
+"""Key expressions: every key is `cushion/<robot>/<group>/<name>` (docs/architecture.md).
 
 Keys are derived here and nowhere else, so a service never spells a literal
 key: it asks for `Keys(robot).wheels` or `key_for(robot, "cmd/wheels")`.

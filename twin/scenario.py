@@ -1,4 +1,4 @@
-"""Scenario files (DESIGN §5c): a room, obstacles, a start pose and a goal.
+"""Scenario files (README: Scenario files): a room, obstacles, a start pose and a goal.
 
 Format
 ------

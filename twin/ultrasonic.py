@@ -7,7 +7,7 @@ heading) and belongs to a sector ("left", "front", "right"). Its echo is the
 nearest surface inside its beam cone, approximated by `n_rays` rays spread
 evenly across the cone's full width and taking the minimum. Rays are cast from
 the robot's centre and the footprint radius is subtracted, so a reading is the
-distance (m) from the robot's SURFACE to the echo (DESIGN §5b).
+distance (m) from the robot's SURFACE to the echo (docs/fuzzy.md).
 
 A raw distance below `min_range` reads `min_range` (the transducer's blind
 zone is reported as "as near as I can tell", which is the safe side for a
@@ -36,7 +36,7 @@ __all__ = ["RangerConfig", "RangerArray", "Reading", "SECTORS", "DEFAULT_RATE_HZ
 
 SECTORS = ("left", "front", "right")
 DEFAULT_RATE_HZ = 20.0  # Hz, the sense/ranges publication rate
-READING_CAP = 5.0  # m, DESIGN §5b clips distances to [0, 5]
+READING_CAP = 5.0  # m, docs/fuzzy.md clips distances to [0, 5]
 
 
 @dataclass(frozen=True)

@@ -70,7 +70,7 @@ class Gains:
 PAPER_SAFE = Gains(
     kp=(-20.59, -25.34, -4.59),
     kd=(-5.18, -5.18, -10.02),
-    source="paper Sec. V: 'safe' gains, said to solve LMIs (14), (20) (they cannot, DESIGN 5a)",
+    source="paper Sec. V: 'safe' gains, said to solve LMIs (14), (20) (they cannot, docs/mathematics.md)",
 ).validate()
 PAPER_UNCONSTRAINED = Gains(
     kp=(-51.0, -55.0, -21.0),

@@ -143,7 +143,7 @@ def get_path(name: str) -> PiecewisePath:
 def initial_state(path: PiecewisePath) -> tuple[np.ndarray, np.ndarray]:
     """(X(0), Ẋ(0)): the robot starts ON the path, X(0) = X_d(0), Ẋ(0) = Ẋ_d(0).
 
-    This is DESIGN §5a's V(0) = 0, θ̇(0) = 0. It only matters for x, y: the θ axis starts
+    This is the V(0) = 0, θ̇(0) = 0 of docs/mathematics.md. It only matters for x, y: the θ axis starts
     at θ_d(0) with θ̇ = 0 either way, and the axes are decoupled (B is inverted exactly),
     so max |θ̇| is the same when starting at rest; starting at rest would instead add a
     0.5 m/s velocity error at t = 0 that dominates the x/y RMSE and peak wheel force.

@@ -1,4 +1,4 @@
-"""`cushion gains`: synthesise LMI gains with a checked certificate, or analyse a preset (DESIGN §5a).
+"""`cushion gains`: synthesise LMI gains with a checked certificate, or analyse a preset (docs/mathematics.md).
 
     cushion gains [--load-kg M | --load-range LO,HI] [--nominal-kg N] [--a A] [--a-plan X]
                   [--alpha-plan Y] [--acc-plan Z] [--init-error E] [--decay D] [--decay-lin D]
@@ -41,8 +41,8 @@ from .synthesizer import Analysis, GainSynthesizer
 
 
 def _parser() -> _Parser:
-    p = _Parser(prog="cushion gains", description="LMI gains (DESIGN §5a) with a numpy-checked certificate for "
-                "|θ̇| ≤ a, or the same analysis for a gain preset.")
+    p = _Parser(prog="cushion gains", description="LMI gains (docs/mathematics.md) with a numpy-checked certificate "
+                "for |θ̇| ≤ a, or the same analysis for a gain preset.")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--load-kg", type=float, metavar="M", help="one true load M (kg): the interval [M, M]")
     g.add_argument("--load-range", metavar="LO,HI", help="true loads LO..HI (kg) (default 0,75)")
@@ -87,7 +87,7 @@ def _load_range(args) -> tuple[float, float]:
 
 def _fmt_synthesis(c: Certificate) -> str:
     r = c.reference
-    lines = [f"LMI gains (DESIGN §5a) for true loads {r.load_range[0]:g}–{r.load_range[1]:g} kg, controller "
+    lines = [f"LMI gains (docs/mathematics.md) for true loads {r.load_range[0]:g}–{r.load_range[1]:g} kg, controller "
              f"nominal {r.m_nom:g} kg",
              f"  {'axis':<6} {'kp (1/s²)':>11} {'kd (1/s)':>10} {'b range':>15} {'decay':>6} {'λ':>7} "
              f"{'|e2| ≤':>14} {'peak |Kξ|':>15}"]

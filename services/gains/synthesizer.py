@@ -418,7 +418,7 @@ class GainSynthesizer:
         ref = ReferenceClass(a_plan=a_plan, alpha_plan=alpha_plan, acc_plan=acc_plan, init_error=init_error,
                              init_error_lin=init_error_lin, load_range=(lo, hi), m_nom=m_nom)
         gains = Gains(kp=tuple(axes[k].kp for k in AXES), kd=tuple(axes[k].kd for k in AXES),  # type: ignore[arg-type]
-                      source=f"LMI (DESIGN 5a): loads {lo:g}-{hi:g} kg, nominal {m_nom:g} kg, "
+                      source=f"LMI (docs/mathematics.md): loads {lo:g}-{hi:g} kg, nominal {m_nom:g} kg, "
                              f"|θ̇| ≤ {a_plan + axes['theta'].y_bound:.4f} rad/s for |θ̇_d| ≤ {a_plan:.4g}, "
                              f"|θ̈_d| ≤ {alpha_plan:.4g}")
         status = cp.OPTIMAL if all(v.status == cp.OPTIMAL for v in axes.values()) else cp.OPTIMAL_INACCURATE

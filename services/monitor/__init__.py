@@ -1,4 +1,4 @@
-"""The live safety monitor (DESIGN §6): |θ̇| ≤ a, collisions, stale or lost critical services.
+"""The live safety monitor (docs/safety.md): |θ̇| ≤ a, collisions, stale or lost critical services.
 
 `core` is pure (no zenoh): sources and small rules, nav2-collision-monitor
 style, the most severe action wins. `node` moves messages between the bus

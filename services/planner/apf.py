@@ -21,7 +21,7 @@ Method (Khatib's potential field on three sonar rays)
 
 Fairness with the fuzzy planner: the same limits shape the reference —
 |θ̇_d| ≤ a_plan, |θ̈_d| ≤ alpha_plan, |v| ≤ v_max, |v̇| ≤ accel — and the
-reference X_d advances at v along θ_d (eq. 11–12, DESIGN §5), so it is
+reference X_d advances at v along θ_d (eq. 11–12, docs/mathematics.md), so it is
 continuous in position and heading with bounded derivatives.
 
 Known failure modes, kept on purpose (this is the baseline, not a product)

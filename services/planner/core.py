@@ -1,4 +1,4 @@
-"""Pure core of the fuzzy planner (paper Section III, eq. 10; DESIGN §5, §5a, §5b).
+"""Pure core of the fuzzy planner (paper Section III, eq. 10; docs/mathematics.md, docs/fuzzy.md).
 
 One function, `step(state, t_s, pose, ranges, goal, params)`, turns the robot's pose, the
 three ultrasonic distances and the goal into a reference X_d, Ẋ_d, Ẍ_d for the controller.
@@ -11,7 +11,7 @@ What it does, and why:
   right] from D_L, D_F, D_R and A_F (the goal's bearing from the robot's forward direction,
   positive to the right), and the target heading becomes θ_target = θ_d − rad(A_D) (θ
   counter-clockwise). Applied literally, θ_d would jump by A_D each period (planned |θ̇_d| of
-  several rad/s, DESIGN §5a), so θ_d instead moves toward θ_target with |θ̇_d| ≤ a_plan and
+  several rad/s, docs/mathematics.md), so θ_d instead moves toward θ_target with |θ̇_d| ≤ a_plan and
   |θ̈_d| ≤ α_plan (a time-optimal second-order limiter). The next decision re-bases on the
   θ_d actually reached, as eq. (10) does, so a turn that is not finished is not stored up.
 
@@ -20,7 +20,7 @@ What it does, and why:
   radius R needs θ̇ = v'/R, so with |θ̇_d| ≤ a_plan the path keeps radius R only if
   v' ≤ a_plan·R = v · a_plan·T / |rad(A_D)|. Hence v_turn = v · min(1, a_plan·T / |rad(A_D)|).
   Without this the rate-limited robot swings wide (R ≥ v / a_plan ≈ 1.2 m at 0.5 m/s) and
-  hits what it was turning away from (DESIGN §5b).
+  hits what it was turning away from (docs/fuzzy.md).
 
 - Ties. The rule table turns left when it cannot tell which side is nearer (the paper's
   "left when the left obstacle is equidistant or further"; rules 23 and 36-40). The
@@ -28,7 +28,7 @@ What it does, and why:
   hysteresis) and a side is really near (< tie_near_m), it evaluates the mirrored input
   (D_R, D_F, D_L, −A_F) and negates the result.
   The table is mirror-symmetric apart from those rules, so this changes only the ties, into
-  "turn away from the nearer side" (DESIGN §5b).
+  "turn away from the nearer side" (docs/fuzzy.md).
 
 - Front obstacle. The speed is capped by the braking curve v ≤ sqrt(2·b·(D_F − d_stop)), b
   the planning deceleration, so the reference comes to rest at D_F = d_stop from any speed
@@ -85,14 +85,14 @@ _EPS_T = 1e-9  # s: a fuzzy update due "now" must not be missed by a rounding of
 
 @dataclass(frozen=True)
 class PlannerParams:
-    """Planner parameters; the defaults follow the paper and DESIGN §5a/§5b.
+    """Planner parameters; the defaults follow the paper and docs/mathematics.md and docs/fuzzy.md.
 
     Not checked on construction (the service config loader calls `validate()`, which turns
     a bad value into one clear line); call `validate()` when building one by hand.
 
     speed [m/s]        nominal speed v along the path (paper: 0.5)
     v_max [m/s]        hard cap on the planned speed (Table I: 0.6)
-    a_plan [rad/s]     bound on the planned |θ̇_d|, below the safe a = π/6 (DESIGN: 0.8·a)
+    a_plan [rad/s]     bound on the planned |θ̇_d|, below the safe a = π/6 (0.8·a, docs/mathematics.md)
     alpha_plan [rad/s²] bound on the planned |θ̈_d|
     accel_max [m/s²]   bound on the planned |v̇| (speeding up and braking)
     brake [m/s²]       deceleration the braking curves plan with (front obstacle, arrival);
@@ -377,7 +377,7 @@ def step(
                 a_f = goal_angle_deg(pose, (g[0], g[1]))
                 if tie > 0 and p.mirror_ties and min(d_l, d_r) < p.tie_near_m:
                     # The right side is the farther: ask the mirrored question, so the rules'
-                    # "left on a tie" becomes "away from the nearer side" (DESIGN §5b).
+                    # "left on a tie" becomes "away from the nearer side" (docs/fuzzy.md).
                     a_d = -fz.infer(d_r, d_f, d_l, -a_f)
                 else:
                     a_d = fz.infer(d_l, d_f, d_r, a_f)

@@ -1,4 +1,4 @@
-"""Mamdani fuzzy steering of the cushion robot (paper Section III; DESIGN §5, §5b).
+"""Mamdani fuzzy steering of the cushion robot (paper Section III; docs/fuzzy.md).
 
 Four inputs, one output, names as in the paper:
 
@@ -453,7 +453,7 @@ class FuzzySystem:
 
     @classmethod
     def default(cls) -> FuzzySystem:
-        """The packaged default system (DESIGN §5b); loaded once and shared (it is immutable)."""
+        """The packaged default system (docs/fuzzy.md); loaded once and shared (it is immutable)."""
         return _default_system()
 
     def with_method(self, method: str, step: float | None = None) -> FuzzySystem:

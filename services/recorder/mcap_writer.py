@@ -1,6 +1,6 @@
 """MCAP recording of bus samples: the writer core and readers that survive a SIGKILL.
 
-The file follows DESIGN §7 and is readable by the `mcap` Python reader and by
+The file (jsonschema schemas, JSON messages) is readable by the `mcap` Python reader and by
 Foxglove:
 
 - one schema per message type: name `cushion.<Type>` (the encoding schema tag
@@ -23,7 +23,7 @@ wait in an open chunk, so a caller that goes idle calls `flush()` (the
 recorder node does so whenever no message has come for `flush_every_s`).
 `read_mcap` reads finished files through the index and cut-off files through
 `NonSeekingReader(...).iter_messages(log_time_order=False)`, up to the last
-complete chunk (TECH-NOTES §5).
+complete chunk (docs/libraries.md).
 
 Times are integer ns: log_time is the receive time (Unix ns), publish_time
 the payload's `stamp_ns` (the run's clock), as the recorder node fills them.

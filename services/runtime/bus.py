@@ -9,7 +9,7 @@ and one `Node` class gives every service the same habits:
 - outgoing messages are validated before they leave (NaN never goes out as
   `null`);
 - commands and lockstep traffic use reliable, non-express, BLOCK publishers
-  (TECH-NOTES §1.3: express + DROP lost a few percent at 200 Hz);
+  (docs/libraries.md: express + DROP lost a few percent at 200 Hz);
 - latched values (gains, e-stop, goal) are published and also served by a
   queryable on the same key, so a late joiner gets them with `get`;
 - a liveliness token `alive/<service>` once the node is ready, and its

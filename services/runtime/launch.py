@@ -2,7 +2,7 @@
 
 Each service is `python -m <module> ...` with its stdout/stderr in a log
 file of the run directory. Processes are stopped with SIGTERM (background
-processes of a non-interactive shell ignore SIGINT, TECH-NOTES §1.7), and
+processes of a non-interactive shell ignore SIGINT, docs/libraries.md), and
 SIGKILL after a bound.
 """
 

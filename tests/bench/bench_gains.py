@@ -5,7 +5,7 @@ For each solver, side by side in one run: the first solve of a fresh GainSynthes
 through (0, 75), (55, 65), (10, 20), (15, 15) kg, as the gains node sees on `control/load`),
 reported as medians, with SDP solves per synthesis and the median time per SDP. One
 synthesis is `GainSynthesizer.solve(load_range)`: it certifies |θ̇| ≤ a for the rate-limited
-class (DESIGN §5a defaults). Goal: re-solve median under 100 ms with CLARABEL. The gains
+class (docs/mathematics.md defaults). Goal: re-solve median under 100 ms with CLARABEL. The gains
 found are compared across solvers so a fast wrong answer shows.
 
 Run by hand or by `make bench` (`python -m tests.bench`); not collected by pytest.

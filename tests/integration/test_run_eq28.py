@@ -42,7 +42,7 @@ def test_eq28_completes_and_repeats(run_args, tmp_path):
     assert code1 == 0, s1["failures"]
     assert s1["reached_goal"] is True
     assert s1["sim_time_s"] == pytest.approx(68.0)
-    # The paper's safe gains on its own experiment path stay well under a (DESIGN 5a: ≈ 0.09 rad/s).
+    # The paper's safe gains on its own experiment path stay well under a (docs/mathematics.md: ≈ 0.09 rad/s).
     assert s1["max_abs_theta_dot"] == pytest.approx(0.09, abs=0.01)
     assert s1["theta_dot_violations"] == 0
     assert s1["rejected_messages"] == 0

@@ -1,4 +1,4 @@
-"""Batch simulator: reproduces the |θ̇| figures of DESIGN §5a; run metrics; gain table.
+"""Batch simulator: reproduces the |θ̇| figures of docs/mathematics.md; run metrics; gain table.
 
 Figures (200 Hz control, 1 kHz RK4, 20 Hz reference, robot starting on the path, the
 controller always assuming 60 kg), with the tolerances asserted below:
@@ -6,7 +6,7 @@ controller always assuming 60 kg), with the tolerances asserted below:
   unconstrained ≈ 0.29 (0.287–0.312); all below a = π/6.
 - eq. (13) first corner (0.649 rad step): unconstrained 0.848–0.922 (> a), safe
   0.265–0.278 (< a). At m = 0 the unconstrained peak is 0.922 at 200 Hz (0.914 in the
-  continuous-time limit), slightly above the DESIGN's "0.84–0.91".
+  continuous-time limit), slightly above docs/mathematics.md's "0.84–0.91".
 """
 
 from __future__ import annotations

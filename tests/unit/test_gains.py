@@ -2,9 +2,9 @@
 
 Figures these tests pin (CLARABEL, loads 0–75 kg, controller nominal 60 kg, a = π/6, 200 Hz):
 - Step-designed θ axis (ξ0 = [0.649, 0], y = 0.95a, decay 0.35): kp = −0.2410, kd = −0.7909,
-  certified |θ̇| ≤ 0.4681 (DESIGN: −0.27, −0.77, 0.448); eq13-step simulated 0.132–0.151.
+  certified |θ̇| ≤ 0.4681 (docs/mathematics.md: −0.27, −0.77, 0.448); eq13-step simulated 0.132–0.151.
 - Rate-limited design (a_plan = 0.8a, α_plan = 1, ±0.05 rad): kp ≈ −27.0, kd ≈ −35.9 (the λ
-  search leaves a few % of spread), certified |θ̇| ≤ 0.4974 = 0.95a (DESIGN: −22.6, −34.8,
+  search leaves a few % of spread), certified |θ̇| ≤ 0.4974 = 0.95a (docs/mathematics.md: −22.6, −34.8,
   ≤ 0.497; its gains are certified at 0.4977 by `analyse`). Simulated from the boundary of
   the invariant ellipsoid: peak 0.4414–0.4516, conservatism (simulated/certified) 0.89–0.91.
 - Presets: paper-safe certifies 0.699 rad/s per rad of heading step (0.454 for eq. 13, largest
@@ -77,7 +77,7 @@ def boundary_points(W: np.ndarray, n: int = 8) -> list[np.ndarray]:
 
 def test_step_design_reproduces_the_reference_figures(step_cert):
     th = step_cert.axes["theta"]
-    # Ours (tolerance 1 %) and DESIGN §5a's (kp −0.27, kd −0.77, 0.448: within 15 %).
+    # Ours (tolerance 1 %) and docs/mathematics.md's (kp −0.27, kd −0.77, 0.448: within 15 %).
     assert th.kp == pytest.approx(-0.2410, rel=0.01)
     assert th.kd == pytest.approx(-0.7909, rel=0.01)
     assert step_cert.theta_rate_bound == pytest.approx(0.4681, abs=1e-3)
@@ -91,7 +91,7 @@ def test_rate_limited_design_reproduces_the_reference_figures(rate_cert):
     th = rate_cert.axes["theta"]
     assert th.kp == pytest.approx(-27.0, rel=0.06)
     assert th.kd == pytest.approx(-35.9, rel=0.06)
-    assert th.kd == pytest.approx(-34.8, rel=0.1)  # DESIGN §5a; its kp −22.6 is 20 % softer than ours
+    assert th.kd == pytest.approx(-34.8, rel=0.1)  # docs/mathematics.md; its kp −22.6 is 20 % softer than ours
     # The output peak binds: |θ̇| ≤ a_plan + y with y = 0.95a − a_plan.
     assert 0.95 * A - 2e-3 <= rate_cert.theta_rate_bound <= 0.95 * A
     assert rate_cert.reference.a_plan == pytest.approx(0.8 * A) and rate_cert.reference.alpha_plan == 1.0
@@ -103,7 +103,7 @@ def test_rate_limited_design_reproduces_the_reference_figures(rate_cert):
 
 def test_design_reference_gains_are_certified_for_the_rate_limited_class(rate_cert):
     g = Gains(kp=(rate_cert.gains.kp[0], rate_cert.gains.kp[1], -22.6),
-              kd=(rate_cert.gains.kd[0], rate_cert.gains.kd[1], -34.8), source="DESIGN 5a reference")
+              kd=(rate_cert.gains.kd[0], rate_cert.gains.kd[1], -34.8), source="docs/mathematics.md reference")
     an = analyse(g)
     assert an.rate_limited.theta_rate_bound == pytest.approx(0.497, abs=2e-3)
     assert an.rate_limited.certified
@@ -184,7 +184,7 @@ def test_presets_analysis_certifies_bounds_for_each(analyses):
     assert unc.step.rate_per_rad == pytest.approx(2.137, abs=0.01)
     assert unc.step.theta_rate_bound > A  # eq. (13)'s step is not certified for the hand-tuned gains
     assert unc.rate_limited.theta_rate_bound == pytest.approx(0.559, abs=0.005)
-    # The certified largest steps are below the simulated ones (DESIGN: ≈ 1.23 and ≈ 0.37 rad).
+    # The certified largest steps are below the simulated ones (docs/mathematics.md: ≈ 1.23 and ≈ 0.37 rad).
     assert safe.step.max_safe_step < 1.23 and unc.step.max_safe_step < 0.37
 
 
