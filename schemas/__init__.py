@@ -17,6 +17,7 @@ from .messages import (
     Reference,
     SafetyStatus,
     ServiceStatus,
+    SimTruth,
     StateEstimate,
     WheelForces,
 )
@@ -24,6 +25,6 @@ from .messages import (
 __all__ = [
     "CameraFrame", "DEFAULT_ROBOT", "EStop", "Gains", "Goal", "Keys", "LATCHED", "Load",
     "MESSAGE_TYPES", "Message", "PlantState", "Pose2D", "PoseLost", "Ranges", "Reference", "SafetyStatus",
-    "SchemaError", "ServiceStatus", "StateEstimate", "TOPICS", "WheelForces", "decode", "encode", "key_for",
+    "SchemaError", "ServiceStatus", "SimTruth", "StateEstimate", "TOPICS", "WheelForces", "decode", "encode", "key_for",
     "relative", "type_for", "validate",
 ]

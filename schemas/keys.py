@@ -31,6 +31,7 @@ TOPICS: dict[str, type[m.Message]] = {
     "state/estimate": m.StateEstimate,
     "safety/status": m.SafetyStatus,
     "safety/estop": m.EStop,
+    "sim/truth": m.SimTruth,  # simulated ODrive runs only: the true state the robot cannot know
 }
 
 #: Relative keys whose value a late joiner must get (served by a queryable).

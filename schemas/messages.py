@@ -225,6 +225,22 @@ class PlantState(Message, frozen=True, kw_only=True, forbid_unknown_fields=True)
     source: Literal["twin", "robot", "shadow", "replay"] = "twin"
 
 
+class SimTruth(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """What only a simulator knows (`sim/truth`, from the simulated ODrive; never on the robot).
+
+    X [m, m, rad], Xdot [m/s, m/s, rad/s]: the true state the robot's odometry estimates; clearance [m] and
+    collision as in PlantState (world scenarios; None / False otherwise); axis_states: the three axes'
+    ODrive axis states (1 IDLE, 8 CLOSED_LOOP_CONTROL); watchdog_trips: axis watchdog expiries so far.
+    """
+
+    X: Vec3
+    Xdot: Vec3
+    clearance: Metres | None = None
+    collision: bool = False
+    axis_states: tuple[Count, Count, Count] = (1, 1, 1)
+    watchdog_trips: Count = 0
+
+
 class StateEstimate(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """The estimator's state (`state/estimate`) at control rate, for the controller and the monitor.
 
@@ -303,6 +319,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         Gains,
         WheelForces,
         PlantState,
+        SimTruth,
         StateEstimate,
         PoseLost,
         SafetyStatus,
@@ -326,6 +343,7 @@ __all__ = [
     "Reference",
     "SafetyStatus",
     "ServiceStatus",
+    "SimTruth",
     "StateEstimate",
     "U64_MAX",
     "WheelForces",

@@ -66,8 +66,12 @@ ENTRIES: tuple[Entry, ...] = (
           service="estimator", publishes=("state/estimate",)),
     Entry("schemas", "schemas.cli", "export or check the JSON Schemas of the messages"),
     Entry("fuzzy", "services.planner.fuzzy_cli", "evaluate the fuzzy planner on one input"),
-    Entry(None, None, "the motor bridge to the real robot: the plant contract of the twin (not implemented yet)",
-          service="bridge", publishes=("state/plant",)),
+    Entry("bridge", "services.bridge.node",
+          "the motor bridge: three ODrive axes over CAN (CANSimple) behind the plant contract of the twin",
+          service="bridge", publishes=("state/plant", "safety/estop")),
+    Entry("odrive-sim", "twin.odrive_node",
+          "a simulated ODrive (three axes on a CAN link, the twin's dynamics): the motor bridge's test peer",
+          service="odrive", publishes=("sim/truth",)),
 )
 
 #: service name -> its entry, in declaration order (implemented or not).

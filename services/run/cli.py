@@ -36,7 +36,11 @@ def parser() -> argparse.ArgumentParser:
                    help="eq28 | eq13-step (fixed paths of the paper), a world (paper-sim, paper-experiment, corridor, "
                         "doorway, clutter) or a scenario file")
     p.add_argument("--planner", default="fuzzy", choices=["fuzzy", "apf"], help="planner for world scenarios")
-    p.add_argument("--clock", choices=["sim", "wall"], default="sim", help="sim: lockstep, repeatable (default)")
+    p.add_argument("--clock", choices=["sim", "wall"],
+                   help="sim: lockstep, repeatable (the default with the twin); wall: real time (--plant robot)")
+    p.add_argument("--plant", choices=["twin", "robot"], default="twin",
+                   help="twin: the plant twin (default); robot: the motor bridge driving a simulated ODrive over a "
+                        "loopback CAN link (wall clock)")
     p.add_argument("--load-kg", type=float,
                    help="true user load m in kg (default: 60, or the world scenario's); the controller assumes 60")
     p.add_argument("--gains", default="lmi",
@@ -105,6 +109,7 @@ def check_args(args: argparse.Namespace):
     from services.common.gains import GAIN_PRESETS
     from twin.catalog import UnknownScenario, resolve
 
+    check_plant(args)
     if args.load_kg is not None and not (math.isfinite(args.load_kg) and 0 <= args.load_kg <= 200):
         raise ConfigError(f"--load-kg must be between 0 and 200 kg, got {args.load_kg:g}")
     if args.gains not in GAIN_PRESETS and args.gains != "lmi":
@@ -139,6 +144,24 @@ def check_args(args: argparse.Namespace):
     return spec, GAIN_PRESETS.get(args.gains)
 
 
+def check_plant(args: argparse.Namespace) -> None:
+    """`--plant` and the clock: the twin defaults to the sim clock; the robot runs on the wall clock only (its
+    motors keep real time), over a loopback CAN link on a free port (`args.can_link`)."""
+    if args.plant == "robot":
+        if args.clock == "sim":
+            raise ConfigError("--plant robot runs on the wall clock only; drop --clock sim or use --clock wall")
+        for flag, given in (("--feedback camera", args.feedback == "camera"), ("--load-change", args.load_change)):
+            if given:
+                raise ConfigError(f"{flag} needs --plant twin (the simulated ODrive has no twin camera or load step)")
+        from services.runtime.canlink import INTERFACE, free_udp_port
+
+        args.clock = "wall"
+        args.can_link = f"{INTERFACE}:127.0.0.1:{free_udp_port()}"
+    else:
+        args.clock = args.clock or "sim"
+        args.can_link = None
+
+
 def estimate_load(args) -> bool:
     """Whether the estimator learns the load: as asked, else exactly when it has no encoders. Without them the
     velocity the controller sees is predicted through the model's mass, and an empty cushion against the
@@ -153,6 +176,8 @@ def run_dir(args: argparse.Namespace, spec) -> Path:
     label = f"{args.scenario}-{args.planner}" if spec.kind == "world" else args.scenario
     if args.feedback == "camera":
         label += "-camera"
+    if args.plant == "robot":
+        label += "-robot"
     out = Path(args.out or f"runs/{Path(label).stem}-{args.gains}-{args.load_kg:g}kg-{args.clock}")
     out.mkdir(parents=True, exist_ok=True)
     if args.fitted_camera is not None:

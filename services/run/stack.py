@@ -20,7 +20,9 @@ started before this one).
 
 The recorder, if there is one, comes first (the run waits until it listens,
 so it misses nothing); the last service is the plant (a registered producer
-of `state/plant`), started unconditionally once everything else is up.
+of `state/plant`), started once everything else is up. Plants may carry
+conditions (the twin `when = "not robot"`, the motor bridge `when = "robot"`)
+as long as every run starts exactly one of them, last.
 Unknown keys, unknown services, bad placeholders or conditions: one-line
 ConfigError (exit 2). The multi-host issue adds a `host` key to `[[service]]`.
 """
@@ -66,6 +68,9 @@ VARIABLES: dict[str, str] = {
     "occlude_for": "for how long the marker is hidden (s)",
     "odometry": "false with --no-odometry",
     "estimate_load": "whether the estimator learns the load",
+    "plant": "twin | robot (--plant)",
+    "robot": "true with --plant robot: the motor bridge drives the simulated ODrive over the loopback CAN link",
+    "can": "--plant robot: the loopback CAN link, cushion_loopback:127.0.0.1:PORT; unset otherwise",
 }
 #: Values that come from the stack itself (placeholders only, not conditions).
 STACK_VALUES: dict[str, str] = {
@@ -136,11 +141,27 @@ def load_stack(path: str | Path) -> StackFile:
     if "recorder" in names[1:]:
         raise ConfigError(f"{path}: the recorder must be the first service (it records everything)")
     plant = services[-1]
-    if plant.name not in SERVICES or "state/plant" not in SERVICES[plant.name].publishes or plant.when is not None:
+    if not _is_plant(plant.name):
         raise ConfigError(f"{path}: the last service, {plant.name}, must be a plant (a producer of state/plant: "
-                          f"{', '.join(n for n, e in SERVICES.items() if 'state/plant' in e.publishes)}) "
-                          "without a condition")
+                          f"{', '.join(_plants())})")
     return StackFile(path, services)
+
+
+def _plants() -> list[str]:
+    return [n for n, e in SERVICES.items() if "state/plant" in e.publishes]
+
+
+def _is_plant(name: str) -> bool:
+    return name in _plants()
+
+
+def _check_plant(stack: StackFile, chosen: list[ServiceDecl]) -> None:
+    """A run starts exactly one plant, last. The plants may be conditional (the twin `when = "not robot"`,
+    the bridge `when = "robot"`); then the run's values must choose one of them."""
+    plants = [s.name for s in chosen if _is_plant(s.name)]
+    if not chosen or len(plants) != 1 or plants[0] != chosen[-1].name:
+        raise ConfigError(f"{stack.path}: this run would start {len(plants)} plants ({', '.join(plants) or 'none'}); "
+                          "the conditions must choose exactly one, started last")
 
 
 def _service(path: Path, i: int, t: dict) -> ServiceDecl:
@@ -230,12 +251,14 @@ def run_values(args: argparse.Namespace, spec, out: Path) -> dict[str, object]:
         "calibration": args.calibration, "marker_size": args.marker_size, "occlude": args.occlude,
         "occlude_from": occlude[0], "occlude_for": occlude[1], "odometry": args.odometry,
         "estimate_load": args.estimate_load,
+        "plant": args.plant, "robot": args.plant == "robot", "can": getattr(args, "can_link", None),
     }
 
 
 def build(stack: StackFile, values: dict[str, object]) -> list[Launch]:
     """The services to start for a run with `values` (see VARIABLES), in order, the plant last."""
     chosen = [s for s in stack.services if _holds(s.when, values)]
+    _check_plant(stack, chosen)
     order = list(SERVICES)
     crit = sorted((s for s in chosen if s.critical),
                   key=lambda s: order.index(s.name) if s.name in order else len(order) + chosen.index(s))

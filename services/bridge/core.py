@@ -1,0 +1,372 @@
+"""The motor bridge's pure core: three ODrive axes over CANSimple behind the plant's safety gate.
+
+No I/O and no python-can: the node hands in decoded-or-not frames (`on_frame`) and the run clock, and
+sends the frames the core returns. The core holds
+
+- the conversions: wheel force f (N) ↔ motor torque τ (Nm), τ = s·f·r/g, and encoder turns ↔ rim motion,
+  w = s·vel·2πr/g (m/s), with r the wheel radius (m), g the gear ratio (motor turns per wheel turn) and
+  s = ±1 the axis's mounting sign;
+- the odometry: body motion from the three rim displacements (`services.common.model`: B(0)⁻ᵀ), rotated by
+  the heading and integrated into the pose X (m, m, rad); Ẋ from the rim speeds w;
+- the lifecycle of the robot and of each axis: *unarmed* → *arming* (Clear_Errors, Set_Input_Torque 0,
+  Set_Axis_State CLOSED_LOOP_CONTROL, Set_Controller_Mode torque/passthrough, Set_Limits; then wait until every
+  heartbeat shows CLOSED_LOOP_CONTROL without error) → *armed* → *estop* (the bus e-stop) or *fault* (the
+  bridge's own e-stop: an axis error, an axis leaving closed loop, a heartbeat missing for more than
+  `heartbeat_timeout_s`, encoder estimates missing for `encoder_timeout_s`, bus-off, a malformed frame from an
+  axis, arming that does not finish within `arm_timeout_s`). Forces commanded while not armed are refused and
+  counted;
+- the plant gate (`services.common.gate.PlantGate`, the same as the twin's), asked every period with the
+  encoder rim speeds as its w: stale command → zero torque, then the hold brake; under an e-stop only braking
+  torques for `estop_stop_s`, then every axis is sent IDLE (a faulted axis is sent Estop at once).
+
+The input torque of an ODrive keeps its last value across IDLE, hence the Set_Input_Torque 0 before
+CLOSED_LOOP_CONTROL when arming.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.common import cansimple as cs
+from services.common.gate import Command, GateParams, GateReport, PlantGate
+from services.common.model import DEFAULT_F_MAX, B_inv, PlantParams
+
+AXES = 3
+
+
+@dataclass(frozen=True)
+class BridgeParams:
+    """The bridge's parameters (deploy/params/bridge.toml). Units in the names: m, s, A, Nm, rev.
+
+    node_ids: the ODrive CAN node id of wheel 1, 2, 3 (wheel i at θ + 2π(i−1)/3, as in B(θ)); axis_signs:
+    +1 when a positive motor torque pushes the wheel along its column of B(θ), −1 if it is mounted the other
+    way; wheel_radius_m: r; gear_ratio: g, motor turns per wheel turn; torque_constant_nm_a: the motor's kt
+    (Nm/A), used to check the current limit covers f_max; current_limit_a, vel_limit_rev_s: sent with
+    Set_Limits (motor side); watchdog_timeout_s: the axis watchdog the ODrives are configured with (it must
+    outlast several control periods: a dead bridge disarms the motors after it); heartbeat_period_s: the
+    ODrives' heartbeat period; heartbeat_timeout_s: no heartbeat for this long is a fault (default 3
+    periods); encoder_timeout_s: no encoder estimate for this long is a fault (default 5 of their 10 ms
+    periods); arm_timeout_s: bound on arming; control_hz: the state/torque rate (Hz, wall clock); l: the
+    centre-to-wheel distance (m) of the odometry. The gate's parameters (f_max, cmd_timeout_s, estop_stop_s,
+    hold_after_s, brake_c) are the twin's (`services.common.gate.GateParams`).
+    """
+
+    node_ids: tuple[int, int, int] = (0, 1, 2)
+    axis_signs: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    wheel_radius_m: float = 0.0635
+    gear_ratio: float = 16.0
+    torque_constant_nm_a: float = 0.083
+    current_limit_a: float = 40.0
+    vel_limit_rev_s: float = 80.0
+    watchdog_timeout_s: float = 0.1
+    heartbeat_period_s: float = 0.1
+    heartbeat_timeout_s: float = 0.3
+    encoder_timeout_s: float = 0.05
+    arm_timeout_s: float = 2.0
+    control_hz: float = 200.0
+    l: float = PlantParams.l
+    f_max: float = DEFAULT_F_MAX
+    cmd_timeout_s: float = 0.05
+    estop_stop_s: float = 3.0
+    hold_after_s: float = 0.5
+    brake_c: float = 60.0
+
+    def validate(self) -> BridgeParams:
+        """Raise ValueError (one sentence) for values the bridge cannot work with; return self."""
+        ids = self.node_ids
+        if len(set(ids)) != AXES or not all(isinstance(n, int) and 0 <= n <= cs.MAX_NODE_ID for n in ids):
+            raise ValueError(f"node_ids must be three distinct ids in 0..{cs.MAX_NODE_ID}, got {ids}")
+        if any(s not in (1.0, -1.0) for s in self.axis_signs):
+            raise ValueError(f"axis_signs must each be 1 or -1, got {self.axis_signs}")
+        for name in ("wheel_radius_m", "gear_ratio", "torque_constant_nm_a", "current_limit_a", "vel_limit_rev_s",
+                     "watchdog_timeout_s", "heartbeat_period_s", "heartbeat_timeout_s", "encoder_timeout_s",
+                     "arm_timeout_s", "control_hz", "l"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v}")
+        period = 1.0 / self.control_hz
+        if self.watchdog_timeout_s < 4 * period:
+            raise ValueError(f"watchdog_timeout_s ({self.watchdog_timeout_s} s) must be at least 4 control periods "
+                             f"({4 * period:g} s): the bridge feeds it once a period")
+        if self.heartbeat_timeout_s <= self.heartbeat_period_s:
+            raise ValueError(f"heartbeat_timeout_s ({self.heartbeat_timeout_s} s) must exceed heartbeat_period_s "
+                             f"({self.heartbeat_period_s} s)")
+        tau_max = self.f_max * self.wheel_radius_m / self.gear_ratio
+        if math.isfinite(tau_max) and self.current_limit_a * self.torque_constant_nm_a < tau_max:
+            raise ValueError(f"current_limit_a x torque_constant_nm_a = "
+                             f"{self.current_limit_a * self.torque_constant_nm_a:.3g} Nm is below the torque of "
+                             f"f_max ({tau_max:.3g} Nm): lower f_max or raise the current limit")
+        self.gate().validate()
+        return self
+
+    def gate(self) -> GateParams:
+        return GateParams(f_max=self.f_max, cmd_timeout_s=self.cmd_timeout_s, estop_stop_s=self.estop_stop_s,
+                          hold_after_s=self.hold_after_s, brake_c=self.brake_c)
+
+    @property
+    def dt_ns(self) -> int:
+        return round(1e9 / self.control_hz)
+
+
+# -- conversions (per axis i, vectorised over the three) -------------------------------------
+
+def force_to_torque(f, p: BridgeParams) -> np.ndarray:
+    """Motor torques τ (Nm) for wheel forces f (N): τ = s·f·r/g."""
+    return np.asarray(p.axis_signs) * np.asarray(f, dtype=float) * p.wheel_radius_m / p.gear_ratio
+
+
+def torque_to_force(tau, p: BridgeParams) -> np.ndarray:
+    """Wheel forces f (N) for motor torques τ (Nm): f = s·τ·g/r."""
+    return np.asarray(p.axis_signs) * np.asarray(tau, dtype=float) * p.gear_ratio / p.wheel_radius_m
+
+
+def rim_speed(vel_rev_s, p: BridgeParams) -> np.ndarray:
+    """Rim speeds w (m/s) from motor speeds (rev/s): w = s·vel·2πr/g."""
+    return np.asarray(p.axis_signs) * np.asarray(vel_rev_s, dtype=float) * (2 * math.pi * p.wheel_radius_m
+                                                                              / p.gear_ratio)
+
+
+def rim_to_motor_rev(d, p: BridgeParams) -> np.ndarray:
+    """Motor turns (rev) for rim displacements d (m), or rev/s for rim speeds (m/s): the inverse of rim_speed."""
+    return np.asarray(p.axis_signs) * np.asarray(d, dtype=float) * p.gear_ratio / (2 * math.pi * p.wheel_radius_m)
+
+
+def odometry_step(X, d_rim, l: float) -> np.ndarray:
+    """The pose X (m, m, rad) after the wheels' rims moved by d_rim (m) over one period.
+
+    The body-frame displacement is B(0)⁻ᵀ d_rim (as `body_velocity_from_wheels`), rotated by the heading at
+    the middle of the step (exact for a constant-curvature arc to second order)."""
+    dxb, dyb, dth = B_inv(0.0, l).T @ np.asarray(d_rim, dtype=float)
+    th = float(X[2]) + 0.5 * dth
+    c, s = math.cos(th), math.sin(th)
+    return np.array([X[0] + c * dxb - s * dyb, X[1] + s * dxb + c * dyb, X[2] + dth])
+
+
+def world_velocity(theta: float, w, l: float) -> np.ndarray:
+    """Ẋ (m/s, m/s, rad/s) from rim speeds w (m/s) at heading θ (rad)."""
+    vxb, vyb, om = B_inv(0.0, l).T @ np.asarray(w, dtype=float)
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([c * vxb - s * vyb, s * vxb + c * vyb, om])
+
+
+# -- the lifecycle ---------------------------------------------------------------------------
+
+@dataclass
+class Axis:
+    """What the bridge knows of one ODrive axis (wheel `index`, CAN node `node_id`)."""
+
+    index: int
+    node_id: int
+    axis_state: int | None = None  # from the newest heartbeat
+    axis_error: int = 0
+    heartbeat_ns: int | None = None  # when the newest heartbeat arrived (run clock)
+    encoder_ns: int | None = None
+    pos_rev: float | None = None
+    vel_rev_s: float = 0.0
+    faulted: bool = False  # sent Estop: no torque goes to it any more
+
+    @property
+    def name(self) -> str:
+        return f"axis {self.index + 1} (node {self.node_id})"
+
+
+@dataclass
+class BridgeCore:
+    """The robot's state machine, odometry and gate (see the module docstring). Times: ns, run clock.
+
+    state: unarmed | arming | armed | estop | fault; reason: why it is in estop or fault; disarmed: the axes
+    have been sent IDLE (e-stop window over, or the run ended).
+    """
+
+    params: BridgeParams
+    X: np.ndarray
+    state: str = "unarmed"
+    reason: str = ""
+    disarmed: bool = False
+    cmd: Command | None = None
+    estop_since_ns: int | None = None
+    zero_since_ns: int | None = None
+    arm_since_ns: int | None = None
+    counters: dict[str, int] = field(default_factory=dict)
+    pending_estop: str | None = None  # a fault's reason, for the node to publish on safety/estop once
+    axes: list[Axis] = field(init=False)
+    gate: PlantGate = field(init=False)
+    _odo_pos: np.ndarray | None = field(init=False, default=None)
+
+    def __post_init__(self) -> None:
+        p = self.params.validate()
+        self.X = np.asarray(self.X, dtype=float).copy()
+        self.axes = [Axis(i, n) for i, n in enumerate(p.node_ids)]
+        self._by_node = {a.node_id: a for a in self.axes}
+        self.gate = PlantGate(p.gate())
+        for k in ("refused_forces", "rejected_frames", "foreign_frames", "error_frames", "faults", "heartbeats",
+                  "encoder_frames", "saturated_steps", "stale_steps", "hold_steps"):
+            self.counters.setdefault(k, 0)
+
+    def _count(self, key: str, n: int = 1) -> None:
+        self.counters[key] = self.counters.get(key, 0) + n
+
+    # -- measurements --------------------------------------------------------------------
+    def rim_speeds(self) -> np.ndarray:
+        """The encoder rim speeds w (m/s) of the three wheels, the gate's w."""
+        return rim_speed([a.vel_rev_s for a in self.axes], self.params)
+
+    def Xdot(self) -> np.ndarray:
+        return world_velocity(float(self.X[2]), self.rim_speeds(), self.params.l)
+
+    # -- frames in -------------------------------------------------------------------------
+    def on_frame(self, t_ns: int, arbitration_id: int, data: bytes, rtr: bool = False,
+                 error_frame: bool = False) -> None:
+        """One frame from the bus. Malformed frames from our axes are a fault; others' frames are counted."""
+        if error_frame:
+            self._count("error_frames")
+            if arbitration_id & 0x40:  # CAN_ERR_BUSOFF (linux/can/error.h)
+                self.fault(t_ns, "CAN bus-off (error frame)")
+            return
+        node = arbitration_id >> 5
+        axis = self._by_node.get(node)
+        try:
+            msg = cs.decode(arbitration_id, data, rtr)
+        except cs.FrameError as exc:
+            self._count("rejected_frames")
+            if axis is not None:
+                self.fault(t_ns, f"{axis.name}: malformed frame ({exc})")
+            return
+        if axis is None or not isinstance(msg, cs.Heartbeat | cs.EncoderEstimates | cs.ErrorStatus):
+            self._count("foreign_frames")  # another device, or another host's request: not ours to judge
+            return
+        if isinstance(msg, cs.Heartbeat):
+            self._count("heartbeats")
+            axis.heartbeat_ns, axis.axis_state, axis.axis_error = t_ns, msg.axis_state, msg.axis_error
+        elif isinstance(msg, cs.EncoderEstimates):
+            self._count("encoder_frames")
+            axis.encoder_ns, axis.pos_rev, axis.vel_rev_s = t_ns, msg.pos_rev, msg.vel_rev_s
+        else:
+            axis.axis_error = msg.active_errors or axis.axis_error
+
+    def bus_error(self, t_ns: int, what: str) -> None:
+        """The CAN interface failed (a send refused, the bus off): a fault."""
+        self.fault(t_ns, f"CAN bus-off: {what}")
+
+    # -- commands in ------------------------------------------------------------------------
+    def command(self, stamp_ns: int, u, mode: str = "track") -> bool:
+        """Hold a wheel-force command (N); refused (False, counted) unless the robot is armed or in e-stop
+        (a controlled stop must reach the motors)."""
+        if self.state not in ("armed", "estop", "fault"):
+            self._count("refused_forces")
+            return False
+        self.cmd = Command(stamp_ns, np.asarray(u, dtype=float), mode)
+        return True
+
+    def set_estop(self, t_ns: int, engaged: bool, source: str) -> bool:
+        """The bus e-stop; False if the gate refused it (a reset from a source not allowed).
+
+        A reset clears the latch; the node then re-arms (`arm`) a robot that was in estop or fault."""
+        self.estop_since_ns, obeyed = self.gate.estop(t_ns, self.estop_since_ns, engaged, source)
+        if obeyed and engaged and self.state in ("unarmed", "arming", "armed"):
+            self.state, self.reason = "estop", f"e-stop by {source}"
+        return obeyed
+
+    def fault(self, t_ns: int, reason: str) -> None:
+        """The bridge's own e-stop: latch it, remember why (the first reason wins), count."""
+        self._count("faults")
+        if self.state != "fault":
+            self.state, self.reason, self.pending_estop = "fault", reason, reason
+        if self.estop_since_ns is None:
+            self.estop_since_ns = t_ns
+
+    # -- frames out --------------------------------------------------------------------------
+    def arm(self, t_ns: int) -> list[cs.Frame]:
+        """Start arming: the frames, axis by axis, in the order sent."""
+        p = self.params
+        self.state, self.reason, self.disarmed, self.arm_since_ns = "arming", "", False, t_ns
+        self.cmd, self.zero_since_ns = None, None
+        frames = []
+        for a in self.axes:
+            a.faulted, a.axis_state, a.axis_error = False, None, 0  # a heartbeat from before arming does not count
+            frames += [cs.clear_errors(a.node_id), cs.set_input_torque(a.node_id, 0.0),
+                       cs.set_axis_state(a.node_id, cs.AXIS_STATE_CLOSED_LOOP_CONTROL),
+                       cs.set_controller_mode(a.node_id, cs.CONTROL_MODE_TORQUE, cs.INPUT_MODE_PASSTHROUGH),
+                       cs.set_limits(a.node_id, p.vel_limit_rev_s, p.current_limit_a)]
+        return frames
+
+    def disarm(self) -> list[cs.Frame]:
+        """IDLE to every axis (the end of a run, or an e-stop's window over)."""
+        self.disarmed = True
+        return [cs.set_axis_state(a.node_id, cs.AXIS_STATE_IDLE) for a in self.axes if not a.faulted]
+
+    def _check_axes(self, t_ns: int) -> None:
+        """Faults from what the armed axes say (or do not say); while arming only the arm timeout judges, since a
+        heartbeat sent just before an axis read Clear_Errors may still show the old error."""
+        p = self.params
+        for a in self.axes:
+            if a.faulted:
+                continue
+            hb_age = None if a.heartbeat_ns is None else (t_ns - a.heartbeat_ns) / 1e9
+            enc_age = None if a.encoder_ns is None else (t_ns - a.encoder_ns) / 1e9
+            if a.axis_error:
+                self._fault_axis(t_ns, a, f"{a.name}: error {cs.error_names(a.axis_error)}")
+            elif hb_age is None or hb_age > p.heartbeat_timeout_s:
+                since = "never" if hb_age is None else f"for {hb_age:.3f} s"
+                self._fault_axis(t_ns, a, f"{a.name}: heartbeat missing ({since})")
+            elif enc_age is None or enc_age > p.encoder_timeout_s:
+                since = "never" if enc_age is None else f"for {enc_age:.3f} s"
+                self._fault_axis(t_ns, a, f"{a.name}: encoder estimates missing ({since})")
+            elif a.axis_state != cs.AXIS_STATE_CLOSED_LOOP_CONTROL:
+                self._fault_axis(t_ns, a, f"{a.name}: left CLOSED_LOOP_CONTROL (axis state {a.axis_state})")
+
+    def _fault_axis(self, t_ns: int, a: Axis, reason: str) -> None:
+        a.faulted = True
+        self._frames.append(cs.estop(a.node_id))
+        self.fault(t_ns, reason)
+
+    def _odometry(self) -> None:
+        pos = [a.pos_rev for a in self.axes]
+        if any(v is None for v in pos):
+            return
+        pos = np.array(pos, dtype=float)
+        if self._odo_pos is not None:
+            d = rim_speed(pos - self._odo_pos, self.params)  # the same linear map: rev -> m
+            self.X = odometry_step(self.X, d, self.params.l)
+        self._odo_pos = pos
+
+    def step(self, t_ns: int) -> tuple[list[cs.Frame], GateReport]:
+        """One control period at t_ns: the frames to send, and the gate's report (u_applied N, why)."""
+        p = self.params
+        self._frames: list[cs.Frame] = []
+        self._odometry()
+        if self.state == "arming":
+            if all(a.axis_state == cs.AXIS_STATE_CLOSED_LOOP_CONTROL and not a.axis_error for a in self.axes):
+                self.state = "armed"
+            elif t_ns - self.arm_since_ns > p.arm_timeout_s * 1e9:
+                late = [f"{a.name} in axis state {a.axis_state}, error {cs.error_names(a.axis_error)}"
+                        for a in self.axes if a.axis_state != cs.AXIS_STATE_CLOSED_LOOP_CONTROL or a.axis_error]
+                self.fault(t_ns, f"arming did not finish within {p.arm_timeout_s:g} s: {'; '.join(late)}")
+                self._frames += self.disarm()  # never driven: nothing to stop under control
+        elif self.state == "armed" or (self.state in ("estop", "fault") and self.arm_since_ns is not None
+                                       and not self.disarmed):
+            self._check_axes(t_ns)
+        w = self.rim_speeds()
+        rep = self.gate.force(t_ns, self.cmd, w, self.estop_since_ns, self.zero_since_ns)
+        self.zero_since_ns = rep.zero_since_ns
+        if self.state in ("unarmed", "arming"):
+            rep = rep._replace(u_applied=np.zeros(AXES), saturated=False)  # the motors are not ours yet
+        u = np.array(rep.u_applied, dtype=float)
+        if self.estop_since_ns is not None and not self.disarmed and \
+                t_ns - self.estop_since_ns > p.estop_stop_s * 1e9:
+            self._frames += self.disarm()  # the controlled-stop window is over: the motors let go
+        if self.disarmed or self.state == "unarmed":
+            u[:] = 0.0
+        else:
+            for a in self.axes:
+                if a.faulted:
+                    u[a.index] = 0.0
+                else:  # one Set_Input_Torque per axis per period: it also feeds the axis watchdog
+                    self._frames.append(cs.set_input_torque(a.node_id, float(force_to_torque(u, p)[a.index])))
+        self.counters["saturated_steps"] += bool(rep.saturated)
+        self.counters["stale_steps"] += bool(rep.cmd_stale and self.state == "armed")
+        self.counters["hold_steps"] += bool(rep.holding)
+        return self._frames, rep._replace(u_applied=u)

@@ -1,0 +1,224 @@
+"""The motor bridge node: the plant contract on the real robot (three ODrive axes over CANSimple).
+
+Subscribes `cmd/wheels` and `safety/estop`, publishes `state/plant` (source "robot") at the control rate on the
+wall clock, like the twin on `--clock wall`: X from the encoder odometry, Ẋ and `wheel_speeds` from the
+encoder rim speeds, `u_applied` the forces whose torques went to the motors. What only a simulator knows is
+left out: `clearance` None, `collision` False. The core (`services.bridge.core`) arms the axes, runs the plant
+gate and judges the axes; a fault it finds is published as an engaged `safety/estop` (source "bridge") with
+its reason, so the controller stops under control and the monitor sees why. A dead bridge stops feeding the
+axis watchdogs (every Set_Input_Torque feeds them), and the ODrives disarm by themselves.
+
+`--can INTERFACE:CHANNEL`: `socketcan:can0` on the robot, `cushion_loopback:127.0.0.1:PORT` against the
+simulated ODrive (`twin/odrive_node.py`).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from schemas import EStop, PlantState, WheelForces
+
+from .core import BridgeCore, BridgeParams
+
+SERVICE = "bridge"
+
+
+class BridgeNode:
+    def __init__(self, node, core: BridgeCore, bus, t_end_ns: int):
+        self.node, self.core, self.bus, self.t_end_ns = node, core, bus, t_end_ns
+        self.lock = threading.Lock()
+        self.t_ns = time.time_ns()
+        self.rearm = False
+        self.pub = node.publisher("state/plant")
+        node.subscribe("cmd/wheels", self.on_cmd)
+        node.subscribe("safety/estop", self.on_estop)
+        self._state = core.state
+
+    # -- callbacks (zenoh threads): hand over to the core under the lock ------------------
+    def on_cmd(self, msg: WheelForces) -> None:
+        with self.lock:
+            accepted = self.core.command(msg.stamp_ns, (msg.f1, msg.f2, msg.f3), msg.mode)
+        if not accepted:
+            n = self.core.counters["refused_forces"]
+            if n <= 3 or n % 100 == 0:
+                self.node.event(f"refused wheel forces #{n}: the axes are {self.core.state}, not armed")
+
+    def on_estop(self, msg: EStop) -> None:
+        with self.lock:
+            obeyed = self.core.set_estop(self.t_ns, msg.engaged, msg.source)
+            if obeyed and not msg.engaged and self.core.state in ("estop", "fault"):
+                self.rearm = True
+        if not obeyed:
+            allowed = sorted(self.core.gate.params.reset_sources)
+            self.node.reject("safety/estop", f"reset from {msg.source!r} refused (allowed: {allowed})")
+            return
+        if msg.source != SERVICE:
+            self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
+
+    # -- CAN -----------------------------------------------------------------------------
+    def send(self, frames) -> None:
+        import can
+
+        for f in frames:
+            try:
+                self.bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_remote_frame=f.rtr,
+                                          is_extended_id=False, dlc=0 if f.rtr else len(f.data)))
+            except can.CanError as exc:
+                with self.lock:
+                    self.core.bus_error(self.t_ns, f"send failed: {exc}")
+                return
+
+    def drain(self) -> None:
+        """Hand every frame waiting on the bus to the core (stamped with this tick's time)."""
+        import can
+
+        while True:
+            try:
+                m = self.bus.recv(0.0)
+            except can.CanError as exc:
+                with self.lock:
+                    self.core.bus_error(self.t_ns, f"receive failed: {exc}")
+                return
+            if m is None:
+                return
+            with self.lock:
+                self.core.on_frame(self.t_ns, m.arbitration_id, bytes(m.data), m.is_remote_frame, m.is_error_frame)
+
+    # -- the loop --------------------------------------------------------------------------
+    def step(self) -> None:
+        """One period: frames in, the core's step, torques out, state out, faults reported."""
+        self.drain()
+        with self.lock:
+            if self.rearm:
+                self.rearm = False
+                self.send(self.core.arm(self.t_ns))
+                self.node.event("e-stop reset: re-arming the axes", 20)
+            frames, rep = self.core.step(self.t_ns)
+            c = self.core
+            X, Xdot, w = c.X.copy(), c.Xdot(), c.rim_speeds()
+            estop = c.estop_since_ns is not None
+            pending, c.pending_estop = c.pending_estop, None
+        self.send(frames)
+        self.pub.put(PlantState(
+            stamp_ns=self.t_ns, X=tuple(map(float, X)), Xdot=tuple(map(float, Xdot)),
+            u_applied=tuple(map(float, rep.u_applied)), saturated=bool(rep.saturated), cmd_stale=bool(rep.cmd_stale),
+            estop=estop, collision=False, clearance=None, wheel_speeds=tuple(map(float, w)), source="robot"))
+        if pending is not None:
+            self.node.event(f"fault, e-stop: {pending}")
+            self.node.latch("safety/estop", EStop(stamp_ns=self.t_ns, engaged=True, reason=pending[:512],
+                                                  source=SERVICE))
+        if c.state != self._state:
+            self.node.event(f"axes {self._state} -> {c.state}" + (f" ({c.reason})" if c.reason else ""), 20)
+            self._state = c.state
+        self.node.extra.update({k: float(v) for k, v in c.counters.items()},
+                               armed=float(c.state == "armed"), disarmed=float(c.disarmed))
+
+    def arm(self, stop: threading.Event, period: float) -> bool:
+        """Arm the axes before the run's clock starts (no state is published until they are armed). Under an
+        e-stop engaged before the start the axes stay unarmed (True: the run goes on; a reset arms them)."""
+        self.t_ns = time.time_ns()
+        if self.core.estop_since_ns is not None:
+            self.node.event("e-stop engaged before the start: the axes stay unarmed until it is reset")
+            return True
+        with self.lock:
+            self.send(self.core.arm(self.t_ns))
+        while not stop.is_set():
+            self.drain()
+            with self.lock:
+                frames, _ = self.core.step(self.t_ns)
+            self.send(frames)
+            if self.core.state != "arming":
+                break
+            time.sleep(period)
+            self.t_ns = time.time_ns()
+        ok = self.core.state == "armed"
+        self.node.event(f"axes {'armed' if ok else self.core.state}" + ("" if ok else f": {self.core.reason}"),
+                        20 if ok else 30)
+        self._state = self.core.state
+        return ok
+
+    def run(self, stop: threading.Event) -> None:
+        period = self.core.params.dt_ns / 1e9
+        self.t_ns = time.time_ns()
+        t_end = self.t_ns + self.t_end_ns
+        wall = time.monotonic()
+        while not stop.is_set():
+            self.step()
+            if self.t_ns >= t_end:
+                break
+            self.t_ns += self.core.params.dt_ns
+            wall += period
+            time.sleep(max(0.0, wall - time.monotonic()))
+
+    def finish(self) -> None:
+        """The run is over: the axes go IDLE."""
+        with self.lock:
+            frames = [] if self.core.disarmed else self.core.disarm()
+        self.send(frames)
+
+
+def main(argv: list[str]) -> int:
+    from services.runtime.bus import Node, wait_alive
+    from services.runtime.canlink import open_bus
+    from services.runtime.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.errors import ConfigError
+    from twin.catalog import UnknownScenario, resolve
+
+    p = service_parser("cushion bridge", "The motor bridge: three ODrive axes (CANSimple, firmware 0.6.10) "
+                                         "behind the plant contract.")
+    p.add_argument("--can", default="socketcan:can0", metavar="INTERFACE:CHANNEL",
+                   help="the CAN bus: socketcan:can0 (the robot) or cushion_loopback:127.0.0.1:PORT (the simulated "
+                        "ODrive)")
+    p.add_argument("--scenario", default="eq28", help="scenario name or file: the start pose and the run length")
+    p.add_argument("--duration", type=float, help="run length (s, wall); default: the scenario's")
+    p.add_argument("--wait-for", default="controller", help="comma-separated services that must be alive first")
+    p.add_argument("--start-timeout", type=float, default=60.0, help="bound on waiting for --wait-for (s)")
+    args = p.parse_args(argv)
+    try:
+        scenario = resolve(args.scenario)
+    except UnknownScenario as exc:
+        raise ConfigError(str(exc)) from None
+    params = load_params(BridgeParams, args.params)
+    duration = args.duration if args.duration is not None else scenario.duration_s
+    if not (duration > 0):
+        raise ConfigError(f"--duration must be positive, got {duration}")
+    log = setup_logging(SERVICE, args.log_level)
+    stop = stop_event()
+    bus = open_bus(args.can)
+    try:
+        core = BridgeCore(params, np.asarray(scenario.X0, dtype=float))
+        with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
+            bridge = BridgeNode(node, core, bus, round(duration * 1e9))
+            for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
+                bridge.on_estop(e)
+            node.ready()
+            missing = wait_alive(node, [s for s in args.wait_for.split(",") if s], args.start_timeout, stop)
+            if missing and not stop.is_set():
+                node.state = "fault"
+                node.event(f"services not alive after {args.start_timeout} s: {', '.join(sorted(missing))}")
+                return 1
+            if not bridge.arm(stop, params.dt_ns / 1e9):
+                if stop.is_set():
+                    return 0
+                node.state = "fault"
+                node.publish_status()
+                return 1
+            log.info("start: %s, nodes %s, duration %.1f s", args.can, params.node_ids, duration)
+            try:
+                bridge.run(stop)
+            finally:
+                bridge.finish()
+            node.state = "done"
+            node.publish_status()
+    finally:
+        bus.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    from services.runtime.config import service_main
+
+    service_main(main)
