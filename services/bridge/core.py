@@ -323,11 +323,14 @@ class BridgeCore:
         self._frames.append(cs.estop(a.node_id))
         self.fault(t_ns, reason)
 
-    def _odometry(self) -> None:
-        pos = [a.pos_rev for a in self.axes]
-        if any(v is None for v in pos):
+    def _odometry(self, t_ns: int) -> None:
+        """Integrate the pose from the rim displacements since the last period. Each axis's position is carried
+        forward from its newest estimate to t_ns at its speed (estimates come every 10 ms, periods every 5 ms),
+        so X is the pose at the state's stamp; the carried part telescopes away, nothing accumulates."""
+        if any(a.pos_rev is None for a in self.axes):
             return
-        pos = np.array(pos, dtype=float)
+        pos = np.array([a.pos_rev + a.vel_rev_s * min(max(t_ns - a.encoder_ns, 0), self.params.encoder_timeout_s * 1e9)
+                        / 1e9 for a in self.axes])
         if self._odo_pos is not None:
             d = rim_speed(pos - self._odo_pos, self.params)  # the same linear map: rev -> m
             self.X = odometry_step(self.X, d, self.params.l)
@@ -337,7 +340,7 @@ class BridgeCore:
         """One control period at t_ns: the frames to send, and the gate's report (u_applied N, why)."""
         p = self.params
         self._frames: list[cs.Frame] = []
-        self._odometry()
+        self._odometry(t_ns)
         if self.state == "arming":
             if all(a.axis_state == cs.AXIS_STATE_CLOSED_LOOP_CONTROL and not a.axis_error for a in self.axes):
                 self.state = "armed"

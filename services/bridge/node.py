@@ -29,9 +29,10 @@ SERVICE = "bridge"
 class BridgeNode:
     def __init__(self, node, core: BridgeCore, bus, t_end_ns: int):
         self.node, self.core, self.bus, self.t_end_ns = node, core, bus, t_end_ns
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()  # send() may report a bus error while the lock is held
         self.t_ns = time.time_ns()
         self.rearm = False
+        self.skipped = 0  # control periods skipped because the loop fell behind (wall clock)
         self.pub = node.publisher("state/plant")
         node.subscribe("cmd/wheels", self.on_cmd)
         node.subscribe("safety/estop", self.on_estop)
@@ -116,42 +117,39 @@ class BridgeNode:
         self.node.extra.update({k: float(v) for k, v in c.counters.items()},
                                armed=float(c.state == "armed"), disarmed=float(c.disarmed))
 
-    def arm(self, stop: threading.Event, period: float) -> bool:
-        """Arm the axes before the run's clock starts (no state is published until they are armed). Under an
-        e-stop engaged before the start the axes stay unarmed (True: the run goes on; a reset arms them)."""
-        self.t_ns = time.time_ns()
-        if self.core.estop_since_ns is not None:
-            self.node.event("e-stop engaged before the start: the axes stay unarmed until it is reset")
-            return True
-        with self.lock:
-            self.send(self.core.arm(self.t_ns))
-        while not stop.is_set():
-            self.drain()
-            with self.lock:
-                frames, _ = self.core.step(self.t_ns)
-            self.send(frames)
-            if self.core.state != "arming":
-                break
-            time.sleep(period)
-            self.t_ns = time.time_ns()
-        ok = self.core.state == "armed"
-        self.node.event(f"axes {'armed' if ok else self.core.state}" + ("" if ok else f": {self.core.reason}"),
-                        20 if ok else 30)
-        self._state = self.core.state
-        return ok
+    def run(self, stop: threading.Event) -> bool:
+        """Arm the axes and run to the end on the wall clock; False if arming failed.
 
-    def run(self, stop: threading.Event) -> None:
+        States are published from the first period on, as the twin's are (the reference's clock starts with
+        them), while the axes arm; wheel forces are refused, and counted, until every axis is armed. Under an
+        e-stop engaged before the start the axes stay unarmed until it is reset."""
         period = self.core.params.dt_ns / 1e9
         self.t_ns = time.time_ns()
         t_end = self.t_ns + self.t_end_ns
+        with self.lock:
+            if self.core.estop_since_ns is None:
+                self.send(self.core.arm(self.t_ns))
+            else:
+                self.node.event("e-stop engaged before the start: the axes stay unarmed until it is reset")
         wall = time.monotonic()
         while not stop.is_set():
+            was = self.core.state
             self.step()
+            if was == "arming" and self.core.state == "fault" and self.core.disarmed:
+                return False  # arming failed: the motors never moved, the run cannot go on
             if self.t_ns >= t_end:
                 break
             self.t_ns += self.core.params.dt_ns
             wall += period
+            late = time.monotonic() - wall
+            if late > 2 * period:  # fell behind: skip the missed periods, so stamps and frame ages keep real time
+                n = int(late / period)
+                self.t_ns += n * self.core.params.dt_ns
+                wall += n * period
+                self.skipped += n
+                self.node.extra["skipped_periods"] = float(self.skipped)
             time.sleep(max(0.0, wall - time.monotonic()))
+        return True
 
     def finish(self) -> None:
         """The run is over: the axes go IDLE."""
@@ -200,19 +198,15 @@ def main(argv: list[str]) -> int:
                 node.state = "fault"
                 node.event(f"services not alive after {args.start_timeout} s: {', '.join(sorted(missing))}")
                 return 1
-            if not bridge.arm(stop, params.dt_ns / 1e9):
-                if stop.is_set():
-                    return 0
-                node.state = "fault"
-                node.publish_status()
-                return 1
             log.info("start: %s, nodes %s, duration %.1f s", args.can, params.node_ids, duration)
             try:
-                bridge.run(stop)
+                ok = bridge.run(stop)
             finally:
                 bridge.finish()
-            node.state = "done"
+            node.state = "done" if ok else "fault"
             node.publish_status()
+            if not ok:
+                return 1
     finally:
         bus.shutdown()
     return 0
