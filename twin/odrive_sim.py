@@ -13,8 +13,9 @@ WATCHDOG_TIMER_EXPIRED. An unpowered axis (not in closed loop) drags its wheel w
 (gearbox and bearing losses), so a robot whose motors let go comes to rest; the powered drive is lossless,
 like the twin.
 
-The scenario's initial state is where the robot is put: the physics holds it there (X0, Ẋ0) until all three
-axes have entered closed loop once, as the twin starts only when its services are up.
+The scenario's initial state is where the robot is put: the physics holds it there (X0, and Ẋ0 from the
+moment it is let go; the encoders see it standing) until all three axes have entered closed loop once, as the
+twin starts only when its services are up.
 
 Injectable faults (`Fault`), each from a time t_s (s after the start) on: `axis-error` (the axis reports
 DRV_FAULT and disarms), `encoder-loss` (its encoder estimates stop), `frozen` (the axis stops talking and
@@ -172,7 +173,7 @@ class ODriveSim:
         return wheel_speeds(float(self.X[2]), self.Xdot, self._plant.l)
 
     def _update_encoders(self, dt: float) -> None:
-        w = self.rim_speeds()
+        w = self.rim_speeds() if self.started else np.zeros(3)  # held in place: the encoders see no motion
         for a, wi in zip(self.axes, w, strict=True):
             vel = a.sign * wi * self._k_rev
             a.pos_rev += 0.5 * (a.vel_rev_s + vel) * dt

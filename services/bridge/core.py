@@ -195,6 +195,7 @@ class BridgeCore:
     axes: list[Axis] = field(init=False)
     gate: PlantGate = field(init=False)
     _odo_pos: np.ndarray | None = field(init=False, default=None)
+    _arm_sent: bool = field(init=False, default=False)
 
     def __post_init__(self) -> None:
         p = self.params.validate()
@@ -279,14 +280,25 @@ class BridgeCore:
             self.estop_since_ns = t_ns
 
     # -- frames out --------------------------------------------------------------------------
+    def heard(self) -> bool:
+        """Every axis has sent a heartbeat and an encoder estimate (they send both in IDLE too)."""
+        return all(a.heartbeat_ns is not None and a.pos_rev is not None for a in self.axes)
+
     def arm(self, t_ns: int) -> list[cs.Frame]:
-        """Start arming: the frames, axis by axis, in the order sent."""
-        p = self.params
+        """Start arming: the frames, axis by axis, in the order sent. Until every axis has been heard (heartbeat
+        and encoder estimate) nothing is sent; `step` sends the frames then. Waiting for the encoders first
+        also starts the odometry from a position taken before the motors could move."""
         self.state, self.reason, self.disarmed, self.arm_since_ns = "arming", "", False, t_ns
         self.cmd, self.zero_since_ns = None, None
+        self._arm_sent = False
+        return self._arm_frames() if self.heard() else []
+
+    def _arm_frames(self) -> list[cs.Frame]:
+        p = self.params
+        self._arm_sent = True
         frames = []
         for a in self.axes:
-            a.faulted, a.axis_state, a.axis_error = False, None, 0  # a heartbeat from before arming does not count
+            a.faulted, a.axis_state, a.axis_error = False, None, 0  # only a heartbeat after these frames counts
             frames += [cs.clear_errors(a.node_id), cs.set_input_torque(a.node_id, 0.0),
                        cs.set_axis_state(a.node_id, cs.AXIS_STATE_CLOSED_LOOP_CONTROL),
                        cs.set_controller_mode(a.node_id, cs.CONTROL_MODE_TORQUE, cs.INPUT_MODE_PASSTHROUGH),
@@ -342,11 +354,18 @@ class BridgeCore:
         self._frames: list[cs.Frame] = []
         self._odometry(t_ns)
         if self.state == "arming":
-            if all(a.axis_state == cs.AXIS_STATE_CLOSED_LOOP_CONTROL and not a.axis_error for a in self.axes):
+            if not self._arm_sent and self.heard():
+                self._frames += self._arm_frames()
+            if self._arm_sent and all(a.axis_state == cs.AXIS_STATE_CLOSED_LOOP_CONTROL and not a.axis_error
+                                      for a in self.axes):
                 self.state = "armed"
             elif t_ns - self.arm_since_ns > p.arm_timeout_s * 1e9:
-                late = [f"{a.name} in axis state {a.axis_state}, error {cs.error_names(a.axis_error)}"
-                        for a in self.axes if a.axis_state != cs.AXIS_STATE_CLOSED_LOOP_CONTROL or a.axis_error]
+                if self._arm_sent:
+                    late = [f"{a.name} in axis state {a.axis_state}, error {cs.error_names(a.axis_error)}"
+                            for a in self.axes if a.axis_state != cs.AXIS_STATE_CLOSED_LOOP_CONTROL or a.axis_error]
+                else:
+                    late = [f"{a.name} silent (no heartbeat or encoder estimate)" for a in self.axes
+                            if a.heartbeat_ns is None or a.pos_rev is None]
                 self.fault(t_ns, f"arming did not finish within {p.arm_timeout_s:g} s: {'; '.join(late)}")
                 self._frames += self.disarm()  # never driven: nothing to stop under control
         elif self.state == "armed" or (self.state in ("estop", "fault") and self.arm_since_ns is not None

@@ -9,7 +9,7 @@ Layers, lowest first (a module may import only from its own layer and the ones b
 - `services/vision/`: camera geometry (the OpenCV lens model the renderer and the localiser share):
   `services.common`, numpy and cv2 — no zenoh, cvxpy, rerun or `twin/`.
 - `services/runtime/`: bus, config, launch, lockstep: zenoh and `schemas`, nothing of a service or `twin/`.
-- pure cores (`services/<service>/core.py`): no zenoh, no runtime, nothing of `twin/`.
+- pure cores (`services/<service>/core.py`): no zenoh, no python-can, no runtime, nothing of `twin/`.
 - `twin/`: the plant twin, the worlds and the synthetic sensors: the layers above, never a service.
 
 A robot install therefore carries no renderer and no simulator: nothing it runs imports `twin/`
@@ -62,8 +62,8 @@ def _violations(files: list[Path], allowed) -> list[str]:
 
 
 #: Service packages made of a pure core (plus node and CLI); the recorder and the run are I/O by nature.
-CORE_PACKAGES = ("calibrate", "controller", "estimator", "gains", "localiser", "monitor", "planner", "reference",
-                 "ultrasonics")
+CORE_PACKAGES = ("bridge", "calibrate", "controller", "estimator", "gains", "localiser", "monitor", "planner",
+                 "reference", "ultrasonics")
 
 
 def _top(mod: str) -> str:
@@ -113,12 +113,12 @@ def test_the_runtime_imports_no_service_and_no_twin():
 
 def test_pure_cores_have_no_io_layer():
     """A core (`services/<service>/core.py` and the modules it is made of: everything but the node and the CLI)
-    never imports zenoh, the runtime or the simulator package: the same core runs in the node and in the
-    in-process simulators."""
+    never imports zenoh, python-can, the runtime or the simulator package: the same core runs in the node and in
+    the in-process simulators."""
     cores = [f for pkg in CORE_PACKAGES for f in _modules(f"services/{pkg}/*.py")
              if f.name not in ("__init__.py", "node.py", "cli.py") and not f.name.endswith("_cli.py")]
     assert len(cores) >= 15
-    bad = _violations(cores, lambda m: not (_under(m, "zenoh", "twin", "services.runtime", "rerun", "mcap")))
+    bad = _violations(cores, lambda m: not (_under(m, "zenoh", "can", "twin", "services.runtime", "rerun", "mcap")))
     assert not bad, "\n".join(bad)
 
 

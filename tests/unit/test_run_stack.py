@@ -238,7 +238,6 @@ PLANT = '[[service]]\nname = "twin"\nargs = ["--wait-for", "{started}"]\n'
     ('[[service]]\nname = "controller"\nhost = "robot"\n' + PLANT, "service controller: unknown key host"),
     ('[[service]]\nname = "nosuch"\n' + PLANT, "service nosuch: unknown service"),
     ('[[service]]\nname = "Controller 2"\n' + PLANT, "service #1 needs a name of [a-z0-9_] characters"),
-    ('[[service]]\nname = "bridge"\n', "service bridge: not implemented yet"),
     ('[[service]]\nname = "controller"\nargs = ["{nope}"]\n' + PLANT, "unknown placeholder {nope}"),
     ('[[service]]\nname = "controller"\nargs = ["{clock!r}"]\n' + PLANT, "unknown placeholder {clock}"),
     ('[[service]]\nname = "controller"\nargs = ["{clock"]\n' + PLANT, "bad placeholder"),
@@ -310,10 +309,54 @@ def test_the_registry_gives_the_verbs_the_launcher_and_the_monitor_producers():
     assert VERBS["run"][0] == "services.run.cli" and VERBS["gains"][0] == "services.gains.cli"
     assert VERBS["gains-node"][0] == MODULES["gains"] == "services.gains.node"
     assert set(MODULES) == {e.service for e in ENTRIES if e.service and e.module}
-    assert "bridge" not in MODULES and "bridge" not in {e.verb for e in ENTRIES}
+    assert VERBS["bridge"][0] == MODULES["bridge"] == "services.bridge.node"
+    assert VERBS["odrive-sim"][0] == MODULES["odrive"] == "twin.odrive_node"
     assert PRODUCERS == {"state/plant": ("twin", "bridge"), "cmd/wheels": ("controller",),
                          "plan/reference": ("reference", "planner"), "sense/ranges": ("ultrasonics",),
                          "state/estimate": ("estimator",)}
     for e in ENTRIES:
         if e.module is not None:
             assert importlib.util.find_spec(e.module) is not None, e.module
+
+
+def test_a_declared_service_without_a_module_is_not_implemented_yet(tmp_path, monkeypatch):
+    from services.common.registry import SERVICES, Entry
+
+    monkeypatch.setitem(SERVICES, "lidar", Entry(None, None, "a lidar (not implemented yet)", service="lidar"))
+    with pytest.raises(ConfigError, match="service lidar: not implemented yet"):
+        load_stack(write(tmp_path, '[[service]]\nname = "lidar"\n' + PLANT))
+
+
+def test_plant_robot_starts_the_simulated_odrive_and_the_bridge_last(tmp_path):
+    """--plant robot: the wall clock, a loopback CAN link on a free port, the simulated ODrive before the bridge."""
+    got = started("--plant robot --gains paper-safe --duration 5 --no-record", tmp_path / "OUT")
+    can = got[-1][got[-1].index("--can") + 1]
+    assert re.fullmatch(r"cushion_loopback:127\.0\.0\.1:\d+", can)
+    assert got == [
+        ["monitor", "--mode", "enforce", "--clock", "wall", "--critical", "controller,bridge", "--feedback", "state"],
+        ["controller", "--gains", "paper-safe", "--clock", "wall"],
+        ["reference", "--scenario", "eq28", "--clock", "wall"],
+        ["odrive", "--can", can, "--scenario", "eq28", "--load-kg", "60.0"],
+        ["bridge", "--can", can, "--scenario", "eq28", "--wait-for", "monitor,controller,reference,odrive",
+         "--duration", "5.0", "--params", str(DEPLOY_DIR / "params" / "bridge.toml")],
+    ]
+
+
+@pytest.mark.parametrize(("argv", "needle"), [
+    ("--plant robot --clock sim", "--plant robot runs on the wall clock only"),
+    ("--plant robot --scenario eq28-room --feedback camera", "--feedback camera needs --plant twin"),
+    ("--plant robot --load-change 10:30", "--load-change needs --plant twin"),
+])
+def test_plant_robot_refuses_what_it_cannot_do(argv, needle, tmp_path):
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        started(argv, tmp_path / "OUT")
+
+
+def test_conditions_must_choose_exactly_one_plant_last(tmp_path):
+    both = load_stack(write(tmp_path, PLANT.replace('"twin"', '"bridge"') + PLANT))
+    with pytest.raises(ConfigError, match=re.escape("this run would start 2 plants (bridge, twin)")):
+        build(both, {name: None for name in VARIABLES})
+    none = load_stack(write(tmp_path, '[[service]]\nname = "controller"\n' + PLANT.replace(
+        'name = "twin"', 'name = "twin"\nwhen = "robot"')))
+    with pytest.raises(ConfigError, match=re.escape("this run would start 0 plants (none)")):
+        build(none, {name: None for name in VARIABLES})
