@@ -17,7 +17,8 @@ The scenario's initial state is where the robot is put: the physics holds it the
 moment it is let go; the encoders see it standing) until all three axes have entered closed loop once, as the
 twin starts only when its services are up.
 
-Injectable faults (`Fault`), each from a time t_s (s after the start) on: `axis-error` (the axis reports
+Injectable faults (`Fault`), each from a time t_s on (s after the robot was let go, so a fault hits the driven
+robot however long the services took to start): `axis-error` (the axis reports
 DRV_FAULT and disarms), `encoder-loss` (its encoder estimates stop), `frozen` (the axis stops talking and
 ignores frames; its watchdog still disarms it), `bus-off` (an error frame with CAN_ERR_BUSOFF, then the bus is
 silent both ways), `drop` (each frame the ODrive sends is lost with probability `rate`, seeded).
@@ -163,6 +164,7 @@ class ODriveSim:
         self._next_hb = 0
         self._next_enc = 0
         self._fired: set[Fault] = set()
+        self._start_ns: int | None = None  # when the robot was let go (every axis in closed loop)
         self._drop = max((f.rate for f in self.faults if f.kind == "drop"), default=0.0)
         for k in ("frames_in", "frames_out", "rejected_frames", "dropped_frames", "physics_steps"):
             self.counters.setdefault(k, 0)
@@ -258,9 +260,11 @@ class ODriveSim:
 
     # -- time -----------------------------------------------------------------------------
     def _inject(self) -> list[cs.Frame]:
-        out = []
+        out: list[cs.Frame] = []
+        if self._start_ns is None:
+            return out
         for f in self.faults:
-            if f in self._fired or f.kind == "drop" or self.t_ns < f.t_s * 1e9:
+            if f in self._fired or f.kind == "drop" or self.t_ns - self._start_ns < f.t_s * 1e9:
                 continue
             self._fired.add(f)
             a = self.axes[f.axis - 1]
@@ -289,7 +293,7 @@ class ODriveSim:
                     a.disarm(cs.WATCHDOG_TIMER_EXPIRED)
                     a.watchdog_trip_ns, a.watchdog_trips = self.t_ns, a.watchdog_trips + 1
             if not self.started and all(a.state == cs.AXIS_STATE_CLOSED_LOOP_CONTROL for a in self.axes):
-                self.started = True
+                self.started, self._start_ns = True, self.t_ns
             if self.started:
                 self.X, self.Xdot = integrate(self.X, self.Xdot, self.wheel_forces(), self._dt_ns / 1e9, 1,
                                               self._plant)

@@ -16,8 +16,10 @@ sends the frames the core returns. The core holds
   axis, arming that does not finish within `arm_timeout_s`). Forces commanded while not armed are refused and
   counted;
 - the plant gate (`services.common.gate.PlantGate`, the same as the twin's), asked every period with the
-  encoder rim speeds as its w: stale command → zero torque, then the hold brake; under an e-stop only braking
-  torques for `estop_stop_s`, then every axis is sent IDLE (a faulted axis is sent Estop at once).
+  encoder rim speeds as its w: stale command → zero torque, then the hold brake; under the bus e-stop only
+  braking torques for `estop_stop_s`, then every axis is sent IDLE. A fault is the bridge's own e-stop, and it
+  lets the motors go at once: the faulted axis is sent Estop, the others IDLE (see `step`: with one drive
+  lost, braking with the other two turned the robot past a in the simulated axis-error run).
 
 The input torque of an ODrive keeps its last value across IDLE, hence the Set_Input_Torque 0 before
 CLOSED_LOOP_CONTROL when arming.
@@ -367,10 +369,14 @@ class BridgeCore:
                     late = [f"{a.name} silent (no heartbeat or encoder estimate)" for a in self.axes
                             if a.heartbeat_ns is None or a.pos_rev is None]
                 self.fault(t_ns, f"arming did not finish within {p.arm_timeout_s:g} s: {'; '.join(late)}")
-                self._frames += self.disarm()  # never driven: nothing to stop under control
         elif self.state == "armed" or (self.state in ("estop", "fault") and self.arm_since_ns is not None
                                        and not self.disarmed):
             self._check_axes(t_ns)
+        if self.state == "fault" and not self.disarmed:
+            # A fault lets every motor go at once, not after a controlled stop: with one drive lost the other two
+            # cannot brake without turning the robot (two wheels do not hold three degrees of freedom), while
+            # three unpowered drives drag alike, which decays ẋ, ẏ and θ̇ each, as the hold brake does.
+            self._frames += self.disarm()
         w = self.rim_speeds()
         rep = self.gate.force(t_ns, self.cmd, w, self.estop_since_ns, self.zero_since_ns)
         self.zero_since_ns = rep.zero_since_ns

@@ -163,6 +163,12 @@ def test_each_fault_is_an_estop_naming_the_axis_and_the_error(inject, needle):
     assert core.state == "fault" and core.reason.startswith(needle), core.reason
     assert core.pending_estop == core.reason and core.estop_since_ns == t and rep.estop
     assert core.counters["faults"] >= 1
+    # Every motor lets go at once: Estop to a faulted axis, IDLE to the others, and no torque any more.
+    faulted = {a.node_id for a in core.axes if a.faulted}
+    assert {f.node_id for f in frames if f.cmd_id == cs.ESTOP} == faulted
+    assert {f.node_id for f in frames if f == cs.set_axis_state(f.node_id, 1)} == set(P.node_ids) - faulted
+    assert core.disarmed and not rep.u_applied.any()
+    assert not any(f.cmd_id == cs.SET_INPUT_TORQUE for f in core.step(t + 5 * MS)[0])
 
 
 def test_an_encoder_that_goes_quiet_is_a_fault():
