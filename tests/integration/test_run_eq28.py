@@ -80,6 +80,7 @@ def test_unconstrained_gains_exceed_a_on_the_heading_step(run_args):
         (["--scenario", "no-such-room"], "unknown scenario"),
         (["--gains", "magic"], "unknown --gains"),
         (["--clock", "lunar"], "invalid choice"),
+        (["--plant", "robot", "--clock", "sim"], "--plant robot runs on the wall clock only"),
     ],
 )
 def test_bad_arguments_give_one_line_and_exit_2(argv, needle, tmp_path):
