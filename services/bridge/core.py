@@ -21,8 +21,8 @@ sends the frames the core returns. The core holds
   lets the motors go at once: the faulted axis is sent Estop, the others IDLE (see `step`: with one drive
   lost, braking with the other two turned the robot past a in the simulated axis-error run).
 
-The input torque of an ODrive keeps its last value across IDLE, hence the Set_Input_Torque 0 before
-CLOSED_LOOP_CONTROL when arming.
+Arming sends Set_Input_Torque 0 before CLOSED_LOOP_CONTROL so that an input torque left over from before
+(the firmware does not promise to clear it on IDLE) cannot drive the wheel at the moment the axis arms.
 """
 
 from __future__ import annotations
