@@ -17,6 +17,7 @@ from .messages import (
     Reference,
     SafetyStatus,
     ServiceStatus,
+    SimTruth,
     StateEstimate,
     Verdict,
     WheelForces,
@@ -25,6 +26,7 @@ from .messages import (
 __all__ = [
     "CameraFrame", "DEFAULT_ROBOT", "EStop", "Gains", "Goal", "Keys", "LATCHED", "Load",
     "MESSAGE_TYPES", "Message", "PlantState", "Pose2D", "PoseLost", "Ranges", "Reference", "SafetyStatus",
-    "SchemaError", "ServiceStatus", "StateEstimate", "TOPICS", "Verdict", "WheelForces", "decode", "encode", "key_for",
+    "SchemaError", "ServiceStatus", "SimTruth", "StateEstimate", "TOPICS", "Verdict", "WheelForces", "decode", "encode",
+    "key_for",
     "relative", "type_for", "validate",
 ]

@@ -32,6 +32,7 @@ TOPICS: dict[str, type[m.Message]] = {
     "safety/status": m.SafetyStatus,
     "safety/estop": m.EStop,
     "safety/verdict": m.Verdict,
+    "sim/truth": m.SimTruth,  # simulated ODrive runs only: the true state the robot cannot know
 }
 
 #: Relative keys whose value a late joiner must get (served by a queryable).
