@@ -264,11 +264,12 @@ class BridgeCore:
         self.cmd = Command(stamp_ns, np.asarray(u, dtype=float), mode)
         return True
 
-    def set_estop(self, t_ns: int, engaged: bool, source: str) -> bool:
-        """The bus e-stop; False if the gate refused it (a reset from a source not allowed).
+    def set_estop(self, t_ns: int, engaged: bool, source: str, authentic: bool = False) -> bool:
+        """The bus e-stop; False if the gate refused it (a reset from a source not allowed, or not
+        authenticated: the node verifies the tag, `services.common.auth`).
 
         A reset clears the latch; the node then re-arms (`arm`) a robot that was in estop or fault."""
-        self.estop_since_ns, obeyed = self.gate.estop(t_ns, self.estop_since_ns, engaged, source)
+        self.estop_since_ns, obeyed = self.gate.estop(t_ns, self.estop_since_ns, engaged, source, authentic)
         if obeyed and engaged and self.state in ("unarmed", "arming", "armed"):
             self.state, self.reason = "estop", f"e-stop by {source}"
         return obeyed

@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from schemas import EStop, PlantState, WheelForces
+from services.common import auth
 
 from .core import BridgeCore, BridgeParams
 
@@ -32,6 +33,7 @@ class BridgeNode:
         self.lock = threading.RLock()  # send() may report a bus error while the lock is held
         self.t_ns = time.time_ns()
         self.rearm = False
+        self.fresh = auth.Freshness()  # the newest accepted reset stamp per source (replays refused)
         self.skipped = 0  # control periods skipped because the loop fell behind (wall clock)
         self.pub = node.publisher("state/plant")
         node.subscribe("cmd/wheels", self.on_cmd)
@@ -48,13 +50,17 @@ class BridgeNode:
                 self.node.event(f"refused wheel forces #{n}: the axes are {self.core.state}, not armed")
 
     def on_estop(self, msg: EStop) -> None:
+        """Engage from anyone; reset only with a valid, fresh tag from an allowed source (as the twin does)."""
+        why = None
         with self.lock:
-            obeyed = self.core.set_estop(self.t_ns, msg.engaged, msg.source)
+            if not msg.engaged:
+                why = auth.check_reset(self.node.auth_key, self.node.robot, msg, self.fresh, self.t_ns)
+            obeyed = self.core.set_estop(self.t_ns, msg.engaged, msg.source, why is None)
             if obeyed and not msg.engaged and self.core.state in ("estop", "fault"):
                 self.rearm = True
         if not obeyed:
             allowed = sorted(self.core.gate.params.reset_sources)
-            self.node.reject("safety/estop", f"reset from {msg.source!r} refused (allowed: {allowed})")
+            self.node.reject("safety/estop", f"reset from {msg.source!r} refused ({why or f'allowed: {allowed}'})")
             return
         if msg.source != SERVICE:
             self.node.event(f"e-stop {'engaged' if msg.engaged else 'reset'} by {msg.source}: {msg.reason}")
@@ -161,7 +167,7 @@ class BridgeNode:
 def main(argv: list[str]) -> int:
     from services.runtime.bus import Node, wait_alive
     from services.runtime.canlink import open_bus
-    from services.runtime.config import load_params, service_parser, setup_logging, stop_event, zenoh_config
+    from services.runtime.config import auth_key, load_params, service_parser, setup_logging, stop_event, zenoh_config
     from services.runtime.errors import ConfigError
     from twin.catalog import UnknownScenario, resolve
 
@@ -183,12 +189,13 @@ def main(argv: list[str]) -> int:
     duration = args.duration if args.duration is not None else scenario.duration_s
     if not (duration > 0):
         raise ConfigError(f"--duration must be positive, got {duration}")
+    key = auth_key(args)
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
     bus = open_bus(args.can)
     try:
         core = BridgeCore(params, np.asarray(scenario.X0, dtype=float))
-        with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
+        with Node(SERVICE, args.robot, zenoh_config(args), log, auth_key=key) as node:
             bridge = BridgeNode(node, core, bus, round(duration * 1e9))
             for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
                 bridge.on_estop(e)

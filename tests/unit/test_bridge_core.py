@@ -208,7 +208,8 @@ def test_under_estop_only_braking_torques_then_idle():
     assert frames == [cs.set_axis_state(n, cs.AXIS_STATE_IDLE) for n in P.node_ids] and core.disarmed
     assert not rep.u_applied.any()
     assert core.set_estop(t, False, "nobody") is False  # a reset only from the gate's reset sources
-    assert core.set_estop(t, False, "user") and core.estop_since_ns is None
+    assert core.set_estop(t, False, "user") is False  # nor without an authenticator (the node verifies it)
+    assert core.set_estop(t, False, "user", authentic=True) and core.estop_since_ns is None
 
 
 def test_arming_that_does_not_finish_is_a_fault_and_disarms():

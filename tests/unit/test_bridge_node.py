@@ -2,11 +2,13 @@
 e-stop on a fault, a reset that re-arms, IDLE at the end."""
 
 import can
+import msgspec
 import numpy as np
 
 from schemas import EStop, WheelForces
 from services.bridge.core import BridgeCore, BridgeParams
 from services.bridge.node import BridgeNode
+from services.common import auth
 from services.common import cansimple as cs
 
 
@@ -35,7 +37,13 @@ class FakePub:
         self.msgs.append(msg)
 
 
+KEY = bytes(range(32))  # the deployment key the operator's tool and the bridge hold
+
+
 class FakeNode:
+    robot = "r1"
+    auth_key = KEY
+
     def __init__(self):
         self.pubs, self.subs, self.events, self.latched, self.rejected, self.extra = {}, {}, [], [], [], {}
 
@@ -88,7 +96,10 @@ def test_arm_drive_fault_reset_rearm_finish():
     assert node.pubs["state/plant"].msgs[-1].estop
     node.subs["safety/estop"](EStop(stamp_ns=0, engaged=False, source="intruder"))
     assert node.rejected and bridge.core.state == "fault"
-    node.subs["safety/estop"](EStop(stamp_ns=0, engaged=False, source="user"))
+    node.subs["safety/estop"](EStop(stamp_ns=bridge.t_ns, engaged=False, source="user"))  # no authenticator
+    assert len(node.rejected) == 2 and "not authenticated" in node.rejected[-1][1] and bridge.core.state == "fault"
+    reset = EStop(stamp_ns=bridge.t_ns, seq=1, engaged=False, source="user")
+    node.subs["safety/estop"](msgspec.structs.replace(reset, auth=auth.sign(KEY, auth.estop_fields("r1", reset))))
     bus.sent.clear()
     tick(bridge, bus, state=1)
     assert cs.clear_errors(1) in bus.sent and bridge.core.state == "arming", "a reset re-arms"

@@ -364,13 +364,15 @@ def test_plant_robot_starts_the_simulated_odrive_and_the_bridge_last(tmp_path):
     got = started("--plant robot --gains paper-safe --duration 5 --no-record", tmp_path / "OUT")
     can = got[-1][got[-1].index("--can") + 1]
     assert re.fullmatch(r"cushion_loopback:127\.0\.0\.1:\d+", can)
+    key = str(tmp_path / "OUT" / "auth.key")
     assert got == [
-        ["monitor", "--mode", "enforce", "--clock", "wall", "--critical", "controller,bridge", "--feedback", "state"],
-        ["controller", "--gains", "paper-safe", "--clock", "wall"],
+        ["monitor", "--mode", "enforce", "--clock", "wall", "--critical", "controller,bridge", "--feedback", "state",
+         "--auth-key", key],
+        ["controller", "--gains", "paper-safe", "--clock", "wall", "--auth-key", key, "--monitor-timeout", "0.3"],
         ["reference", "--scenario", "eq28", "--clock", "wall"],
         ["odrive", "--can", can, "--scenario", "eq28", "--load-kg", "60.0"],
         ["bridge", "--can", can, "--scenario", "eq28", "--wait-for", "monitor,controller,reference,odrive",
-         "--duration", "5.0", "--params", str(DEPLOY_DIR / "params" / "bridge.toml")],
+         "--auth-key", key, "--duration", "5.0", "--params", str(DEPLOY_DIR / "params" / "bridge.toml")],
     ]
 
 
