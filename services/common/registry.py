@@ -44,6 +44,8 @@ ENTRIES: tuple[Entry, ...] = (
           "the ultrasonic rangers service (twin ray casts or serial board)",
           service="ultrasonics", publishes=("sense/ranges",)),
     Entry("sweep", "services.sim.sweep", "run many scenarios in-process (no zenoh) and tabulate the outcomes"),
+    Entry("campaign", "services.sim.campaign",
+          "a seeded randomized campaign of in-process runs (rooms, loads, noise, planners, gains) with totals"),
     Entry("gains", "services.gains.cli", "synthesise LMI gains with a checked certificate, or analyse a preset"),
     Entry("gains-node", "services.gains.node", "the gain manager service (latched gains, re-solved on control/load)",
           service="gains", publishes=("control/gains",)),
