@@ -2,6 +2,7 @@
 
     cushion campaign [--runs 1000] [--seed 0] [--jobs N] [--time-limit 60] [--json] [--out FILE]
     cushion campaign --seed S --case I [--case J ...]     (replay single cases of a campaign)
+    cushion campaign ... --save-failures tests/regression/campaign.json   (failing cases become regressions)
 
 Every run is case I of seed S: its parameters are drawn from ``np.random.default_rng([S, I])``
 alone (`draw_case`, pure), so a case reproduces from (S, I) whatever --runs or --jobs were.
@@ -163,15 +164,19 @@ def _summary(case: Case, m: dict, reached: bool, stop_reason: str, stop_ticks: i
     }
 
 
-def run_case(case: Case, gains: dict[str, Any]) -> dict:
-    """Simulate one case; its outcome (see `_summary`), or {"error": ...} when it raised. Adds wall_s."""
+def run_case(case: Case, gains: dict[str, Any], scenario=None) -> dict:
+    """Simulate one case; its outcome (see `_summary`), or {"error": ...} when it raised. Adds wall_s.
+
+    scenario: a world case's scenario as stored (a regression file), instead of drawing it again.
+    """
     t0 = time.perf_counter()
     try:
         g = gains[case.gains]
         if case.kind == "world":
             from services.sim.worldsim import simulate_world
 
-            res = simulate_world(scenario_for(case), case.planner, gains=g, nominal_load_kg=NOMINAL_LOAD_KG,
+            world = scenario if scenario is not None else scenario_for(case)
+            res = simulate_world(world, case.planner, gains=g, nominal_load_kg=NOMINAL_LOAD_KG,
                                  planner_period_s=0.05, record=False)
             m = res.metrics
             # The planner's own θ̇_d and the reference as the controller evaluated it at each tick.
@@ -308,6 +313,43 @@ def document(cases: list[Case], results: dict[int, dict], meta: dict[str, Any]) 
     return {**meta, "a": A_SAFE, "groups": groups, "totals": total, "failures": failures, "expected": expected}
 
 
+def regression_entries(doc: dict) -> list[dict]:
+    """One regression entry per failing case of `doc`: the case, its world scenario spelled out (so a
+    change to the room generator cannot change what is replayed) and the figures found."""
+    from twin.scenario import to_dict
+
+    out = []
+    for f in doc["failures"]:
+        case = Case.from_dict(f["case"])
+        out.append({
+            "case": case.to_dict(),
+            "scenario": to_dict(scenario_for(case)) if case.kind == "world" else None,
+            "found": {k: f.get(k) for k in ("why", "error", "theta_dot_violations", "max_abs_theta_dot",
+                                            "collisions", "min_clearance_m") if k in f},
+            "command": f["command"],
+            "status": "open",
+            "reason": "",
+        })
+    return out
+
+
+def save_failures(path: Path, doc: dict) -> int:
+    """Add the failing cases of `doc` to the regression file `path` (JSON {"cases": [...]}; created when
+    missing; a case already there, by seed and index, is kept as it is). Returns how many were added."""
+    try:
+        stored = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {"cases": []}
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"--save-failures {path}: cannot read: {exc}") from None
+    seen = {(e["case"]["seed"], e["case"]["index"]) for e in stored.get("cases", [])}
+    new = [e for e in regression_entries(doc) if (e["case"]["seed"], e["case"]["index"]) not in seen]
+    stored.setdefault("cases", []).extend(new)
+    try:
+        path.write_text(json.dumps(stored, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"--save-failures {path}: cannot write: {exc.strerror or exc}") from None
+    return len(new)
+
+
 def _fmt(v, spec: str = ".3f") -> str:
     return "-" if v is None else format(v, spec)
 
@@ -357,6 +399,9 @@ def parser() -> _Parser:
     p.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: CPU count)")
     p.add_argument("--json", action="store_true", help="print one JSON document instead of the table")
     p.add_argument("--out", metavar="FILE", help="also write the JSON document to FILE")
+    p.add_argument("--save-failures", metavar="FILE",
+                   help="add every failing case (with its scenario) to the regression file FILE "
+                        "(e.g. tests/regression/campaign.json, replayed by tests/unit/test_campaign_regressions.py)")
     prog = p.add_mutually_exclusive_group()
     prog.add_argument("--progress", dest="progress", action="store_true", default=None,
                       help="show a progress bar on stderr (default: only when stderr is a terminal, not with --json)")
@@ -378,8 +423,9 @@ def check_args(args) -> int:
     bad = [i for i in args.case if not 0 <= i < MAX_RUNS]
     if bad:
         raise ConfigError(f"--case must be in [0, {MAX_RUNS}), got {bad[0]}")
-    if args.out and not Path(args.out).resolve().parent.is_dir():
-        raise ConfigError(f"--out {args.out}: no such directory {Path(args.out).resolve().parent}")
+    for flag, v in (("--out", args.out), ("--save-failures", args.save_failures)):
+        if v and not Path(v).resolve().parent.is_dir():
+            raise ConfigError(f"{flag} {v}: no such directory {Path(v).resolve().parent}")
     return jobs
 
 
@@ -408,6 +454,9 @@ def main(argv: list[str]) -> int:
         except OSError as exc:
             raise ConfigError(f"--out {args.out}: cannot write: {exc.strerror or exc}") from None
     print(text if args.json else table(doc))
+    if args.save_failures and doc["failures"]:
+        n = save_failures(Path(args.save_failures), doc)
+        print(f"{n} new failing case(s) added to {args.save_failures}", file=sys.stderr)
     return 1 if doc["failures"] else 0
 
 
