@@ -68,7 +68,7 @@ def value_strategy(t) -> st.SearchStrategy:
         return st.integers(lo, hi)
     if isinstance(t, mi.StrType):
         lo, hi = t.min_length or 0, min(t.max_length if t.max_length is not None else 64, 64)
-        if t.pattern:
+        if t.pattern:  # no newline: see test_a_name_ending_in_a_newline_is_rejected
             return st.from_regex(t.pattern, fullmatch=True).filter(lambda s: lo <= len(s) <= hi and "\n" not in s)
         return st.text(min_size=lo, max_size=hi)
     if isinstance(t, mi.BoolType):
@@ -396,3 +396,9 @@ def test_the_fuzzer_covers_every_field_kind():
     for rel in KEYS:
         for f in mi.type_info(type_for(rel)).fields:
             assert value_strategy(f.type) is not None
+
+
+@pytest.mark.xfail(strict=True, reason="schemas.messages.Name ends its pattern with `$`, which also matches "
+                   "before a trailing newline (msgspec searches with Python's re): 'user\\n' is a valid Name")
+def test_a_name_ending_in_a_newline_is_rejected(harness):
+    assert harness.feed("safety/estop", b'{"stamp_ns": 1, "engaged": true, "source": "user\\n"}') is None
