@@ -28,7 +28,7 @@ def summarize(args: argparse.Namespace, spec, gains, watch: BusWatch, wall_s: fl
     met, nav = metrics_from(watch.states, watch.refs, A_SAFE, spec.source if spec.kind == "world" else None)
     planned_s = args.duration if args.duration is not None else spec.duration_s
     arrival_s = nav["arrival_t_s"] if nav is not None else None
-    obs = observed(watch, planned_s, arrival_s, codes)
+    obs = observed(watch, planned_s, arrival_s, codes, WALL_GAP_S if args.clock == "wall" else 0.0)
     failures = failures + observed_failures(obs)
     twin_diag = watch.diags.get("twin")
     rejected = {svc: sum(d.rejected.values()) for svc, d in sorted(watch.diags.items())}
@@ -108,13 +108,21 @@ def summarize(args: argparse.Namespace, spec, gains, watch: BusWatch, wall_s: fl
     return summary
 
 
-def observed(watch: BusWatch, planned_s: float, arrival_s: float | None, codes: dict[str, int | None]) -> dict:
+#: Wall clock: a silence in the plant's states shorter than this (s) is not a gap. A loaded machine may miss a
+#: control period or two, and the motor bridge skips a period it fell behind on rather than bunch its stamps; a
+#: silence the plant's command watchdog (50 ms) and the monitor's deadlines (`cmd/wheels` 0.1 s) act on is one.
+WALL_GAP_S = 0.1
+
+
+def observed(watch: BusWatch, planned_s: float, arrival_s: float | None, codes: dict[str, int | None],
+             min_gap_s: float = 0.0) -> dict:
     """How much of the run the supervisor saw: the run clock's span covered by plant states against what was
     planned (the duration, or a world run's arrival), the gaps in the state stream, and per service its last
     reported state, whether it answered at the end, its exit code and how often its token vanished.
 
     `covered` is the fraction (1.0 = the whole run); the tick period (s) is the median step between states, a
-    gap any step over 1.5 ticks (ticks_missing counts the states it lacks). Times in s from the first state.
+    gap any step over 1.5 ticks and over min_gap_s (ticks_missing counts the states it lacks). Times in s from
+    the first state. The sim clock skips no tick (min_gap_s 0); on the wall clock see `WALL_GAP_S`.
     """
     stamps = sorted(watch.states)
     out: dict = {"planned_s": planned_s, "end_s": arrival_s if arrival_s is not None else planned_s,
@@ -124,7 +132,8 @@ def observed(watch: BusWatch, planned_s: float, arrival_s: float | None, codes: 
         t0 = stamps[0]
         steps = np.diff(np.array(stamps, dtype=np.int64))
         tick = int(np.median(steps))
-        gaps = [(stamps[i] - t0, stamps[i + 1] - t0) for i in np.flatnonzero(steps > 1.5 * tick)]
+        gaps = [(stamps[i] - t0, stamps[i + 1] - t0)
+                for i in np.flatnonzero((steps > 1.5 * tick) & (steps > min_gap_s * 1e9))]
         last_s = (stamps[-1] - t0) / 1e9
         out.update(first_s=0.0, last_s=last_s, tick_s=tick / 1e9,
                    gaps=[{"from_s": a / 1e9, "to_s": b / 1e9} for a, b in gaps[:20]],

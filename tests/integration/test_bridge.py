@@ -12,7 +12,7 @@ import zenoh
 
 from schemas import Keys, SimTruth, codec
 from services.common.limits import A_SAFE, REST_SPEED
-from services.run.cli import run
+from services.run.cli import EXIT_ESTOP, run
 from services.runtime.config import DEPLOY_DIR
 
 pytestmark = pytest.mark.integration
@@ -145,7 +145,7 @@ def test_an_axis_fault_is_an_estop_naming_the_axis_and_the_robot_stops(run_args,
     args.duration = 8.0
     seen = {}
     code, s = run(args, on_started=lambda stack, watch: seen.update(watch=watch))
-    assert code == 0, s["failures"]
+    assert code == EXIT_ESTOP and not s["failures"], s["failures"]  # completed, with the bridge's e-stop
     estops = [e for e in s["safety"]["estops"] if e["engaged"]]
     assert estops and estops[0]["source"] == "bridge", estops
     assert estops[0]["reason"] == "axis 2 (node 1): error 0x00000020 DRV_FAULT"

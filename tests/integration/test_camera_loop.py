@@ -139,16 +139,18 @@ def test_killed_localiser_coasts_then_the_monitor_stops_the_robot(run_args):
 
 
 def test_a_stalled_localiser_is_waited_for_again_once_it_answers(run_args):
-    """A stall of the machine (here: the localiser stopped for 1.5 s of wall time) makes the estimator's
-    wait run out; it coasts, and as soon as the localiser answers again it is back in lockstep: the run
-    goes on with every later frame fused, no e-stop."""
+    """A stall of the machine (here: the localiser stopped for 0.8 s of wall time) makes the estimator's
+    wait (0.5 s) run out; it coasts, and as soon as the localiser answers again it is back in lockstep: the run
+    goes on with every later frame fused, no e-stop. The stall stays under the services' 1 s zenoh lease: a
+    process frozen longer is a lost service (its session is closed, what was sent meanwhile is gone), which
+    the monitor's liveliness rule is for."""
     import signal
     import time
 
     def stall_localiser(stack, watch):
         assert watch.wait_state(3_000_000_000, timeout=120), "the run did not reach t = 3 s"
         stack.kill("localiser", signal.SIGSTOP)
-        time.sleep(1.5)  # the fault itself is a wall-time stall
+        time.sleep(0.8)  # the fault itself is a wall-time stall
         stack.kill("localiser", signal.SIGCONT)
 
     code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--duration", "12", "--no-record",

@@ -19,7 +19,7 @@ import pytest
 
 from schemas import EStop, ServiceStatus, WheelForces
 from services.common.limits import A_SAFE
-from services.run.cli import run
+from services.run.cli import EXIT_FAILED, run
 from services.runtime.bus import Node, build_config, wait_alive
 from tests.integration.test_monitor import Probe, estop_cli, ordered
 
@@ -123,7 +123,8 @@ def test_forged_resets_are_refused_and_the_robot_stays_stopped_and_the_keyed_res
 
     code, s, watch, probe = run_stack(run_args, "forged-reset", attack, "--scenario", "eq13-step",
                                       "--gains", "paper-safe", duration=90.0)
-    assert code == 0, s["failures"]
+    # The hook ends the run early (it stops the twin): the run did not cover its 90 s, the only failure.
+    assert code == EXIT_FAILED and s["failures"] and all("the run covered" in f for f in s["failures"]), s["failures"]
     states = ordered(watch)
     t_on, t_end = out["stopped"]
     held = [st for st in states if t_on <= st.stamp_ns <= t_end]
