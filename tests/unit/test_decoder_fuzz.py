@@ -82,11 +82,14 @@ def value_strategy(t) -> st.SearchStrategy:
     if isinstance(t, mi.TupleType):
         return st.tuples(*(value_strategy(i) for i in t.item_types)).map(list)
     if isinstance(t, mi.VarTupleType):
-        return st.lists(value_strategy(t.item_type), max_size=4)
+        return st.lists(value_strategy(t.item_type), min_size=t.min_length or 0,
+                        max_size=min(4, t.max_length if t.max_length is not None else 4))
     if isinstance(t, mi.DictType):
         return st.dictionaries(value_strategy(t.key_type), value_strategy(t.value_type), max_size=4)
     if isinstance(t, mi.UnionType):
         return st.one_of(*(value_strategy(x) for x in t.types))
+    if isinstance(t, mi.StructType):  # a nested Struct (e.g. the certificate that travels with the gains)
+        return valid_dicts(t.cls)
     raise NotImplementedError(f"no strategy for {t!r}: extend value_strategy")
 
 
@@ -274,6 +277,9 @@ class Harness:
         key = self.node.keys[rel]
         before = (self.node.received.get(rel, 0), self.node.rejected.get(rel, 0), len(self.got[rel]))
         wbefore = (self.watch.counts.get(rel, 0), self.watch.bad.get(rel, 0))
+        # The watch also refuses a state stamped beyond the horizon of the newest one it kept
+        # (services/common/stamps.py): each payload is judged on its own, so forget the kept states.
+        self.watch.states.clear()
         self.node.session.callbacks[key](_Sample(key, data))  # must not raise
         self.watch.on_sample(_Sample(key, data))  # must not raise
         after = (self.node.received.get(rel, 0), self.node.rejected.get(rel, 0), len(self.got[rel]))
