@@ -67,7 +67,7 @@ def test_the_bridge_tracks_eq28_through_the_simulated_odrive(run_args):
     code, s = run(args, on_started=hook)
     truth = seen["truth"]
     truth.session.close()
-    assert code == 0, s["failures"]
+    assert code == 0, (s["failures"], s["safety"]["estops"])
     assert s["clock"] == "wall" and 4.5 <= s["sim_time_s"] <= 5.5
     # The twin on the wall clock tracks this straight stretch of eq. (28) exactly; through the bridge the
     # state is the encoder odometry, 5-10 ms old when it is read (measured: RMSE 0.6-3 mm): within 1 cm.

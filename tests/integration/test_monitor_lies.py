@@ -3,8 +3,9 @@
 A stranger's second zenoh session on the run's router (or a fault) makes every message look
 fresh while the robot is not where it should be, or keeps a dead service's name alive:
 
-- forged `control/gains` Kp = Kd = −1e-9: the robot runs uncontrolled (measured before the
-  tracking rule: 1.66 m off the path, no alarm); the tracking rule stops it;
+- (forged `control/gains` Kp = Kd = −1e-9, which left the robot uncontrolled 1.66 m off the path with no
+  alarm, are now refused by the controller: tests/integration/test_forged_gains.py; the tracking rule that
+  would stop a robot running them is held by tests/unit/test_monitor_rules.py)
 - SIGSTOP of the controller: its token vanishes within about the services' 1 s lease (zenoh's
   default, 10 s, before), and the monitor's reason names the controller;
 - a stranger's `alive/controller` token, then SIGKILL of the controller: zenoh aggregates the two
@@ -21,10 +22,9 @@ import time
 import pytest
 import zenoh
 
-from schemas import Gains, Keys, encode
-from services.monitor.core import Tracking
+from schemas import Keys
 
-from .test_monitor import ordered, run_with_monitor
+from .test_monitor import run_with_monitor
 
 pytestmark = pytest.mark.integration
 
@@ -54,56 +54,6 @@ class _Vanish:
                 self.event.set()
 
         node.watch_alive(on_alive)
-
-
-INJECT_GAINS_NS = 20_000_000_000  # before eq28's first corner (24 s): the coasting robot leaves the path there
-HOLD_SLACK_S = 0.1  # run clock: the e-stop is stamped within a few ticks of the hold running out
-
-
-def test_forged_gains_leave_the_path_and_the_tracking_rule_stops_the_robot(run_args):
-    bound = Tracking()
-    seen = {}
-
-    def forge(stack, watch, probe):
-        assert watch.wait_state(INJECT_GAINS_NS, timeout=180), "the run did not reach t = 20 s"
-        g = Gains(stamp_ns=watch.last_state_ns, kp=(-1e-9,) * 3, kd=(-1e-9,) * 3, a=0.5235987755982988,
-                  certified_bound=0.5, source="forged")
-        with _stranger(stack.endpoint) as s:
-            s.put(Keys("r1")["control/gains"], encode(g), congestion_control=zenoh.CongestionControl.BLOCK)
-        seen["trip"] = _monitor_trip(probe, timeout=120)
-
-    code, s, watch, probe, _ = run_with_monitor(run_args, "forged-gains", "--scenario", "eq28", "--gains", "lmi",
-                                                hook=forge, duration=34.0)
-    if s["rejected_by_service"].get("controller", 0) and seen.get("trip") is None:
-        # A controller that verifies its gains refuses these: the robot never leaves the path (the rule's
-        # own trip is then covered by tests/unit/test_monitor_rules.py).
-        assert any("gains" in e for e in s["events"]["controller"]), s["events"]["controller"]
-        pytest.skip("the controller refused the forged gains; nothing drifted")
-    assert seen.get("trip") is not None, "no e-stop: the robot ran uncontrolled without an alarm"
-    _, trip = seen["trip"]
-    assert trip.reason.startswith("tracking: "), trip.reason
-    assert "bound" in trip.reason and f"hold {bound.hold_s:g} s" in trip.reason
-    # When: from the first state past the position bound (the state against the newest reference before it).
-    refs = sorted(watch.refs)
-    crossed = None
-    for st in ordered(watch):
-        before = [t for t in refs if t < st.stamp_ns]
-        if st.stamp_ns < INJECT_GAINS_NS or not before:
-            continue
-        r = watch.refs[before[-1]]
-        dt = (st.stamp_ns - r.stamp_ns) / 1e9
-        ex = st.X[0] - (r.Xd[0] + r.Xd_dot[0] * dt)
-        ey = st.X[1] - (r.Xd[1] + r.Xd_dot[1] * dt)
-        if (ex * ex + ey * ey) ** 0.5 > bound.position_m:
-            crossed = st.stamp_ns
-            break
-    assert crossed is not None, "the robot never left the path by the bound"
-    delay = (trip.stamp_ns - crossed) / 1e9
-    print(f"\n  forged gains at 20 s: |e_xy| > {bound.position_m} m at {crossed / 1e9:.3f} s, e-stop at "
-          f"{trip.stamp_ns / 1e9:.3f} s (+{delay:.3f} s run clock): {trip.reason!r}")
-    assert bound.hold_s <= delay <= bound.hold_s + HOLD_SLACK_S
-    last = ordered(watch)[-1]
-    assert last.estop, "the plant obeys the e-stop"
 
 
 def test_a_frozen_controller_is_noticed_within_its_lease_and_named(run_args):
