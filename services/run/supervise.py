@@ -228,7 +228,8 @@ def lost_contact(stack: Stack, services: list[Launch], watch: BusWatch, router) 
     diagnostics query (frozen, or cut off from the router). A dead process is reported as died elsewhere."""
     out = []
     with watch.lock:
-        vanished = {svc for _, svc, alive in watch.tokens if not alive}
+        gone = [(t, svc) for t, svc, alive in watch.tokens if not alive]
+    vanished = {svc for _, svc in gone}
     silent = [svc.name for svc in services[:-1] if stack.procs[svc.name].alive() and svc.name not in watch.answered]
     if router is not None and (stack.procs.get("router") is not router or not router.alive()):
         restarted = stack.procs.get("router") is not router
@@ -236,11 +237,41 @@ def lost_contact(stack: Stack, services: list[Launch], watch: BusWatch, router) 
                    + (", restarted" if restarted else "") + "): every service was cut off from the bus meanwhile"
                    + (f"; still cut off at the end: {', '.join(silent)}" if silent else ""))
         return out
+    # A router that froze (or a supervisor cut off from it) takes every token at once, the live ones too; a
+    # router that runs on is then the only one that can have done it.
+    others = [svc.name for svc in services[:-1]]
+    if router is not None and len(others) >= 2 and bus_lost(gone, others):
+        out.append("the router stopped routing during the run (every service's liveliness token vanished at once, "
+                   "though its process and theirs run): every service was cut off from the bus meanwhile"
+                   + (f"; still cut off at the end: {', '.join(silent)}" if silent else ""))
+        return out
     for name in silent:
         why = "its liveliness token vanished" if name in vanished else "no liveliness token change seen"
         out.append(f"{name} did not answer at the end of the run though its process runs "
                    f"(frozen or cut off from the router; {why})")
+    # A service that froze and came back answers at the end, but the run went on without it meanwhile (its token
+    # outlives a live process only by the 1 s lease): a run with a frozen service has failed too.
+    for name in others:
+        if name in vanished and name not in silent and stack.procs[name].alive():
+            n = sum(1 for _, svc in gone if svc == name)
+            out.append(f"{name}'s liveliness token vanished {n}× during the run though its process runs (it froze "
+                       f"or was cut off from the router for at least its lease)")
     return out
+
+
+BUS_LOST_WINDOW_S = 0.5
+"""Wall s within which the tokens of every service vanishing count as one loss of the bus (a frozen router drops
+them all when the supervisor's lease on it runs out, within milliseconds of each other)."""
+
+
+def bus_lost(gone: list[tuple[float, str]], services: list[str]) -> bool:
+    """Whether every one of `services` lost its token within BUS_LOST_WINDOW_S of one moment (`gone`: (monotonic
+    s, service) per vanished token)."""
+    for t0, _ in gone:
+        near = {svc for t, svc in gone if t0 <= t <= t0 + BUS_LOST_WINDOW_S}
+        if all(s in near for s in services):
+            return True
+    return False
 
 
 def report_load(sup: Node, watch: BusWatch, t_s: float, kg: float) -> None:
