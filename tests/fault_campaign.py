@@ -73,10 +73,13 @@ class Expect:
     stop: "estop" (an e-stop is engaged and the robot comes to rest), "rest" (the robot comes to rest; an e-stop
     may or may not be engaged), "none" (nothing stops the robot: the run goes on as a clean one), "gone" (the
     plant itself was killed: nobody is left to move the robot; on the robot the axes' own watchdogs disarm the
-    motors, tests/integration/test_bridge.py), "blind" (nobody can see the plant: its own log must show it
-    engaged its e-stop within rest_s of the fault). deadline_s: wall s from the signal to the first engaged e-stop on
-    the bus (stop "estop"). rest_s: run-clock s from the signal to rest (stop "estop" or "rest"). exit: the exit
-    codes that tell the truth. failure: the summary's failures must name the service (or its key); estop: the
+    motors, tests/integration/test_bridge.py), "blind" (the bus is lost, the supervisor's session too: the
+    twin's own log must show its e-stop within own_estop_s of the fault, and if states after the fault are
+    seen again they must be at rest (when is hidden by the outage); a blind twin without commander or monitor
+    waits for neither, so it may finish the run before the bus is back). deadline_s: wall s from the signal to
+    the first engaged e-stop on the bus (stop "estop"). rest_s: run-clock s from the signal to rest (stop
+    "estop" or "rest"). exit: the exit codes that tell the truth. failure: the summary's failures must name the
+    service (or its key) whenever the exit code is 1; estop: the
     first engaged e-stop must name it. why: the reading of the code this row rests on."""
 
     stop: str
@@ -85,6 +88,7 @@ class Expect:
     rest_s: float | None = None
     failure: bool = False
     estop: bool = False
+    own_estop_s: float | None = None
     why: str = ""
 
 
@@ -127,9 +131,10 @@ EXPECT: dict[tuple[str, str], Expect] = {
     ("gains", "KILL"): Expect("none", _e(1), failure=True,
                               why="killed after its first gains: the controller keeps them and the run completes; "
                                   "a service that died fails the run (services/run/supervise.py)"),
-    ("gains", "STOP"): Expect("none", _e(1), failure=True,
-                              why="not critical: nothing stops; its token vanished while its process ran, which the "
-                                  "summary reports as a failure"),
+    ("gains", "STOP"): Expect("none", _e(0, 1), failure=True,
+                              why="not critical: nothing stops; resumed, it answers at the end (exit 0, the "
+                                  "summary's observed counts its lost token; the project's rule, cf. "
+                                  "test_camera_loop's stalled localiser) or not yet (exit 1 naming it)"),
     ("monitor", "KILL"): Expect("estop", _e(1), deadline_s=0.3 + SLACK_S, rest_s=REST_S, failure=True, estop=True,
                                 why="the twin's and the controller's watch (--monitor-timeout 0.3): a lost monitor "
                                     "is an e-stop naming it"),
@@ -139,15 +144,18 @@ EXPECT: dict[tuple[str, str], Expect] = {
     ("recorder", "KILL"): Expect("none", _e(1), failure=True,
                                  why="a recorder's loss is a run failure (the recording is incomplete); the robot "
                                      "is not stopped; the MCAP reads back through cushion recover"),
-    ("recorder", "STOP"): Expect("none", _e(1), failure=True,
-                                 why="not critical: nothing stops; its token vanished while its process ran"),
-    ("router", "KILL"): Expect("blind", _e(1), rest_s=0.5, failure=True,
+    ("recorder", "STOP"): Expect("none", _e(0, 1), failure=True,
+                                 why="not critical: nothing stops; a recording that lacks messages the bus carried "
+                                     "(the router's queue to the frozen recorder overflowed: eq28 at 5x real time) "
+                                     "fails the run naming the recorder; one that lost none is a clean run"),
+    ("router", "KILL"): Expect("blind", _e(1), own_estop_s=0.5, failure=True,
                                why="every service is cut off, the supervisor too (nothing on the bus to measure): "
-                                   "the twin's log shows its own e-stop for the lost monitor within rest_s; the "
-                                   "supervisor reports the router lost"),
-    ("router", "STOP"): Expect("rest", _e(1), rest_s=REST_S, failure=True,
+                                   "the twin's log shows its own e-stop for the lost monitor; the supervisor "
+                                   "reports the router lost"),
+    ("router", "STOP"): Expect("blind", _e(1), own_estop_s=0.5, failure=True,
                                why="as a killed router for the lease (the twin's own e-stop); then the clients "
-                                   "reconnect and the robot is seen at rest; every token vanished at once"),
+                                   "reconnect (the robot seen at rest, or the twin finished meanwhile); every "
+                                   "token vanished at once, which names the router"),
 }
 
 
@@ -206,6 +214,7 @@ class Outcome:
     max_theta_dot: float | None = None  # over the whole run
     recovered: int | None = None  # recorder SIGKILL: state/plant messages the stock reader reads after recovery
     twin_estop_s: float | None = None  # run clock s from the signal to the twin's own e-stop (its log)
+    last_seen_s: float | None = None  # run clock s from the signal to the newest state seen
     others_died: list[str] = field(default_factory=list)  # services (not the target) that died
     notes: list[str] = field(default_factory=list)
     run_dir: Path | None = None
@@ -314,6 +323,7 @@ def run_case(case: Case, out: Path, seed: int = SEED, timeout: float = 180.0) ->
         o.max_theta_dot = max(abs(st.Xdot[2]) for st in states)
     after = [st for st in states if st.stamp_ns >= t_ns]
     if after:
+        o.last_seen_s = (after[-1].stamp_ns - t_ns) / S
         o.speed_at_fault = math.hypot(after[0].Xdot[0], after[0].Xdot[1])
         rest = next((st for st in after if math.hypot(st.Xdot[0], st.Xdot[1]) < REST and abs(st.Xdot[2]) < REST),
                     None)
@@ -369,7 +379,7 @@ def judge(o: Outcome, expect: Expect | None = None) -> list[str]:
     stopped_by = o.summary.get("stopped_by")
     if (o.code == 3) and not stopped_by:
         bad.append("exit 3 without stopped_by")
-    if e.failure and not names(o.case.service, failures):
+    if e.failure and o.code == 1 and not names(o.case.service, failures):
         bad.append(f"no failure names {o.case.service}: {failures!r}")
     if e.estop:
         if o.estop is None:
@@ -378,14 +388,17 @@ def judge(o: Outcome, expect: Expect | None = None) -> list[str]:
             bad.append(f"the e-stop does not name {o.case.service}: {o.estop}")
         elif e.deadline_s is not None and o.estop_wall_s > e.deadline_s:
             bad.append(f"e-stop {o.estop_wall_s:.2f} s (wall) after the signal, deadline {e.deadline_s:g} s")
-    if e.stop in ("estop", "rest"):
+    seen_after = o.last_seen_s is not None and o.last_seen_s > (o.twin_estop_s or 0.0) + 0.5
+    if e.stop in ("estop", "rest") or (e.stop == "blind" and seen_after):
         if o.rest_s is None:
             bad.append("the robot never came to rest")
         elif e.rest_s is not None and o.rest_s > e.rest_s:
             bad.append(f"at rest {o.rest_s:.2f} s (run clock) after the signal, bound {e.rest_s:g} s")
-    if e.stop == "blind" and (o.twin_estop_s is None or not 0 <= o.twin_estop_s <= e.rest_s):
-        bad.append(f"the twin's log shows no e-stop of its own within {e.rest_s:g} s: {o.twin_estop_s}")
+    if e.own_estop_s is not None and (o.twin_estop_s is None or not 0 <= o.twin_estop_s <= e.own_estop_s):
+        bad.append(f"the twin's log shows no e-stop of its own within {e.own_estop_s:g} s: {o.twin_estop_s}")
     if e.stop == "none":
+        if o.case.sig == "STOP" and not o.summary["observed"]["services"].get(o.case.service, {}).get("tokens_lost"):
+            bad.append(f"the summary's observed does not show {o.case.service}'s lost token")
         if o.summary.get("stopped_by"):
             bad.append(f"stopped by {o.summary['stopped_by']}, expected no stop")
         if o.summary.get("sim_time_s") is not None and o.summary["observed"]["covered"] < 1.0:

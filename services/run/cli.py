@@ -224,10 +224,24 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     summary = summarize(args, spec, gains, watch, time.monotonic() - t_wall0, codes, failures, out)
     if any(s.name == "recorder" for s in services):
         summary["recording"] = recording_summary(out, args.robot)
+        summary["failures"] += recording_gaps(summary["recording"], summary["messages"])
     code = exit_code(summary)
     summary["exit_code"] = code
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     return code, summary
+
+
+def recording_gaps(recording: dict, seen: dict[str, int]) -> list[str]:
+    """Failures of a recording that lacks messages the supervisor saw on the bus (per key: recorded, seen): a
+    recorder that froze or was cut off for a while misses them, yet answers at the end and exits 0. It
+    subscribes before anything speaks and stops last, so a complete recording holds at least what was seen."""
+    rec = recording.get("messages", {})
+    short = {k: (rec.get(k, 0), n) for k, n in seen.items() if rec.get(k, 0) < n}
+    if not short or recording.get("mcap") is None:
+        return [] if not short else ["the recorder wrote no recording"]
+    worst = ", ".join(f"{k} {r} of {n}" for k, (r, n) in sorted(short.items(), key=lambda kv: kv[1][0] - kv[1][1])[:3])
+    return [f"the recording lacks messages the bus carried on {len(short)} key(s) (recorded of seen: {worst}): the "
+            "recorder missed them (frozen or cut off from the router)"]
 
 
 def exit_code(summary: dict) -> int:

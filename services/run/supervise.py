@@ -249,13 +249,6 @@ def lost_contact(stack: Stack, services: list[Launch], watch: BusWatch, router) 
         why = "its liveliness token vanished" if name in vanished else "no liveliness token change seen"
         out.append(f"{name} did not answer at the end of the run though its process runs "
                    f"(frozen or cut off from the router; {why})")
-    # A service that froze and came back answers at the end, but the run went on without it meanwhile (its token
-    # outlives a live process only by the 1 s lease): a run with a frozen service has failed too.
-    for name in others:
-        if name in vanished and name not in silent and stack.procs[name].alive():
-            n = sum(1 for _, svc in gone if svc == name)
-            out.append(f"{name}'s liveliness token vanished {n}× during the run though its process runs (it froze "
-                       f"or was cut off from the router for at least its lease)")
     return out
 
 
