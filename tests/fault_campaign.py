@@ -97,7 +97,7 @@ def _e(*codes: int) -> frozenset[int]:
 
 
 # Deadlines: a lost token is noticed at once (a kill: the session closes) or after the services' 1 s zenoh lease (a
-# freeze); + 1 s for a loaded 2-core machine. Rest: 2 s of run clock covers the 0.30 m budget from 0.5 m/s (about
+# freeze); + 1 s for a loaded 2-core machine. Rest: 2.5 s of run clock covers the 0.30 m budget from 0.5 m/s (about
 # 1.6-2.0 s measured, README "Stopping-distance budget") for every target but the twin.
 LEASE_S, SLACK_S, REST_S = 1.0, 1.0, 2.5
 EXPECT: dict[tuple[str, str], Expect] = {
@@ -199,7 +199,12 @@ def selection(n: int = 8, seed: int = SEED) -> list[Case]:
 
 @dataclass
 class Outcome:
-    """What a case did: figures from the states the supervisor saw, the e-stops and their wall arrival."""
+    """What a case did: figures from the states seen on the bus, the e-stops and their wall arrival.
+
+    The fault's moment is the stamp of the state on whose arrival the signal went; the twin may be a few ticks
+    ahead of it, so the times and distances to rest measured from it are upper bounds (the 0.30 m budget from
+    the loss itself: tests/integration/test_faults.py).
+    """
 
     case: Case
     code: int
@@ -255,9 +260,18 @@ def run_case(case: Case, out: Path, seed: int = SEED, timeout: float = 180.0) ->
             seen["estops"].append((time.monotonic(), msg))
             cond.notify_all()
 
+    target_ns = round(t_fault * S)
+    armed, fired = threading.Event(), threading.Event()
+
     def on_state(msg) -> None:  # every state, those the services' stamp horizons refuse after an outage too
         with cond:
             seen["states"][msg.stamp_ns] = msg
+            # The signal goes from here, on the state's arrival: a waiting thread woken by it lags the twin by up
+            # to ~0.1 s of wall time on a loaded machine (0.5 s of run clock at 5x real time).
+            if armed.is_set() and not fired.is_set() and msg.stamp_ns >= target_ns:
+                seen["t_fault_ns"], seen["t_wall"] = msg.stamp_ns, time.monotonic()
+                stack_ref["s"].kill(case.service, sig)
+                fired.set()
 
     def engaged() -> bool:
         return any(m.engaged for _, m in seen["estops"])
@@ -268,6 +282,7 @@ def run_case(case: Case, out: Path, seed: int = SEED, timeout: float = 180.0) ->
                        for t, svc, alive in watch_ref["w"].tokens)
 
     watch_ref: dict = {}
+    stack_ref: dict = {}
     probe: list = []
 
     def hook(stack, watch) -> None:
@@ -280,10 +295,10 @@ def run_case(case: Case, out: Path, seed: int = SEED, timeout: float = 180.0) ->
         if case.service == "gains":  # killed after its first gains: the controller has adopted a set
             with watch.cond:
                 assert watch.cond.wait_for(lambda: bool(watch.gains), 120), "no gains published"
-        assert watch.wait_state(round(t_fault * S), timeout=120), f"the run did not reach t = {t_fault} s"
-        seen["t_fault_ns"] = watch.last_state_ns
-        seen["t_wall"] = t0 = time.monotonic()
-        stack.kill(case.service, sig)
+        stack_ref["s"] = stack
+        armed.set()
+        assert fired.wait(120), f"the run did not reach t = {t_fault} s"
+        t0 = seen["t_wall"]
         if sig != signal.SIGSTOP:
             return
         try:  # frozen until the freeze is noticed (bounded): its token gone, and an e-stop where one is due
@@ -369,6 +384,9 @@ def judge(o: Outcome, expect: Expect | None = None) -> list[str]:
         return ["the fault was never injected"]
     if o.others_died:
         bad.append(f"another service died: {o.others_died}")
+    crashed = {n: c for n, c in o.summary.get("exit_codes", {}).items() if n != o.case.service and c not in (0, None)}
+    if crashed:
+        bad.append(f"another service exited non-zero: {crashed}")
     if o.code not in e.exit:
         bad.append(f"exit {o.code}, expected {sorted(e.exit)}")
     if o.summary.get("exit_code") != o.code:

@@ -47,7 +47,7 @@ def main(argv: list[str]) -> int:
     if a.json:
         print(json.dumps({"cases": rows, "held": held, "total": len(rows), "wall_s": round(wall, 1)}, indent=2))
     else:
-        worst = max((r["max_abs_theta_dot_stop"] or 0.0 for r in rows), default=0.0)
+        worst = max((r["max_abs_theta_dot_stop"] for r in rows if r["rest_s"] is not None), default=0.0)
         far = max((r["stop_m"] or 0.0 for r in rows), default=0.0)
         print(f"{held}/{len(rows)} cases held in {wall:.0f} s wall (seed {a.seed}); farthest stop {far:.3f} m, "
               f"largest |θ̇| during a stop {worst:.3f} rad/s")
