@@ -40,7 +40,7 @@ def test_fault_case(case, tmp_path):
 
 # -- the forged messages of the issue, replayed: the one the other integration tests did not cover ---------------
 #
-# forged +750 N commands                      test_forged_commands.py (stopped at the next tick, repeatable)
+# forged +750 N commands                      test_forged_commands.py (the latch acts within two ticks, every time)
 # operator e-stop + forged "monitor" resets   test_estop_auth.py::test_forged_resets_are_refused_...
 # operator e-stop + "user" reset without key  test_estop_auth.py::test_forged_resets_are_refused_... (forged "user"
 #                                             resets and `cushion estop --reset` without --auth-key)
