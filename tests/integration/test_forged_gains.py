@@ -18,6 +18,7 @@ from schemas import Gains, Keys, encode
 from services.common.gains import Gains as GainSet
 from services.common.limits import A_SAFE
 from services.run.cli import run
+from services.runtime.bus import build_config
 from services.sim.batch import simulate
 from services.sim.metrics import metrics_from
 
@@ -42,11 +43,7 @@ def test_forged_gains_are_refused_reported_and_change_nothing(run_args, name):
     def inject(stack, watch):
         seen["watch"] = watch
         assert watch.wait_state(INJECT_AT_NS, timeout=120), "the run did not reach t = 3 s"
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["{stack.endpoint}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        with zenoh.open(conf) as s:
+        with zenoh.open(build_config(connect=[stack.endpoint])) as s:  # a stranger: a plain client session
             s.put(Keys("r1")["control/gains"], encode(forged), congestion_control=zenoh.CongestionControl.BLOCK)
             # The genuine certificate stapled to the forged gains, a second try.
             genuine = next(g for _, g in watch.gains if g.certificate is not None)

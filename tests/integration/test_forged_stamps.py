@@ -20,6 +20,7 @@ import zenoh
 
 from schemas import Keys, PlantState, Reference, encode
 from services.run.cli import run
+from services.runtime.bus import build_config
 from services.sim.batch import simulate
 from services.sim.metrics import metrics_from
 
@@ -37,11 +38,7 @@ def _run_with(run_args, name: str, forged: dict):
     def inject(stack, watch):
         seen["watch"] = watch
         assert watch.wait_state(INJECT_AT_NS, timeout=120), "the run did not reach t = 3 s"
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["{stack.endpoint}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        with zenoh.open(conf) as s:
+        with zenoh.open(build_config(connect=[stack.endpoint])) as s:  # a stranger: a plain client session
             for rel, msg in forged.items():
                 s.put(Keys("r1")[rel], encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
