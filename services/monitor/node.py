@@ -96,7 +96,9 @@ class MonitorNode:
         self._put(True, core.Diag(service, msg.state, time.monotonic(), ok, msg.stamp_ns))
         x = msg.extra
         names = [f"gain_{k}_{a}" for k in ("kp", "kd") for a in ("x", "y", "theta")]
-        if service == CONTROLLER and "gains_received" in x and all(n in x for n in names):
+        # Which gains the controller runs is taken only from its own signed diagnostics: a forged diag could
+        # otherwise make the gains rule stop the robot (or vouch for gains the controller does not run).
+        if ok and service == CONTROLLER and "gains_received" in x and all(n in x for n in names):
             self._put(True, core.Running(tuple(x[n] for n in names[:3]), tuple(x[n] for n in names[3:]),
                                          x["gains_received"] > 0, time.monotonic()))
 

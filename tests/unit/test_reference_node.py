@@ -9,34 +9,10 @@ import pytest
 from schemas import PlantState
 from services.common.paths import get_path
 from services.reference.node import STATE_HORIZON_S, ReferenceNode, state_rejection
+from tests.unit.fakes import FakeNode
 
 MS = 1_000_000
 
-
-class FakePub:
-    def __init__(self):
-        self.sent = []
-
-    def put(self, msg):
-        self.sent.append(msg)
-        return msg
-
-
-class FakeNode:
-    def __init__(self):
-        self.pubs: dict[str, FakePub] = {}
-        self.subs: dict[str, object] = {}
-        self.extra: dict[str, float] = {}
-        self.rejected: list[str] = []
-
-    def publisher(self, rel):
-        return self.pubs.setdefault(rel, FakePub())
-
-    def subscribe(self, rel, cb, tp=None):
-        self.subs[rel] = cb
-
-    def reject(self, rel, reason):
-        self.rejected.append(f"{rel}: {reason}")
 
 
 def _state(t_ns: int) -> PlantState:
