@@ -10,7 +10,10 @@ from .messages import (
     Goal,
     Load,
     Message,
+    PlantActive,
+    PlantHandover,
     PlantState,
+    PlantSwitch,
     Pose2D,
     PoseLost,
     Ranges,
@@ -25,7 +28,8 @@ from .messages import (
 
 __all__ = [
     "CameraFrame", "DEFAULT_ROBOT", "EStop", "Gains", "Goal", "Keys", "LATCHED", "Load",
-    "MESSAGE_TYPES", "Message", "PlantState", "Pose2D", "PoseLost", "Ranges", "Reference", "SafetyStatus",
+    "MESSAGE_TYPES", "Message", "PlantActive", "PlantHandover", "PlantState", "PlantSwitch",
+    "Pose2D", "PoseLost", "Ranges", "Reference", "SafetyStatus",
     "SchemaError", "ServiceStatus", "SimTruth", "StateEstimate", "TOPICS", "Verdict", "WheelForces", "decode", "encode",
     "key_for",
     "relative", "type_for", "validate",

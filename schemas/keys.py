@@ -33,10 +33,13 @@ TOPICS: dict[str, type[m.Message]] = {
     "safety/estop": m.EStop,
     "safety/verdict": m.Verdict,
     "sim/truth": m.SimTruth,  # simulated ODrive runs only: the true state the robot cannot know
+    "plant/active": m.PlantActive,  # runs with a standby plant: which plant drives (cushion switch)
+    "plant/switch": m.PlantSwitch,
+    "plant/handover": m.PlantHandover,
 }
 
 #: Relative keys whose value a late joiner must get (served by a queryable).
-LATCHED = frozenset({"control/gains", "safety/estop", "plan/goal", "control/load"})
+LATCHED = frozenset({"control/gains", "safety/estop", "plan/goal", "control/load", "plant/active"})
 
 
 def check_robot(robot: str) -> str:

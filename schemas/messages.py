@@ -339,6 +339,7 @@ class SafetyStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=Tru
     source: Name = "state/plant"
     degraded: tuple[Name, ...] = ()
     reason: Text = ""
+    plant: Literal["", "twin", "robot"] = ""  # the active plant (`plant/active`); "" in a run without one
 
 
 class EStop(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -387,6 +388,64 @@ class ServiceStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=Tr
     auth: Tag = ""
 
 
+#: The plants behind the plant contract (`PlantState.source` of the twin and of the motor bridge).
+PlantName = Literal["twin", "robot"]
+#: The steps of a plant handover (services/common/handover.py).
+HandoverStep = Literal["stand_down", "take_over", "abort", "resume"]
+
+
+class PlantActive(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Which plant drives the robot (`plant/active`, latched): a run with a standby plant
+    (`cushion run --standby`) has one, and each handover (`cushion switch`) a new one with a higher epoch.
+
+    Published by the plant that becomes active, signed (auth: HMAC with the deployment key over
+    `services.common.handover.active_fields`); the monitor counts only that plant's states.
+    """
+
+    plant: PlantName
+    epoch: Count
+    reason: Text = ""
+    auth: Tag = ""
+
+
+class PlantSwitch(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """One step of a handover (`plant/switch`), from `cushion switch` to the plant `plant`.
+
+    epoch: the epoch the handover makes (stand_down, take_over), the one voided (abort), or the new
+    one (resume). X [m, m, rad], Xdot [m/s, m/s, rad/s]: take_over only, the state the new plant
+    starts from (the old plant's last). auth: HMAC over `services.common.handover.switch_fields`;
+    a plant obeys a step only with a valid, fresh tag.
+    """
+
+    step: HandoverStep
+    plant: PlantName
+    epoch: Count
+    X: Vec3 = (0.0, 0.0, 0.0)
+    Xdot: Vec3 = (0.0, 0.0, 0.0)
+    source: Name = "user"
+    auth: Tag = ""
+
+
+class PlantHandover(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """A plant's answer to a PlantSwitch (`plant/handover`): done (ok) or refused, and why.
+
+    request_ns: the answered request's stamp. stand_down: X, Xdot [m, m/s, rad, rad/s] and state_ns
+    are the last state it published (it publishes none after this answer); take_over: state_ns is the
+    stamp of its first state. auth: HMAC over `services.common.handover.handover_fields`.
+    """
+
+    plant: PlantName
+    step: HandoverStep
+    epoch: Count
+    request_ns: Stamp
+    ok: bool
+    reason: Text = ""
+    X: Vec3 = (0.0, 0.0, 0.0)
+    Xdot: Vec3 = (0.0, 0.0, 0.0)
+    state_ns: Stamp = 0
+    auth: Tag = ""
+
+
 #: Every message type, by name (used for schema export and the recorder).
 MESSAGE_TYPES: dict[str, type[Message]] = {
     t.__name__: t
@@ -407,6 +466,9 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         EStop,
         Verdict,
         ServiceStatus,
+        PlantActive,
+        PlantSwitch,
+        PlantHandover,
     )
 }
 
@@ -420,7 +482,10 @@ __all__ = [
     "Load",
     "MESSAGE_TYPES",
     "Message",
+    "PlantActive",
+    "PlantHandover",
     "PlantState",
+    "PlantSwitch",
     "Pose2D",
     "PoseLost",
     "Ranges",

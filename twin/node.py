@@ -27,6 +27,10 @@ monitor or controller started later finds it. At start it adopts an engaged
 e-stop that anyone serves. With `--monitor-timeout S` (enforcing stacks) a
 lost safety monitor is an e-stop too (`services.runtime.monitor_watch`): the
 twin engages, publishes and serves it.
+
+`--role active|standby` (wall clock only; `cushion run --standby`): the twin is one of two plants of a run
+(`services.runtime.handover`, `cushion switch`). On standby it publishes no state and integrates nothing; it
+keeps its e-stop latch, its diagnostics and its liveliness, and takes over from the pose it is handed.
 """
 
 from __future__ import annotations
@@ -82,6 +86,8 @@ class TwinNode:
         self.fresh = auth.Freshness()
         self.watch: MonitorWatch | None = None
         self.finished = threading.Event()
+        self.handover = None  # with --role: the handover endpoint (services.runtime.handover)
+        self.last_state: PlantState | None = None
         self.published_ns = 0  # the newest state published: the diagnostics' stamp, so a "done" names the
         node.clock = lambda: self.published_ns  # last state the monitor can have seen (the run's end)
 
@@ -181,7 +187,7 @@ class TwinNode:
         if self.world is not None:
             clearance = float(self.world.clearance(float(c.X[0]), float(c.X[1])))
             collision = clearance <= 0.0
-        self.pub.put(PlantState(
+        self.last_state = self.pub.put(PlantState(
             stamp_ns=c.t_ns, X=tuple(map(float, c.X)), Xdot=tuple(map(float, c.Xdot)),
             u_applied=tuple(map(float, rep.u_applied)) if rep else (0.0, 0.0, 0.0),
             saturated=bool(rep.saturated) if rep else False,
@@ -189,6 +195,29 @@ class TwinNode:
             estop=c.estop_since_ns is not None, collision=collision, clearance=clearance,
             wheel_speeds=tuple(map(float, c.wheel_speeds())), source="twin"))
         self.published_ns = c.t_ns
+
+    # -- handover (--role) -------------------------------------------------------------------
+    def enable_handover(self, active: bool) -> None:
+        from services.runtime.handover import HandoverAgent
+
+        def facts():
+            with self.cond:
+                return self.core.estop_since_ns is not None, self.last_state
+
+        self.handover = HandoverAgent(self.node, "twin", active, facts, self._stand_down, self._take_over)
+
+    def _stand_down(self) -> None:
+        with self.cond:
+            self.core.cmd, self.latest = None, None
+
+    def _take_over(self, X, Xdot) -> None:
+        """Start from the old plant's last state, under a latched e-stop (motion needs an authenticated reset)."""
+        with self.cond:
+            c = self.core
+            c.X, c.Xdot = np.asarray(X, dtype=float), np.asarray(Xdot, dtype=float)
+            c.cmd, self.latest, c.zero_since_ns = None, None, None
+            if c.estop_since_ns is None:
+                c.set_estop(True, "switch")
 
     def wait_command(self, stop: threading.Event) -> WheelForces | None:
         """Sim clock: the command stamped for this tick, waiting (bounded, heartbeat) unless the source is lost."""
@@ -225,7 +254,18 @@ class TwinNode:
             c.t_ns = time.time_ns()
             self.t_end_ns += c.t_ns
         t_start = c.t_ns
+        if self.handover is not None:
+            self.handover.start()
         while not stop.is_set():
+            if self.handover is not None and not self.handover.tick():
+                if c.t_ns >= self.t_end_ns:  # standby (wall clock): no state, no physics, no force
+                    break
+                with self.cond:
+                    self.latest = None
+                c.t_ns += c.params.dt_ns
+                t0_wall += period
+                time.sleep(max(0.0, t0_wall - time.monotonic()))
+                continue
             self.publish_state()
             if c.t_ns >= self.t_end_ns:
                 break
@@ -276,6 +316,9 @@ def main(argv: list[str]) -> int:
                    "verdict on each state and obey an engaged e-stop from the next tick")
     p.add_argument("--start-timeout", type=float, default=60.0, help="bound on waiting for --wait-for (s)")
     p.add_argument("--load-at", metavar="T:KG", help="the true load becomes KG at run time T (s)")
+    p.add_argument("--role", choices=["active", "standby"],
+                   help="one of two plants of a run (wall clock; `cushion switch` hands over): active publishes "
+                        "state/plant, standby publishes none and drives nothing until it takes over")
     p.add_argument("--monitor-timeout", type=float, default=0.0, metavar="S",
                    help="a lost safety monitor (token gone, or safety/status older than S s of the run's clock) "
                         "is an e-stop; 0 (default): not watched")
@@ -284,6 +327,8 @@ def main(argv: list[str]) -> int:
         check_bound(args.monitor_timeout)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    if args.role is not None and args.clock != "wall":
+        raise ConfigError("--role (a run with a standby plant) needs --clock wall: both plants keep real time")
     try:
         scenario = resolve(args.scenario)
     except UnknownScenario as exc:
@@ -313,6 +358,8 @@ def main(argv: list[str]) -> int:
                         args.verdicts_from)
         if args.monitor_timeout > 0:
             twin.watch_monitor(args.monitor_timeout, stop)
+        if args.role is not None:
+            twin.enable_handover(args.role == "active")
         for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
             if e.engaged:  # (a served reset is history: whoever serves an engaged one wins)
                 twin.on_estop(e)

@@ -194,6 +194,7 @@ class BridgeCore:
     arm_since_ns: int | None = None
     counters: dict[str, int] = field(default_factory=dict)
     pending_estop: str | None = None  # a fault's reason, for the node to publish on safety/estop once
+    standby: bool = False  # the standby plant of a two-plant run: no command accepted, no torque sent
     axes: list[Axis] = field(init=False)
     gate: PlantGate = field(init=False)
     _odo_pos: np.ndarray | None = field(init=False, default=None)
@@ -258,7 +259,7 @@ class BridgeCore:
     def command(self, stamp_ns: int, u, mode: str = "track") -> bool:
         """Hold a wheel-force command (N); refused (False, counted) unless the robot is armed or in e-stop
         (a controlled stop must reach the motors)."""
-        if self.state not in ("armed", "estop", "fault"):
+        if self.state not in ("armed", "estop", "fault") or self.standby:
             self._count("refused_forces")
             return False
         self.cmd = Command(stamp_ns, np.asarray(u, dtype=float), mode)
@@ -387,7 +388,7 @@ class BridgeCore:
         if self.estop_since_ns is not None and not self.disarmed and \
                 t_ns - self.estop_since_ns > p.estop_stop_s * 1e9:
             self._frames += self.disarm()  # the controlled-stop window is over: the motors let go
-        if self.disarmed or self.state == "unarmed":
+        if self.disarmed or self.state == "unarmed" or self.standby:
             u[:] = 0.0
         else:
             for a in self.axes:

@@ -8,6 +8,11 @@ gate and judges the axes; a fault it finds is published as an engaged `safety/es
 its reason, so the controller stops under control and the monitor sees why. A dead bridge stops feeding the
 axis watchdogs (every Set_Input_Torque feeds them), and the ODrives disarm by themselves.
 
+`--role active|standby` (`cushion run --standby`, `services.runtime.handover`): one of two plants of a run. On
+standby the bridge publishes no state, accepts no wheel force and sends no torque (the axes stay unarmed, IDLE),
+and an e-stop reset does not arm them; it keeps reading the axes and answers its diagnostics. It takes over
+from the pose it is handed (the odometry goes on from there) under a latched e-stop: the reset arms the axes.
+
 `--can INTERFACE:CHANNEL`: `socketcan:can0` on the robot, `cushion_loopback:127.0.0.1:PORT` against the
 simulated ODrive (`twin/odrive_node.py`).
 """
@@ -39,6 +44,8 @@ class BridgeNode:
         node.subscribe("cmd/wheels", self.on_cmd)
         node.subscribe("safety/estop", self.on_estop)
         self._state = core.state
+        self.handover = None  # with --role: the handover endpoint (services.runtime.handover)
+        self.last_state: PlantState | None = None
 
     # -- callbacks (zenoh threads): hand over to the core under the lock ------------------
     def on_cmd(self, msg: WheelForces) -> None:
@@ -56,7 +63,7 @@ class BridgeNode:
             if not msg.engaged:
                 why = auth.check_reset(self.node.auth_key, self.node.robot, msg, self.fresh, self.t_ns)
             obeyed = self.core.set_estop(self.t_ns, msg.engaged, msg.source, why is None)
-            if obeyed and not msg.engaged and self.core.state in ("estop", "fault"):
+            if obeyed and not msg.engaged and self.core.state in ("estop", "fault") and not self.core.standby:
                 self.rearm = True
         if not obeyed:
             allowed = sorted(self.core.gate.params.reset_sources)
@@ -94,9 +101,35 @@ class BridgeNode:
             with self.lock:
                 self.core.on_frame(self.t_ns, m.arbitration_id, bytes(m.data), m.is_remote_frame, m.is_error_frame)
 
+    # -- handover (--role) -------------------------------------------------------------------
+    def enable_handover(self, active: bool) -> None:
+        from services.runtime.handover import HandoverAgent
+
+        def facts():
+            with self.lock:
+                return self.core.estop_since_ns is not None, self.last_state
+
+        self.core.standby = not active
+        self.handover = HandoverAgent(self.node, "robot", active, facts, self._stand_down, self._take_over)
+
+    def _stand_down(self) -> None:
+        with self.lock:
+            self.core.standby, self.rearm, self.core.cmd = True, False, None
+            frames = [] if self.core.disarmed else self.core.disarm()
+        self.send(frames)  # every axis IDLE
+
+    def _take_over(self, X, Xdot) -> None:  # noqa: ARG002 - the encoders say how fast the robot goes
+        """Start the odometry from the old plant's last pose, under a latched e-stop: the reset arms the axes."""
+        with self.lock:
+            c = self.core
+            c.X = np.asarray(X, dtype=float).copy()
+            c.standby, c.cmd = False, None
+            c.set_estop(self.t_ns, True, "switch")
+
     # -- the loop --------------------------------------------------------------------------
     def step(self) -> None:
         """One period: frames in, the core's step, torques out, state out, faults reported."""
+        publish = self.handover is None or self.handover.tick()
         self.drain()
         with self.lock:
             if self.rearm:
@@ -109,10 +142,12 @@ class BridgeNode:
             estop = c.estop_since_ns is not None
             pending, c.pending_estop = c.pending_estop, None
         self.send(frames)
-        self.pub.put(PlantState(
-            stamp_ns=self.t_ns, X=tuple(map(float, X)), Xdot=tuple(map(float, Xdot)),
-            u_applied=tuple(map(float, rep.u_applied)), saturated=bool(rep.saturated), cmd_stale=bool(rep.cmd_stale),
-            estop=estop, collision=False, clearance=None, wheel_speeds=tuple(map(float, w)), source="robot"))
+        if publish:
+            self.last_state = self.pub.put(PlantState(
+                stamp_ns=self.t_ns, X=tuple(map(float, X)), Xdot=tuple(map(float, Xdot)),
+                u_applied=tuple(map(float, rep.u_applied)), saturated=bool(rep.saturated),
+                cmd_stale=bool(rep.cmd_stale), estop=estop, collision=False, clearance=None,
+                wheel_speeds=tuple(map(float, w)), source="robot"))
         if pending is not None:
             self.node.event(f"fault, e-stop: {pending}")
             self.node.latch("safety/estop", EStop(stamp_ns=self.t_ns, engaged=True, reason=pending[:512],
@@ -132,8 +167,12 @@ class BridgeNode:
         period = self.core.params.dt_ns / 1e9
         self.t_ns = time.time_ns()
         t_end = self.t_ns + self.t_end_ns
+        if self.handover is not None:
+            self.handover.start()
         with self.lock:
-            if self.core.estop_since_ns is None:
+            if self.core.standby:
+                self.node.event("standby: the axes stay unarmed until this plant takes over", 20)
+            elif self.core.estop_since_ns is None:
                 self.send(self.core.arm(self.t_ns))
             else:
                 self.node.event("e-stop engaged before the start: the axes stay unarmed until it is reset")
@@ -180,6 +219,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--duration", type=float, help="run length (s, wall); default: the scenario's")
     p.add_argument("--wait-for", default="controller", help="comma-separated services that must be alive first")
     p.add_argument("--start-timeout", type=float, default=60.0, help="bound on waiting for --wait-for (s)")
+    p.add_argument("--role", choices=["active", "standby"],
+                   help="one of two plants of a run (`cushion switch` hands over): active publishes state/plant, "
+                        "standby publishes none and keeps the axes unarmed until it takes over")
     args = p.parse_args(argv)
     try:
         scenario = resolve(args.scenario)
@@ -197,6 +239,8 @@ def main(argv: list[str]) -> int:
         core = BridgeCore(params, np.asarray(scenario.X0, dtype=float))
         with Node(SERVICE, args.robot, zenoh_config(args), log, auth_key=key) as node:
             bridge = BridgeNode(node, core, bus, round(duration * 1e9))
+            if args.role is not None:
+                bridge.enable_handover(args.role == "active")
             for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
                 bridge.on_estop(e)
             node.ready()

@@ -16,3 +16,5 @@ V_MAX = 0.6
 REST_SPEED = 0.05
 #: Height of the ArUco marker on top of the robot above the floor (m), what the roof camera sees.
 MARKER_HEIGHT = 0.60
+#: "At rest" for turning: |θ̇| below this (rad/s), about a tenth of a (a plant handover needs both, at rest).
+REST_RATE = 0.05

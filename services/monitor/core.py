@@ -70,6 +70,11 @@ wins:
   error at the resume until every error is back within its own bound.
 - EstimateRule: the estimator coasts (camera feedback), see MonitorParams.
 
+The active plant: in a run with a standby plant (`cushion switch`) the latched `plant/active` (verified by
+the node: its tag) names the plant that drives. The monitor then counts only that plant's states (a
+`state/plant` whose `source` is another plant is rejected and counted, `foreign_states`), reports it
+(`SafetyStatus.plant`), takes its finish as the plant's, and reports the standby plant's loss without a stop.
+
 Stamps are judged before they move anything (`services.common.stamps`):
 one `state/plant` stamped more than `state_horizon_s` ahead of the newest
 state (sim; wall clock: of the receipt time) is rejected and counted, and
@@ -110,9 +115,10 @@ from enum import IntEnum
 from functools import cached_property
 from typing import Literal
 
-from schemas import EStop, Gains, Load, Message, PlantState, Reference, SafetyStatus, StateEstimate
+from schemas import EStop, Gains, Load, Message, PlantActive, PlantState, Reference, SafetyStatus, StateEstimate
 from services.common import registry
 from services.common.auth import HORIZON_S
+from services.common.handover import PLANT_SERVICE
 from services.common.limits import A_SAFE
 from services.common.reference import RefSample, wrap_angle
 from services.common.stamps import STATE_HORIZON_S, state_rejection
@@ -460,10 +466,19 @@ class MonitorState:
     track: TrackStats = TrackStats()
     jump_ns: int | None = None            # a state rejected as beyond the horizon: a second one after it confirms
     rejected_future: int = 0              # inputs rejected as stamped beyond the horizon
+    active: str = ""                      # the active plant (plant/active: "twin" | "robot"), "" if none
+    active_epoch: int = -1
+    foreign_states: int = 0               # state/plant samples from a plant that is not the active one
 
     @property
     def plant_finished(self) -> bool:
+        if self.active:
+            return PLANT_SERVICE[self.active] in self.finished
         return any(s in self.finished for s in PLANT_PRODUCERS)
+
+    def standby_plant(self, service: str) -> bool:
+        """Whether `service` is a plant that is not the active one (a run with a standby plant)."""
+        return bool(self.active) and service in PLANT_PRODUCERS and service != PLANT_SERVICE[self.active]
 
 
 @dataclass(frozen=True)
@@ -586,6 +601,9 @@ class LivelinessRule:
                 continue
             if svc in st.finished:
                 yield Finding(self.name, Action.DEGRADED, f"{svc}:done", f"{svc}: finished", degraded=True)
+            elif alive is False and st.standby_plant(svc):  # drives nothing: a later handover to it is refused
+                yield Finding(self.name, Action.DEGRADED, f"{svc}:lost",
+                              f"liveliness: standby plant {svc} lost (its token vanished)", degraded=True)
             elif alive is False:
                 gone = st.lost_wall_s.get(svc)
                 waiting = (svc in PLANT_PRODUCERS and gone is not None and st.wall_s is not None
@@ -632,7 +650,10 @@ class StalenessRule:
         if st.now_ns is None:
             return
         for rel, deadline, deadline_ns, producers, critical in p.watch_table:
-            if st.finished and any(s in st.finished for s in producers):
+            if rel == "state/plant" and st.active:
+                if st.plant_finished:
+                    continue
+            elif st.finished and any(s in st.finished for s in producers):
                 continue
             if rel == "state/plant":
                 last, arrived = st.newest_state_ns, st.state_wall_s
@@ -804,6 +825,8 @@ def step(st: MonitorState, ev: Event, p: MonitorParams) -> tuple[MonitorState, O
             return on_load(st, ev.msg, p, ev.wall_s)
         if isinstance(ev.msg, Reference):
             return on_reference(st, ev.msg, p, ev.wall_s, ev.run_ns)
+        if isinstance(ev.msg, PlantActive):
+            return on_active(st, ev.msg, p, ev.wall_s, ev.verified)
         return on_key(st, ev.rel, ev.msg.stamp_ns, p, ev.wall_s, ev.run_ns)
     if isinstance(ev, Alive):
         return on_alive(st, ev.service, ev.alive, p, ev.wall_s)
@@ -842,6 +865,11 @@ def step_state(st: MonitorState, msg: PlantState, p: MonitorParams, wall_s: floa
     events: list[str] = []
     t = msg.stamp_ns
     st = _advance(st, wall_s, run_ns)
+    if st.active and msg.source != st.active:
+        st = _evolve(st, foreign_states=st.foreign_states + 1)
+        state, out = _conclude(st, p, events)
+        return state, replace(out, rejected=(("state/plant", f"state from {msg.source!r}, not the active plant "
+                                                             f"{st.active!r} (epoch {st.active_epoch})"),))
     restart = None
     if run_ns is not None:
         why = state_rejection(t, None, "wall", run_ns, p.state_horizon_s)
@@ -1108,6 +1136,20 @@ def _finish_pending(st: MonitorState, events: list[str]) -> MonitorState:
                    pending_done={k: v for k, v in st.pending_done.items() if k not in due})
 
 
+def on_active(st: MonitorState, msg: PlantActive, p: MonitorParams, wall_s: float,
+              verified: bool = False) -> tuple[MonitorState, Outputs]:
+    """`plant/active`: adopt the plant it names when its tag is valid (`verified`, the node checks) and its epoch
+    is newer than the one known (an older or repeated one is history)."""
+    st = _advance(st, wall_s, None)
+    if not verified:
+        state, out = _conclude(st, p, [])
+        return state, replace(out, rejected=(("plant/active", f"{msg.plant} (epoch {msg.epoch}) not authenticated"),))
+    if msg.epoch <= st.active_epoch:
+        return _conclude(st, p, [])
+    events = [f"active plant: {msg.plant} (epoch {msg.epoch}{', was ' + st.active if st.active else ''})"]
+    return _conclude(_evolve(st, active=msg.plant, active_epoch=int(msg.epoch)), p, events)
+
+
 def tick_wall(st: MonitorState, wall_s: float, p: MonitorParams,
               run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
     """Wall time passes (and, for a wall-clock run, the run's clock): deadlines, status period."""
@@ -1232,4 +1274,4 @@ def make_status(st: MonitorState, p: MonitorParams, findings: list[Finding] | No
         stamp_ns=_now(st), theta_dot=th.theta_dot, a=p.a, margin=p.a - abs(th.theta_dot), peak=th.peak,
         violations=th.violations, worst_stamp_ns=th.worst_stamp_ns, mode=p.mode, estop=st.latched,
         source=th.source, degraded=tuple(dict.fromkeys(f.tag for f in findings if f.degraded)),
-        reason=_clip(reason))
+        reason=_clip(reason), plant=st.active)

@@ -43,15 +43,16 @@ import time
 from collections import deque
 from functools import partial
 
-from schemas import EStop, ServiceStatus, Verdict
+from schemas import EStop, PlantActive, ServiceStatus, Verdict
 from services.common import auth
+from services.common.handover import active_fields
 
 from . import core
 
 SERVICE = "monitor"
 # The plant state last: the inputs judged against it are subscribed before it starts to flow.
 WATCHED = ("safety/estop", "control/gains", "control/load", "cmd/wheels", "plan/reference", "sense/ranges",
-           "state/estimate", "state/plant")
+           "state/estimate", "plant/active", "state/plant")
 #: The service whose diagnostics name the gains it runs (GainsRule).
 CONTROLLER = "controller"
 TICK_S = 0.02  # wall: tick the core when no input arrived for this long
@@ -131,6 +132,11 @@ class MonitorNode:
         self.refusal = why or ""
         return dataclasses.replace(ev, verified=why is None)
 
+    def fetch_active(self, timeout: float = 0.5) -> None:
+        """The active plant already announced (a run with a standby plant; the plants serve it)."""
+        for msg in sorted(self.node.get("plant/active", PlantActive, timeout=timeout), key=lambda m: m.epoch):
+            self._on_msg("plant/active", msg)
+
     def fetch_gains(self, timeout: float = 0.5) -> None:
         """Re-check the latched gains already on the bus (the monitor joined after the gain manager)."""
         for msg in self.node.get("control/gains", timeout=timeout):
@@ -141,6 +147,9 @@ class MonitorNode:
         refused = self.state.refused_resets
         if isinstance(ev, core.Sample) and isinstance(ev.msg, EStop):
             ev = self._verdict(ev)
+        elif isinstance(ev, core.Sample) and isinstance(ev.msg, PlantActive):  # in order with the states
+            fields = active_fields(self.node.robot, ev.msg)
+            ev = dataclasses.replace(ev, verified=auth.verify(self.node.auth_key, fields, ev.msg.auth))
         if isinstance(ev, core.Diag) and ev.state == "done" and not ev.verified:
             self.node.reject(f"diag/{ev.service}", "'done' without a valid authenticator: no exemption")
         self.state, out = core.step(self.state, ev, self.params)
@@ -169,8 +178,9 @@ class MonitorNode:
         if self.state.refused_resets > refused:
             why = f": {self.refusal}" if self.refusal else ""
             self.node.reject("safety/estop", f"reset from {ev.msg.source!r} refused{why}")
-        for rel, why in out.rejected:  # stamped beyond the horizon of the run's clock
+        for rel, why in out.rejected:  # stamped beyond the horizon of the run's clock, or not the active plant's
             self.node.reject(rel, why)
+            self.node.extra["foreign_states"] = self.state.foreign_states
         if out.events or out.estop is not None:
             self._update_extra()
             self.node.publish_status()
@@ -182,6 +192,7 @@ class MonitorNode:
             peak=th.peak, violations=th.violations, latches=st.latches, resets=st.resets,
             refused_resets=st.refused_resets, reasserts=st.reasserts, collisions=st.collisions,
             duplicates=st.duplicates, estop=float(st.latched), lag_max_ms=1e3 * self.lag_max_s,
+            foreign_states=st.foreign_states, active_epoch=st.active_epoch,
             estimate_degraded_episodes=st.estimate_episodes, gains_checked=st.gains.checked,
             gains_uncertified=st.gains.refused, rejected_future=st.rejected_future,
             tracking_episodes=st.track.episodes, **{f"tracking_peak_{tag}": v
@@ -262,6 +273,7 @@ def main(argv: list[str]) -> int:
         if key is None:
             log.warning("no deployment key (--auth-key): no reset and no 'done' can be verified; e-stops stay latched")
         mon.fetch_latched()
+        mon.fetch_active()
         mon.fetch_gains()
         node.ready()
         log.info("mode %s: a=%.4f rad/s tolerance=%.4f critical=%s reset by %s", params.mode, params.a,

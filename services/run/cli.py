@@ -51,6 +51,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--plant", choices=["twin", "robot"], default="twin",
                    help="twin: the plant twin (default); robot: the motor bridge driving a simulated ODrive over a "
                         "loopback CAN link (wall clock)")
+    p.add_argument("--standby", choices=["twin", "robot"],
+                   help="also start the other plant on standby (wall clock only): it publishes no state and drives "
+                        "nothing until `cushion switch` hands over to it")
     p.add_argument("--load-kg", type=float,
                    help="true user load m in kg (default: 60, or the world scenario's); the controller assumes 60")
     p.add_argument("--gains", default="lmi",
@@ -156,8 +159,15 @@ def check_args(args: argparse.Namespace):
 
 def check_plant(args: argparse.Namespace) -> None:
     """`--plant` and the clock: the twin defaults to the sim clock; the robot runs on the wall clock only (its
-    motors keep real time), over a loopback CAN link on a free port (`args.can_link`)."""
-    if args.plant == "robot":
+    motors keep real time), over a loopback CAN link on a free port (`args.can_link`). `--standby` (the other
+    plant, started too) is wall clock only as well."""
+    if args.standby is not None:
+        if args.standby == args.plant:
+            raise ConfigError(f"--standby {args.standby} is the --plant already; the standby is the other plant")
+        if args.clock == "sim":
+            raise ConfigError("--standby runs on the wall clock only (both plants keep real time, a handover "
+                              "happens in real time); drop --clock sim or use --clock wall")
+    if "robot" in (args.plant, args.standby):
         if args.clock == "sim":
             raise ConfigError("--plant robot runs on the wall clock only; drop --clock sim or use --clock wall")
         for flag, given in (("--feedback camera", args.feedback == "camera"), ("--load-change", args.load_change)):
@@ -188,6 +198,8 @@ def run_dir(args: argparse.Namespace, spec) -> Path:
         label += "-camera"
     if args.plant == "robot":
         label += "-robot"
+    if args.standby is not None:
+        label += f"-standby-{args.standby}"
     out = Path(args.out or f"runs/{Path(label).stem}-{args.gains}-{args.load_kg:g}kg-{args.clock}")
     out.mkdir(parents=True, exist_ok=True)
     if args.fitted_camera is not None:

@@ -21,8 +21,9 @@ started before this one).
 The recorder, if there is one, comes first (the run waits until it listens,
 so it misses nothing); the last service is the plant (a registered producer
 of `state/plant`), started once everything else is up. Plants may carry
-conditions (the twin `when = "not robot"`, the motor bridge `when = "robot"`)
-as long as every run starts exactly one of them, last.
+conditions (the twin `when = "twin_up"`, the motor bridge `when = "robot_up"`)
+as long as every run starts exactly one of them, last, or with `--standby` two, the last two (the run ends
+when both have finished).
 Unknown keys, unknown services, bad placeholders or conditions: one-line
 ConfigError (exit 2). The multi-host issue adds a `host` key to `[[service]]`.
 """
@@ -75,6 +76,11 @@ VARIABLES: dict[str, str] = {
     "plant": "twin | robot (--plant)",
     "robot": "true with --plant robot: the motor bridge drives the simulated ODrive over the loopback CAN link",
     "can": "--plant robot: the loopback CAN link, cushion_loopback:127.0.0.1:PORT; unset otherwise",
+    "standby": "--standby twin | robot: the other plant, started on standby (cushion switch); unset otherwise",
+    "twin_up": "true when the run starts the twin (its plant, or its standby)",
+    "robot_up": "true when the run starts the motor bridge and the simulated ODrive (its plant, or its standby)",
+    "twin_role": "with --standby: active | standby, the twin's role",
+    "robot_role": "with --standby: active | standby, the bridge's role",
 }
 #: Values that come from the stack itself (placeholders only, not conditions).
 STACK_VALUES: dict[str, str] = {
@@ -159,13 +165,19 @@ def _is_plant(name: str) -> bool:
     return name in _plants()
 
 
-def _check_plant(stack: StackFile, chosen: list[ServiceDecl]) -> None:
-    """A run starts exactly one plant, last. The plants may be conditional (the twin `when = "not robot"`,
-    the bridge `when = "robot"`); then the run's values must choose one of them."""
+def _check_plant(stack: StackFile, chosen: list[ServiceDecl], want: int = 1) -> None:
+    """A run starts exactly one plant, last (`want` 2 with --standby: two, the last two). The plants may be
+    conditional (the twin `when = "twin_up"`, the bridge `when = "robot_up"`); then the run's values must
+    choose them."""
     plants = [s.name for s in chosen if _is_plant(s.name)]
-    if not chosen or len(plants) != 1 or plants[0] != chosen[-1].name:
+    if not chosen or len(plants) != want or plants != [s.name for s in chosen[-want:]]:
         raise ConfigError(f"{stack.path}: this run would start {len(plants)} plants ({', '.join(plants) or 'none'}); "
-                          "the conditions must choose exactly one, started last")
+                          f"the conditions must choose exactly {'one' if want == 1 else want}, started last")
+
+
+def plant_names(launches: list[Launch]) -> list[str]:
+    """The plants of a run's launches (the last one, or with a standby plant the last two)."""
+    return [s.name for s in launches if _is_plant(s.name)]
 
 
 def _service(path: Path, i: int, t: dict) -> ServiceDecl:
@@ -258,13 +270,21 @@ def run_values(args: argparse.Namespace, spec, out: Path) -> dict[str, object]:
         "estimate_load": args.estimate_load,
         "auth_key": str(out / AUTH_KEY_FILE),
         "plant": args.plant, "robot": args.plant == "robot", "can": getattr(args, "can_link", None),
+        **_plant_values(args.plant, getattr(args, "standby", None)),
     }
+
+
+def _plant_values(plant: str, standby: str | None) -> dict[str, object]:
+    up = {plant, standby}
+    role = {plant: "active", standby: "standby"}
+    return {"standby": standby, "twin_up": "twin" in up, "robot_up": "robot" in up,
+            "twin_role": role.get("twin") if standby else None, "robot_role": role.get("robot") if standby else None}
 
 
 def build(stack: StackFile, values: dict[str, object]) -> list[Launch]:
     """The services to start for a run with `values` (see VARIABLES), in order, the plant last."""
     chosen = [s for s in stack.services if _holds(s.when, values)]
-    _check_plant(stack, chosen)
+    _check_plant(stack, chosen, 2 if _is_set(values.get("standby")) else 1)
     order = list(SERVICES)
     crit = sorted((s for s in chosen if s.critical),
                   key=lambda s: order.index(s.name) if s.name in order else len(order) + chosen.index(s))

@@ -45,7 +45,7 @@ from services.runtime.errors import RunError
 from services.runtime.launch import Stack
 from services.vision.camera import CameraModel
 
-from .stack import Launch
+from .stack import Launch, plant_names
 
 
 @dataclass
@@ -147,7 +147,8 @@ def supervise(args: argparse.Namespace, services: list[Launch], watch: BusWatch,
     started (a test hook).
     """
     failures: list[str] = []
-    plant = services[-1].name
+    plants = plant_names(services) or [services[-1].name]  # the last service; with a standby plant, the last two
+    plant, others = services[-1].name, services[:-len(plants)]
     with Stack(out / "logs", robot=args.robot, endpoint=args.connect) as stack:
         if args.connect is None:
             stack.start_router()
@@ -165,23 +166,26 @@ def supervise(args: argparse.Namespace, services: list[Launch], watch: BusWatch,
                         raise RunError(f"recorder did not start: {stack.procs['recorder'].tail(3)}")
             if on_started is not None:
                 on_started(stack, watch)
-            code = wait_plant(stack, plant, watch, args.timeout)
+            deadline = time.monotonic() + args.timeout
+            for name in plants:  # a run with a standby plant ends when both have finished
+                code = wait_plant(stack, name, watch, max(0.0, deadline - time.monotonic()))
+                if code is None:
+                    failures.append(f"{name} did not finish within {args.timeout} s")
+                elif code != 0:
+                    failures.append(f"{name} exited with code {code}: {stack.procs[name].tail(3)}")
             if args.feedback == "camera" and args.clock == "sim":
                 drain_frames(stack, watch, FRAME_DRAIN_S)
-            if code is None:
-                failures.append(f"{plant} did not finish within {args.timeout} s")
-            elif code != 0:
-                failures.append(f"{plant} exited with code {code}: {stack.procs[plant].tail(3)}")
             for name, proc in stack.procs.items():
-                if name != plant and not proc.alive():
+                if name not in plants and not proc.alive():
                     failures.append(f"{name} died (exit {proc.popen.returncode}): {proc.tail(3)}")
-            for svc in services[:-1]:
+            for svc in others:
                 if stack.procs[svc.name].alive():
                     for st in sup.get(f"diag/{svc.name}", ServiceStatus, timeout=2.0):
                         watch.diags[svc.name] = st
                         watch.answered.add(svc.name)
-            watch.wait_diag(plant, timeout=2.0)  # the plant's last word, published as it finished
-            failures += lost_contact(stack, services, watch, router)
+            for name in plants:
+                watch.wait_diag(name, timeout=2.0)  # the plant's last word, published as it finished
+            failures += lost_contact(stack, [*others, services[-1]], watch, router)
         codes = stack.stop_all()
     if "recorder" in stack.procs and codes.get("recorder") not in (0, None):
         failures.append(f"recorder exited with code {codes['recorder']} (lost messages?): "

@@ -63,7 +63,7 @@ def _violations(files: list[Path], allowed) -> list[str]:
 
 #: Service packages made of a pure core (plus node and CLI); the recorder and the run are I/O by nature.
 CORE_PACKAGES = ("bridge", "calibrate", "controller", "estimator", "gains", "localiser", "monitor", "planner",
-                 "reference", "ultrasonics")
+                 "reference", "switch", "ultrasonics")
 
 
 def _top(mod: str) -> str:

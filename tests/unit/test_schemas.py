@@ -137,6 +137,7 @@ def _sample(tp):
                 "a": 0.5, "f1": 1.0, "f2": 2.0, "f3": 3.0, "X": (0.0, 0.0, 0.0), "Xdot": (0.0, 0.0, 0.0),
                 "theta_dot": 0.1, "margin": 0.4, "peak": 0.2, "engaged": True, "service": "twin",
                 "reason": "not_found", "std": (0.01,) * 6,
+                "plant": "twin", "epoch": 1, "step": "stand_down", "request_ns": 5, "ok": True,
             }[f.name]
     return tp(**values)
 

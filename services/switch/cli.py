@@ -1,0 +1,165 @@
+"""`cushion switch twin|robot`: hand the run's plant over to the twin or to the robot (the thin part).
+
+Needs a run with both plants up (`cushion run --plant twin --standby robot`, or the other way round) and the
+run's deployment key (`--auth-key runs/<name>/auth.key`). It reads the active plant (`plant/active`) and
+listens to its states for `--window` s; then, only at standstill and with the e-stop latched, stands the active
+plant down and lets the other take over from its last state (`services.switch.core`,
+`services.common.handover`). Each step waits for the plant's signed answer, bounded by `--timeout`.
+
+Prints one line on success (stdout: the new plant, the step durations, the gap between the old plant's last
+state and the new plant's first one as heard here); a refusal or a failed step: one line on stderr naming the
+reason or the step. Exit codes: 0 switched; 1 refused or failed (on a failure the line says which plant is
+active); 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import msgspec
+
+from schemas import PlantActive, PlantHandover, PlantState, PlantSwitch
+from services.common import auth
+from services.common.handover import OTHER, active_fields, handover_fields, switch_fields
+
+from .core import Answer, Done, Handover, Send, precheck
+
+STATE_WAIT_S = 2.0  # wall: bound on hearing the active plant's states at all
+
+
+class _Ear:
+    """What this tool hears: the plants' answers and every plant state (arrival time, message)."""
+
+    def __init__(self, key: bytes, robot: str):
+        self.key, self.robot = key, robot
+        self.cond = threading.Condition()
+        self.answers: list[Answer] = []
+        self.states: list[tuple[float, PlantState]] = []
+
+    def on_answer(self, msg: PlantHandover) -> None:
+        ok = auth.verify(self.key, handover_fields(self.robot, msg), msg.auth)
+        with self.cond:
+            self.answers.append(Answer(msg.plant, msg.step, msg.epoch, msg.ok, msg.reason, tuple(msg.X),
+                                       tuple(msg.Xdot), msg.state_ns, ok))
+            self.cond.notify_all()
+
+    def on_state(self, msg: PlantState) -> None:
+        with self.cond:
+            self.states.append((time.monotonic(), msg))
+            del self.states[:-2000]
+            self.cond.notify_all()
+
+
+def main(argv: list[str]) -> int:
+    import sys
+
+    from services.runtime.bus import Node
+    from services.runtime.config import auth_key, service_parser, zenoh_config
+    from services.runtime.errors import ConfigError
+
+    p = service_parser("cushion switch", "Hand the plant over to the twin or to the robot, at standstill under "
+                                         "the latched e-stop (a run with a standby plant).")
+    p.add_argument("target", choices=sorted(OTHER), help="the plant to make active")
+    p.add_argument("--timeout", type=float, default=2.0, help="bound on each step's answer (s, wall)")
+    p.add_argument("--window", type=float, default=0.2,
+                   help="standstill is judged on the active plant's states of this last stretch (s)")
+    args = p.parse_args(argv)
+    if not (0 < args.timeout <= 60):
+        raise ConfigError(f"--timeout must be in (0, 60] s, got {args.timeout:g}")
+    if not (0 < args.window <= 5):
+        raise ConfigError(f"--window must be in (0, 5] s, got {args.window:g}")
+    key = auth_key(args)
+    if key is None:
+        raise ConfigError("cushion switch needs the run's deployment key: --auth-key runs/<name>/auth.key")
+    head = f"cushion switch {args.target}"
+
+    def fail(text: str) -> int:
+        print(f"{head}: {text}", file=sys.stderr)
+        return 1
+
+    ear = _Ear(key, args.robot)
+    try:
+        with Node("switch", args.robot, zenoh_config(args), auth_key=key) as node:
+            node.subscribe("plant/handover", ear.on_answer)
+            node.subscribe("state/plant", ear.on_state)
+            pub = node.publisher("plant/switch")
+            node.alive_services(timeout=1.0)  # a round trip: the router knows our subscriptions now
+            known = node.get("plant/active", PlantActive, timeout=1.0)
+            active = max(known, key=lambda m: m.epoch, default=None)
+            if active is not None and not auth.verify(key, active_fields(args.robot, active), active.auth):
+                print(f"{head}: warning: plant/active does not verify with this key (not the run's deployment "
+                      "key?)", file=sys.stderr)
+            t_end = time.monotonic() + STATE_WAIT_S
+            with ear.cond:  # the window's worth of the active plant's states, or as many as come in time
+                ear.cond.wait_for(lambda: active is None or sum(
+                    1 for _, s in ear.states if s.source == active.plant) >= 5, timeout=STATE_WAIT_S)
+            rest = args.window - (time.monotonic() - (t_end - STATE_WAIT_S))
+            if rest > 0:
+                time.sleep(rest)  # wall: let the window fill
+            with ear.cond:
+                states = [s for _, s in ear.states]
+            why = precheck(args.target, None if active is None else active.plant, states, round(args.window * 1e9))
+            if why:
+                return fail("refused: " + "; ".join(why) + "; nothing changed")
+            return _handover(node, pub, ear, key, args, Handover(active.plant, args.target, active.epoch + 1), head)
+    except ConnectionError as exc:
+        where = ", ".join(args.connect) or "the configured router"
+        return fail(f"cannot reach the zenoh router at {where}: {str(exc).split('  at ')[0]}")
+
+
+def _handover(node, pub, ear: _Ear, key: bytes, args, h: Handover, head: str) -> int:
+    import sys
+
+    def sign(m):
+        return msgspec.structs.replace(m, auth=auth.sign(key, switch_fields(args.robot, m)))
+
+    t0 = time.monotonic()
+    took: dict[str, float] = {}
+    action: Send | Done = h.start()
+    while isinstance(action, Send):
+        with ear.cond:
+            seen = len(ear.answers)
+        pub.put(PlantSwitch(stamp_ns=time.time_ns(), step=action.step, plant=action.plant, epoch=action.epoch,
+                            X=action.X, Xdot=action.Xdot), sign=sign)
+        t_step = time.monotonic()
+        deadline = t_step + args.timeout
+        nxt = None
+        while nxt is None:
+            with ear.cond:
+                n = seen
+                ear.cond.wait_for(lambda n=n: len(ear.answers) > n, timeout=max(0.0, deadline - time.monotonic()))
+                fresh, seen = ear.answers[seen:], len(ear.answers)
+            for a in fresh:
+                nxt = nxt or h.on_answer(a)
+            if nxt is None and time.monotonic() >= deadline:
+                nxt = h.on_timeout(args.timeout)
+        took[action.step] = time.monotonic() - t_step
+        action = nxt
+    if not action.ok:
+        print(f"{head}: {action.message}", file=sys.stderr)
+        return 1
+    total = time.monotonic() - t0
+    gap = _gap(ear, h.old, h.new)
+    print(f"{head}: switched {h.old} -> {h.new} (epoch {h.n}) in {1e3 * total:.0f} ms (stand-down "
+          f"{1e3 * took['stand_down']:.0f} ms, take-over {1e3 * took['take_over']:.0f} ms)"
+          + ("" if gap is None else f"; {h.old}'s last state -> {h.new}'s first state here: {1e3 * gap:.0f} ms")
+          + f"; the {h.new} starts at X = ({', '.join(f'{v:.3f}' for v in h.seed.X)}) under the latched e-stop: "
+            "reset it (cushion estop --reset --auth-key ...) to move")
+    return 0
+
+
+def _gap(ear: _Ear, old: str, new: str, wait_s: float = 1.0) -> float | None:
+    """Arrival gap (s, wall, here) between the old plant's last state and the new plant's first, waiting
+    (bounded) for the first."""
+    with ear.cond:
+        ear.cond.wait_for(lambda: any(s.source == new for _, s in ear.states), timeout=wait_s)
+        olds = [t for t, s in ear.states if s.source == old]
+        news = [t for t, s in ear.states if s.source == new]
+    return (news[0] - olds[-1]) if olds and news else None
+
+
+if __name__ == "__main__":
+    from services.runtime.config import service_main
+
+    service_main(main)

@@ -1,0 +1,248 @@
+"""Twin-versus-robot switching at run time (`cushion run --plant twin --standby robot`, `cushion switch`).
+
+One run (module fixture), both plants up: the twin active, the motor bridge (driving the simulated ODrive over
+the loopback CAN link) on standby. A subscriber of the test's own records (arrival time, source) of every
+`state/plant` sample. In order: a switch while the robot moves without an e-stop is refused; at rest without
+the e-stop (the reference source SIGSTOPped: the controller stops the robot) refused; with the e-stop but the
+wrong key refused by the twin; then twin -> robot, an authenticated reset that moves the robot through the
+bridge, an e-stop, and robot -> twin. Each refusal changes nothing (plant/active, the source of the states).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from schemas import EStop, PlantActive, PlantState, SafetyStatus, ServiceStatus
+from services.common.auth import create_key, load_key
+from services.common.handover import ESTOP_REFUSAL
+from services.run.cli import parser, run
+from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.errors import ConfigError
+
+pytestmark = pytest.mark.integration
+
+S = 1_000_000_000
+
+
+class Ear:
+    """The test's own session: every plant state (arrival, message), every safety status, and an e-stop button."""
+
+    def __init__(self, endpoint: str, key: bytes):
+        self.node = Node("switch_test", "r1", build_config(connect=[endpoint]), auth_key=key)
+        self.node.open()
+        self.cond = threading.Condition()
+        self.states: list[tuple[float, PlantState]] = []
+        self.statuses: list[tuple[float, SafetyStatus]] = []
+        self.node.subscribe("state/plant", lambda m: self._keep(self.states, m))
+        self.node.subscribe("safety/status", lambda m: self._keep(self.statuses, m))
+        self.node.alive_services(timeout=1.0)
+
+    def _keep(self, table, msg) -> None:
+        with self.cond:
+            table.append((time.monotonic(), msg))
+            self.cond.notify_all()
+
+    def wait(self, pred, timeout: float) -> bool:
+        """Wait for pred(states) to hold (states: every sample so far)."""
+        with self.cond:
+            return self.cond.wait_for(lambda: pred(self.states), timeout)
+
+    def at_rest(self, source: str, estop: bool | None, hold_s: float = 0.3) -> bool:
+        """The newest samples of hold_s are from `source`, all at rest (and with `estop`, if given)."""
+        def pred(states):
+            if not states or states[-1][1].source != source:
+                return False
+            t_last = states[-1][0]
+            recent = [m for t, m in states if t >= t_last - hold_s]
+            span = t_last - next(t for t, m in states if t >= t_last - hold_s)
+            return span >= 0.8 * hold_s and all(
+                m.source == source and math.hypot(*m.Xdot[:2]) < 0.02 and abs(m.Xdot[2]) < 0.02
+                and (estop is None or m.estop == estop) for m in recent)
+        return pred(self.states)
+
+    def estop(self, engaged: bool) -> None:
+        self.node.latch("safety/estop", EStop(stamp_ns=time.time_ns(), engaged=engaged, source="user",
+                                              reason="switch test"), sign=self.node.sign_estop)
+
+    def active(self) -> tuple[str, int] | None:
+        got = self.node.get("plant/active", PlantActive, timeout=1.0)
+        best = max(got, key=lambda m: m.epoch, default=None)
+        return None if best is None else (best.plant, best.epoch)
+
+    def status_plant(self, after: float, plant: str, timeout: float = 5.0) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: any(t > after and s.plant == plant for t, s in self.statuses), timeout)
+
+    def sources_since(self, t0: float) -> set[str]:
+        with self.cond:
+            return {m.source for t, m in self.states if t >= t0}
+
+
+def switch(endpoint: str, target: str, key: str) -> tuple[subprocess.CompletedProcess, float]:
+    t = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "services.switch.cli", target, "--connect", endpoint, "--auth-key",
+                        key, "--timeout", "3"], capture_output=True, text=True, timeout=60)
+    return p, time.monotonic() - t
+
+
+def wait_until(pred, timeout: float, step: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(step)  # polling the test's own records, bounded
+    return pred()
+
+
+@pytest.fixture(scope="module")
+def switched(tmp_path_factory):
+    """Run the sequence once; every test below reads its record."""
+    out: dict = {}
+    tmp = tmp_path_factory.mktemp("switch")
+    wrong = tmp / "wrong.key"
+    create_key(wrong)
+
+    def hook(stack, watch):
+        key = str(tmp / "run" / "auth.key")
+        ear = Ear(stack.endpoint, load_key(key))
+        out["ear"] = ear
+        try:
+            ep = stack.endpoint
+            assert not wait_alive(ear.node, ["bridge", "twin", "monitor"], timeout=30), stack.procs["bridge"].tail()
+            assert ear.wait(lambda s: any(m.source == "twin" and math.hypot(*m.Xdot[:2]) > 0.3 for _, m in s), 30)
+            out["active_at_start"] = ear.active()
+            # 1. Moving, no e-stop.
+            t = time.monotonic()
+            out["moving"] = switch(ep, "robot", key)[0]
+            out["moving_after"] = (ear.active(), ear.sources_since(t))
+            # 2. At rest without the e-stop: the reference stops, the controller brings the robot to rest.
+            stack.kill("reference", signal.SIGSTOP)
+            assert wait_until(lambda: ear.at_rest("twin", estop=False), 20), "the twin did not come to rest"
+            t = time.monotonic()
+            out["no_estop"] = switch(ep, "robot", key)[0]
+            out["no_estop_after"] = (ear.active(), ear.sources_since(t))
+            # 3. The e-stop, and the wrong key.
+            ear.estop(True)
+            assert wait_until(lambda: ear.at_rest("twin", estop=True), 10), "the twin never showed the e-stop"
+            t = time.monotonic()
+            out["wrong_key"] = switch(ep, "robot", str(wrong))[0]
+            out["wrong_key_after"] = (ear.active(), ear.sources_since(t))
+            out["twin_diag"] = ear.node.get("diag/twin", ServiceStatus, timeout=2.0)[0]
+            # 4. twin -> robot.
+            t = time.monotonic()
+            out["to_robot"], out["to_robot_s"] = switch(ep, "robot", key)
+            out["to_robot_at"] = t
+            out["robot_status"] = ear.status_plant(t, "robot")
+            out["active_robot"] = ear.active()
+            # 5. The reference runs again, the robot stays put under the e-stop until the authenticated reset.
+            stack.kill("reference", signal.SIGCONT)
+            time.sleep(1.0)
+            t_reset = time.monotonic()
+            out["held"] = ear.at_rest("robot", estop=True, hold_s=0.8)
+            ear.estop(False)
+            out["moved"] = ear.wait(lambda s: any(t > t_reset and m.source == "robot" and not m.estop
+                                                  and math.hypot(*m.Xdot[:2]) > 0.1 for t, m in s), 10)
+            ear.estop(True)
+            assert wait_until(lambda: ear.at_rest("robot", estop=True), 15), "the robot did not stop"
+            # 6. robot -> twin.
+            t = time.monotonic()
+            out["to_twin"], out["to_twin_s"] = switch(ep, "twin", key)
+            out["twin_status"] = ear.status_plant(t, "twin")
+            out["active_twin"] = ear.active()
+            assert ear.wait(lambda s: s[-1][1].source == "twin" and s[-1][0] > t + 0.3, 5)
+            # 7. A stranger's state naming the standby plant: the monitor rejects and counts it.
+            stranger = Node("stranger", "r1", build_config(connect=[ep]))
+            stranger.open()
+            try:
+                pub = stranger.publisher("state/plant")
+                stranger.alive_services(timeout=1.0)
+                with ear.cond:
+                    out["end_of_switching"] = len(ear.states)
+                    last = ear.states[-1][1]
+                for i in range(3):
+                    pub.put(PlantState(stamp_ns=last.stamp_ns + i, X=last.X, Xdot=last.Xdot, source="robot"))
+            finally:
+                stranger.close()
+            time.sleep(0.5)
+            out["monitor_diag"] = ear.node.get("diag/monitor", ServiceStatus, timeout=2.0)[0]
+            out["statuses"] = list(ear.statuses)
+        finally:
+            ear.node.close()
+            for plant in ("bridge", "twin"):
+                stack.stop(plant)
+
+    args = parser().parse_args(["--scenario", "eq28", "--gains", "paper-safe", "--plant", "twin", "--standby", "robot",
+                                "--no-record", "--out", str(tmp / "run")])
+    args.duration = 120.0
+    t0 = time.monotonic()
+    code, summary = run(args, on_started=hook)
+    out["run_s"], out["code"], out["summary"] = time.monotonic() - t0, code, summary
+    return out
+
+
+def test_sim_clock_is_refused():
+    from services.run.cli import check_args
+
+    for argv in (["--standby", "robot", "--clock", "sim"], ["--plant", "robot", "--standby", "twin", "--clock", "sim"]):
+        with pytest.raises(ConfigError, match="--standby runs on the wall clock only"):
+            check_args(parser().parse_args(argv))
+    with pytest.raises(ConfigError, match="the standby is the other plant"):
+        check_args(parser().parse_args(["--standby", "twin"]))
+
+
+def test_refusals_name_their_reason_and_change_nothing(switched):
+    start = switched["active_at_start"]
+    assert start == ("twin", 0)
+    m = switched["moving"]
+    assert m.returncode == 1 and "refused: moving" in m.stderr and ESTOP_REFUSAL in m.stderr, m.stderr
+    n = switched["no_estop"]
+    assert n.returncode == 1 and ESTOP_REFUSAL in n.stderr and "moving" not in n.stderr, n.stderr
+    w = switched["wrong_key"]
+    assert w.returncode == 1 and "refused by the twin: bad authenticator" in w.stderr, w.stderr
+    for case in ("moving_after", "no_estop_after", "wrong_key_after"):
+        active, sources = switched[case]
+        assert active == start and sources == {"twin"}, (case, active, sources)
+    assert switched["twin_diag"].extra["handover_refused"] >= 1
+    print(f"refusals: moving: {m.stderr.strip()}\n  no e-stop: {n.stderr.strip()}\n  wrong key: {w.stderr.strip()}")
+
+
+def test_twin_to_robot_and_back_never_interleaves_sources(switched):
+    to_robot, to_twin = switched["to_robot"], switched["to_twin"]
+    assert to_robot.returncode == 0, to_robot.stderr
+    assert to_twin.returncode == 0, to_twin.stderr
+    assert switched["active_robot"] == ("robot", 1) and switched["active_twin"] == ("twin", 2)
+    states = switched["ear"].states[:switched["end_of_switching"]]
+    runs: list[tuple[str, int]] = []  # (source, index of its first sample) per stretch of one source
+    for i, (_, m) in enumerate(states):
+        if not runs or runs[-1][0] != m.source:
+            runs.append((m.source, i))
+    assert [s for s, _ in runs] == ["twin", "robot", "twin"], runs  # each source's samples in one stretch
+    gaps = []
+    for (_, i) in runs[1:]:
+        (t_old, old), (t_new, new) = states[i - 1], states[i]
+        gaps.append(t_new - t_old)
+        assert math.hypot(new.X[0] - old.X[0], new.X[1] - old.X[1]) < 0.01 and abs(new.X[2] - old.X[2]) < 0.01, \
+            (old.X, new.X)  # the new plant starts where the old one stood
+        assert new.estop and old.estop
+    print(f"switch twin->robot {switched['to_robot_s']:.2f} s, robot->twin {switched['to_twin_s']:.2f} s (the "
+          f"whole `cushion switch` process); arrival gap last old -> first new sample: "
+          f"{', '.join(f'{1e3 * g:.0f} ms' for g in gaps)}\n  {to_robot.stdout.strip()}\n  {to_twin.stdout.strip()}"
+          f"\n  run {switched['run_s']:.1f} s wall")
+    assert all(0 < g < 1.0 for g in gaps), gaps  # bounded: under the monitor's 1 s plant-silence deadline
+
+
+def test_the_monitor_reports_the_active_plant_and_counts_foreign_states(switched):
+    assert switched["robot_status"] and switched["twin_status"]
+    assert switched["monitor_diag"].extra["foreign_states"] >= 3
+
+
+def test_the_new_plant_moves_only_after_an_authenticated_reset(switched):
+    assert switched["held"], "the robot moved (or showed no e-stop) before the reset"
+    assert switched["moved"], "the robot did not move after the reset"
