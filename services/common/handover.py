@@ -15,7 +15,8 @@ signed with the deployment key. A handover to the other plant, epoch n = the cur
 3. A timeout: stand-down unanswered → `resume(n + 1)` to A (A stays, or again becomes, active; B was never
    told). Take-over unanswered → `abort(n)` to B (B stands down if it had taken over, and refuses epoch n from
    then on); only once B confirms is A told to `resume(n + 1)`. Unconfirmed: both stay stopped under e-stop.
-   Never are both publishing.
+   Never are both publishing. With no plant publishing (an unconfirmed step), `resume` to a plant that stood
+   down makes it active again (`cushion switch` sends it when it hears no plant state at all).
 
 Every step is authenticated (HMAC with the deployment key, `services.common.auth`) and fresh (its stamp newer
 than the last accepted from its source, within `auth.HORIZON_S` of the plant's clock), so a session without
@@ -122,7 +123,7 @@ class PlantRole:
     def apply(self, step: str, epoch: int) -> str:
         """Carry out an accepted request; returns what the plant must do: "stop" (stop publishing, no torque),
         "start" (latch the e-stop, take the seed, publish plant/active and then its states), "announce"
-        (publish plant/active and publish its states again, from where it stood) or "none"."""
+        (latch the e-stop, publish plant/active and its states again, from its own last state) or "none"."""
         if step == "stand_down":
             self.active, self.stood_down = False, epoch
             return "stop"

@@ -112,6 +112,8 @@ class HandoverAgent:
                             "e-stop latched")
             self._reply(msg, True, "took over; the e-stop stays latched until an authenticated reset")
         elif action == "announce":
+            if last is not None:  # from where it stood, under a latched e-stop, as a take-over
+                self.on_start(tuple(last.X), tuple(last.Xdot))
             self._announce(f"resumed at epoch {msg.epoch}", msg.epoch)
             self.node.event(f"resume (epoch {msg.epoch}): active again")
             self._reply(msg, True, "resumed")
@@ -152,5 +154,7 @@ class HandoverAgent:
                         sign=self._sign(active_fields))
 
     def _extra(self) -> None:
-        self.node.extra.update(plant_active=float(self.role.active), plant_epoch=float(self.role.epoch),
-                               handover_refused=float(self.refused))
+        r = self.role
+        self.node.extra.update(plant_active=float(r.active), plant_epoch=float(r.epoch),
+                               plant_stood_down=float(-1 if r.stood_down is None else r.stood_down),
+                               plant_voided=float(r.voided), handover_refused=float(self.refused))

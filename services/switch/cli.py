@@ -6,6 +6,9 @@ listens to its states for `--window` s; then, only at standstill and with the e-
 plant down and lets the other take over from its last state (`services.switch.core`,
 `services.common.handover`). Each step waits for the plant's signed answer, bounded by `--timeout`.
 
+When it hears no plant state at all (a failed handover left both plants stopped), it tells the target to
+`resume`, which only a plant that stood down obeys (from its own last state, under the latched e-stop).
+
 Prints one line on success (stdout: the new plant, the step durations, the gap between the old plant's last
 state and the new plant's first one as heard here); a refusal or a failed step: one line on stderr naming the
 reason or the step. Exit codes: 0 switched; 1 refused or failed (on a failure the line says which plant is
@@ -23,7 +26,7 @@ from schemas import PlantActive, PlantHandover, PlantState, PlantSwitch
 from services.common import auth
 from services.common.handover import OTHER, active_fields, handover_fields, switch_fields
 
-from .core import Answer, Done, Handover, Send, precheck
+from .core import Answer, Done, Handover, Send, precheck, recovery
 
 STATE_WAIT_S = 2.0  # wall: bound on hearing the active plant's states at all
 
@@ -99,20 +102,61 @@ def main(argv: list[str]) -> int:
                 time.sleep(rest)  # wall: let the window fill
             with ear.cond:
                 states = [s for _, s in ear.states]
+            if recovery(None if active is None else active.plant, states):
+                return _resume(pub, ear, key, args, _newest_epoch(node, active) + 1, head)
             why = precheck(args.target, None if active is None else active.plant, states, round(args.window * 1e9))
             if why:
                 return fail("refused: " + "; ".join(why) + "; nothing changed")
-            return _handover(node, pub, ear, key, args, Handover(active.plant, args.target, active.epoch + 1), head)
+            h = Handover(active.plant, args.target, _newest_epoch(node, active) + 1)
+            return _handover(node, pub, ear, key, args, h, head)
     except ConnectionError as exc:
         where = ", ".join(args.connect) or "the configured router"
         return fail(f"cannot reach the zenoh router at {where}: {str(exc).split('  at ')[0]}")
 
 
+def _newest_epoch(node, active: PlantActive) -> int:
+    """The newest epoch anyone used: plant/active's, the monitor's, and what the plants stood down or aborted for
+    (an epoch a failed handover used is never used again: a plant/active with it may have been published)."""
+    from schemas import ServiceStatus
+
+    newest = active.epoch
+    for svc, keys in (("monitor", ("active_epoch",)), ("twin", ("plant_epoch", "plant_stood_down", "plant_voided")),
+                      ("bridge", ("plant_epoch", "plant_stood_down", "plant_voided"))):
+        for st in node.get(f"diag/{svc}", ServiceStatus, timeout=0.5):
+            newest = max([newest, *(int(st.extra[k]) for k in keys if k in st.extra)])
+    return newest
+
+
+def _signer(key: bytes, robot: str):
+    def sign(m):
+        return msgspec.structs.replace(m, auth=auth.sign(key, switch_fields(robot, m)))
+    return sign
+
+
+def _resume(pub, ear: _Ear, key: bytes, args, epoch: int, head: str) -> int:
+    """No plant publishes: tell the target to resume (it obeys only if it stood down), bounded by --timeout."""
+    import sys
+
+    with ear.cond:
+        seen = len(ear.answers)
+    stamp = time.time_ns()
+    pub.put(PlantSwitch(stamp_ns=stamp, step="resume", plant=args.target, epoch=epoch), sign=_signer(key, args.robot))
+    with ear.cond:
+        ear.cond.wait_for(lambda: any(a.plant == args.target and a.step == "resume" and a.epoch == epoch
+                                      for a in ear.answers[seen:]), timeout=args.timeout)
+        got = [a for a in ear.answers[seen:] if a.plant == args.target and a.step == "resume" and a.epoch == epoch]
+    if got and got[0].ok and got[0].verified:
+        print(f"{head}: no plant was publishing; the {args.target} resumed (epoch {epoch}) under the latched e-stop")
+        return 0
+    why = f"refused: {got[0].reason}" if got else f"no answer within {args.timeout:g} s"
+    print(f"{head}: no plant is publishing, and the {args.target} did not resume ({why})", file=sys.stderr)
+    return 1
+
+
 def _handover(node, pub, ear: _Ear, key: bytes, args, h: Handover, head: str) -> int:
     import sys
 
-    def sign(m):
-        return msgspec.structs.replace(m, auth=auth.sign(key, switch_fields(args.robot, m)))
+    sign = _signer(key, args.robot)
 
     t0 = time.monotonic()
     took: dict[str, float] = {}

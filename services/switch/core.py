@@ -76,6 +76,12 @@ def precheck(target: str, active: str | None, states: list, window_ns: int) -> l
     return refusals(worst.Xdot, all(s.estop for s in recent))
 
 
+def recovery(active: str | None, states: list) -> bool:
+    """Whether no plant publishes at all (a handover whose step was not confirmed left both stopped): then the
+    target is told to `resume`, which only a plant that stood down obeys."""
+    return active is not None and not any(s.source in OTHER for s in states)
+
+
 class Handover:
     """The steps of one handover from `old` to `new` at epoch n (the active epoch + 1)."""
 
@@ -98,7 +104,7 @@ class Handover:
         """An answer arrived; None if it is not the one awaited (or an unverifiable success: ignored)."""
         if (a.plant, a.step, a.epoch) != self.expects() or (a.ok and not a.verified):
             return None
-        note = "" if a.verified else " (its answer does not verify with this key: not the run's deployment key?)"
+        note = "" if a.verified else " (an answer this key cannot verify)"
         if self.stage == "stand_down":
             if not a.ok:
                 return Done(False, f"refused by the {self.old}: {a.reason}{note}; nothing changed", "stand_down")

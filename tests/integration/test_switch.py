@@ -85,10 +85,10 @@ class Ear:
             return {m.source for t, m in self.states if t >= t0}
 
 
-def switch(endpoint: str, target: str, key: str) -> tuple[subprocess.CompletedProcess, float]:
+def switch(endpoint: str, target: str, key: str, timeout: float = 3.0) -> tuple[subprocess.CompletedProcess, float]:
     t = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "services.switch.cli", target, "--connect", endpoint, "--auth-key",
-                        key, "--timeout", "3"], capture_output=True, text=True, timeout=60)
+                        key, "--timeout", str(timeout)], capture_output=True, text=True, timeout=60)
     return p, time.monotonic() - t
 
 
@@ -157,14 +157,25 @@ def switched(tmp_path_factory):
             out["twin_status"] = ear.status_plant(t, "twin")
             out["active_twin"] = ear.active()
             assert ear.wait(lambda s: s[-1][1].source == "twin" and s[-1][0] > t + 0.3, 5)
-            # 7. A stranger's state naming the standby plant: the monitor rejects and counts it.
+            with ear.cond:
+                out["end_of_switching"] = len(ear.states)
+            # 7. A take-over nobody answers (the bridge is gone): the twin stands down, the take-over and the abort
+            # time out, nothing publishes; `cushion switch twin` then resumes the twin.
+            stack.kill("bridge", signal.SIGKILL)
+            stack.wait("bridge", 5.0)
+            out["timeout"], out["timeout_s"] = switch(ep, "robot", key, timeout=0.5)
+            t = time.monotonic()
+            out["silent"] = not ear.wait(lambda s: s[-1][0] > t + 0.5, 1.0)  # no state for a second
+            out["recover"] = switch(ep, "twin", key)[0]
+            out["recovered"] = ear.wait(lambda s: s[-1][0] > t + 1.0 and s[-1][1].source == "twin", 5)
+            out["active_recovered"] = ear.active()
+            # 8. A stranger's state naming the standby plant: the monitor rejects and counts it.
             stranger = Node("stranger", "r1", build_config(connect=[ep]))
             stranger.open()
             try:
                 pub = stranger.publisher("state/plant")
                 stranger.alive_services(timeout=1.0)
                 with ear.cond:
-                    out["end_of_switching"] = len(ear.states)
                     last = ear.states[-1][1]
                 for i in range(3):
                     pub.put(PlantState(stamp_ns=last.stamp_ns + i, X=last.X, Xdot=last.Xdot, source="robot"))
@@ -246,3 +257,14 @@ def test_the_monitor_reports_the_active_plant_and_counts_foreign_states(switched
 def test_the_new_plant_moves_only_after_an_authenticated_reset(switched):
     assert switched["held"], "the robot moved (or showed no e-stop) before the reset"
     assert switched["moved"], "the robot did not move after the reset"
+
+
+def test_a_take_over_nobody_answers_times_out_naming_the_step_and_leaves_no_plant_publishing(switched):
+    t = switched["timeout"]
+    assert t.returncode == 1 and "step 2 (take over by the robot) timed out" in t.stderr, t.stderr
+    assert "the twin stays stood down" in t.stderr, t.stderr
+    assert switched["silent"], "a plant published after the failed handover"
+    r = switched["recover"]
+    assert r.returncode == 0 and "the twin resumed (epoch 4)" in r.stdout, (r.stdout, r.stderr)
+    assert switched["recovered"] and switched["active_recovered"] == ("twin", 4)
+    print(f"timed-out handover: {t.stderr.strip()} ({switched['timeout_s']:.2f} s)\n  recovery: {r.stdout.strip()}")
