@@ -118,6 +118,7 @@ def switched(tmp_path_factory):
             assert not wait_alive(ear.node, ["bridge", "twin", "monitor"], timeout=30), stack.procs["bridge"].tail()
             assert ear.wait(lambda s: any(m.source == "twin" and math.hypot(*m.Xdot[:2]) > 0.3 for _, m in s), 30)
             out["active_at_start"] = ear.active()
+            out["standby_diag"] = ear.node.get("diag/bridge", ServiceStatus, timeout=2.0)
             # 1. Moving, no e-stop.
             t = time.monotonic()
             out["moving"] = switch(ep, "robot", key)[0]
@@ -141,6 +142,7 @@ def switched(tmp_path_factory):
             out["to_robot_at"] = t
             out["robot_status"] = ear.status_plant(t, "robot")
             out["active_robot"] = ear.active()
+            out["standby_twin_diag"] = ear.node.get("diag/twin", ServiceStatus, timeout=2.0)
             # 5. The reference runs again, the robot stays put under the e-stop until the authenticated reset.
             stack.kill("reference", signal.SIGCONT)
             time.sleep(1.0)
@@ -206,6 +208,14 @@ def test_sim_clock_is_refused():
             check_args(parser().parse_args(argv))
     with pytest.raises(ConfigError, match="the standby is the other plant"):
         check_args(parser().parse_args(["--standby", "twin"]))
+
+
+def test_the_standby_plant_is_alive_answers_diag_and_drives_nothing(switched):
+    (bridge,) = switched["standby_diag"]
+    assert bridge.state == "running" and bridge.extra["plant_active"] == 0 and bridge.extra["armed"] == 0
+    assert bridge.published.get("state/plant", 0) == 0
+    (twin,) = switched["standby_twin_diag"]
+    assert twin.state == "running" and twin.extra["plant_active"] == 0
 
 
 def test_refusals_name_their_reason_and_change_nothing(switched):
