@@ -46,6 +46,9 @@ class BridgeNode:
         self._state = core.state
         self.handover = None  # with --role: the handover endpoint (services.runtime.handover)
         self.last_state: PlantState | None = None
+        # The diagnostics' stamp is the newest state published, so a "done" names the last state the monitor can
+        # have seen (the run's end), as the twin's does; stamped 0 the monitor refused it and latched on the exit.
+        node.clock = lambda: self.last_state.stamp_ns if self.last_state is not None else 0
 
     # -- callbacks (zenoh threads): hand over to the core under the lock ------------------
     def on_cmd(self, msg: WheelForces) -> None:
