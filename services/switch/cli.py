@@ -89,15 +89,16 @@ def main(argv: list[str]) -> int:
             pub = node.publisher("plant/switch")
             node.alive_services(timeout=1.0)  # a round trip: the router knows our subscriptions now
             known = node.get("plant/active", PlantActive, timeout=1.0)
-            active = max(known, key=lambda m: m.epoch, default=None)
-            if active is not None and not auth.verify(key, active_fields(args.robot, active), active.auth):
+            proven = [m for m in known if auth.verify(key, active_fields(args.robot, m), m.auth)]
+            active = max(proven or known, key=lambda m: m.epoch, default=None)  # a forged one never outranks
+            if active is not None and not proven:  # go on: the plants judge the key themselves, and say so
                 print(f"{head}: warning: plant/active does not verify with this key (not the run's deployment "
                       "key?)", file=sys.stderr)
-            t_end = time.monotonic() + STATE_WAIT_S
-            with ear.cond:  # the window's worth of the active plant's states, or as many as come in time
+            t_start = time.monotonic()
+            with ear.cond:  # the active plant's states (bounded: none at all means no plant publishes)
                 ear.cond.wait_for(lambda: active is None or sum(
                     1 for _, s in ear.states if s.source == active.plant) >= 5, timeout=STATE_WAIT_S)
-            rest = args.window - (time.monotonic() - (t_end - STATE_WAIT_S))
+            rest = args.window - (time.monotonic() - t_start)
             if rest > 0:
                 time.sleep(rest)  # wall: let the window fill
             with ear.cond:
@@ -123,7 +124,8 @@ def _newest_epoch(node, active: PlantActive) -> int:
     for svc, keys in (("monitor", ("active_epoch",)), ("twin", ("plant_epoch", "plant_stood_down", "plant_voided")),
                       ("bridge", ("plant_epoch", "plant_stood_down", "plant_voided"))):
         for st in node.get(f"diag/{svc}", ServiceStatus, timeout=0.5):
-            newest = max([newest, *(int(st.extra[k]) for k in keys if k in st.extra)])
+            if st.service == svc and node.verified(st):  # the services sign their diagnostics
+                newest = max([newest, *(int(st.extra[k]) for k in keys if k in st.extra)])
     return newest
 
 

@@ -118,7 +118,11 @@ def switched(tmp_path_factory):
             assert not wait_alive(ear.node, ["bridge", "twin", "monitor"], timeout=30), stack.procs["bridge"].tail()
             assert ear.wait(lambda s: any(m.source == "twin" and math.hypot(*m.Xdot[:2]) > 0.3 for _, m in s), 30)
             out["active_at_start"] = ear.active()
-            out["standby_diag"] = ear.node.get("diag/bridge", ServiceStatus, timeout=2.0)
+            def bridge_reads_the_axes():  # its loop runs (it hears the simulated ODrive), on standby
+                got = ear.node.get("diag/bridge", ServiceStatus, timeout=2.0)
+                out["standby_diag"] = got
+                return bool(got) and got[0].extra.get("heartbeats", 0) > 0 and "armed" in got[0].extra
+            wait_until(bridge_reads_the_axes, 10, step=0.2)
             # 1. Moving, no e-stop.
             t = time.monotonic()
             out["moving"] = switch(ep, "robot", key)[0]
