@@ -17,6 +17,7 @@ from .messages import (
     Reference,
     SafetyStatus,
     ServiceStatus,
+    ShadowResidual,
     SimTruth,
     StateEstimate,
     Verdict,
@@ -26,7 +27,8 @@ from .messages import (
 __all__ = [
     "CameraFrame", "DEFAULT_ROBOT", "EStop", "Gains", "Goal", "Keys", "LATCHED", "Load",
     "MESSAGE_TYPES", "Message", "PlantState", "Pose2D", "PoseLost", "Ranges", "Reference", "SafetyStatus",
-    "SchemaError", "ServiceStatus", "SimTruth", "StateEstimate", "TOPICS", "Verdict", "WheelForces", "decode", "encode",
+    "SchemaError", "ServiceStatus", "ShadowResidual", "SimTruth", "StateEstimate", "TOPICS", "Verdict", "WheelForces",
+    "decode", "encode",
     "key_for",
     "relative", "type_for", "validate",
 ]

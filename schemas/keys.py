@@ -33,6 +33,8 @@ TOPICS: dict[str, type[m.Message]] = {
     "safety/estop": m.EStop,
     "safety/verdict": m.Verdict,
     "sim/truth": m.SimTruth,  # simulated ODrive runs only: the true state the robot cannot know
+    "state/shadow": m.PlantState,  # the shadow twin's prediction (source "shadow")
+    "shadow/residual": m.ShadowResidual,
 }
 
 #: Relative keys whose value a late joiner must get (served by a queryable).

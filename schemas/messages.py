@@ -290,7 +290,8 @@ class SimTruth(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
 
     X [m, m, rad], Xdot [m/s, m/s, rad/s]: the true state the robot's odometry estimates; clearance [m] and
     collision as in PlantState (world scenarios; None / False otherwise); axis_states: the three axes'
-    ODrive axis states (1 IDLE, 8 CLOSED_LOOP_CONTROL); watchdog_trips: axis watchdog expiries so far.
+    ODrive axis states (1 IDLE, 8 CLOSED_LOOP_CONTROL); watchdog_trips: axis watchdog expiries so far;
+    stalled: which wheels are jammed (the `stall` fault, from its injection on).
     """
 
     X: Vec3
@@ -299,6 +300,36 @@ class SimTruth(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     collision: bool = False
     axis_states: tuple[Count, Count, Count] = (1, 1, 1)
     watchdog_trips: Count = 0
+    stalled: tuple[bool, bool, bool] = (False, False, False)
+
+
+class ShadowResidual(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The shadow twin's residual over one window (`shadow/residual`, one per window, 20 Hz by default).
+
+    stamp_ns: the window's last robot state; window_s [s]: its length. The shadow re-synchronises to the measured
+    state at the window's start and predicts its end with eq. (1), the applied forces and the load m_model [kg].
+    accel [m/s², m/s², rad/s²]: measured minus predicted acceleration (world frame, mean over the window);
+    wheel_force [N]: the same as wheel forces, B(θ)⁻¹ M0(m_model) accel: what each wheel would have had to push
+    beyond its applied force; unexplained [N]: the wheel-force residual left with the load m_fit [kg] in the load
+    range that explains the window best (a wrong load is explained away, a jammed or slipping wheel is not);
+    unexplained_max [N]: the largest |unexplained|, on wheel `wheel` (1–3). m_est [kg], m_std [kg]: the recursive
+    estimate of the load and its 1-sigma; excited: this window updated it; updates: windows that did. valid: the
+    window can be judged (no e-stop in it, every state present).
+    """
+
+    window_s: Annotated[float, Meta(ge=0.0, le=10.0, description="s")]
+    accel: Vec3
+    wheel_force: Vec3
+    unexplained: Vec3
+    unexplained_max: Annotated[float, Meta(ge=0.0, le=1e9, description="N")]
+    wheel: Annotated[int, Meta(ge=1, le=3)] = 1
+    m_model: Kilograms
+    m_fit: Kilograms
+    m_est: Kilograms
+    m_std: Annotated[float, Meta(ge=0.0, le=1e6, description="kg")]
+    excited: bool = False
+    updates: Count = 0
+    valid: bool = True
 
 
 class StateEstimate(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -401,6 +432,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         WheelForces,
         PlantState,
         SimTruth,
+        ShadowResidual,
         StateEstimate,
         PoseLost,
         SafetyStatus,
@@ -427,6 +459,7 @@ __all__ = [
     "Reference",
     "SafetyStatus",
     "ServiceStatus",
+    "ShadowResidual",
     "SimTruth",
     "StateEstimate",
     "U64_MAX",

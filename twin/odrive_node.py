@@ -49,7 +49,8 @@ class ODriveNode:
         self.pub.put(SimTruth(stamp_ns=stamp_ns, X=tuple(map(float, s.X)), Xdot=tuple(map(float, s.Xdot)),
                               clearance=clearance, collision=collision,
                               axis_states=tuple(a.state for a in s.axes),
-                              watchdog_trips=sum(a.watchdog_trips for a in s.axes)))
+                              watchdog_trips=sum(a.watchdog_trips for a in s.axes),
+                              stalled=tuple(i in s.stalled for i in range(3))))
 
     def run(self, stop: threading.Event) -> None:
         s = self.sim
@@ -97,7 +98,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--load-kg", type=float, help="true user load m (kg)")
     p.add_argument("--watchdog-timeout", type=float, help="the axes' watchdog_timeout (s)")
     p.add_argument("--fault", action="append", default=[],
-                   help="inject a fault: axis-error:AXIS:T, encoder-loss:AXIS:T, frozen:AXIS:T, bus-off:T, drop:RATE")
+                   help="inject a fault: axis-error:AXIS:T, encoder-loss:AXIS:T, frozen:AXIS:T, stall:AXIS:T[:N] "
+                        "(the wheel jammed: blocked, or resisted by up to N newtons), bus-off:T, drop:RATE")
+    p.add_argument("--at-rest", action="store_true",
+                   help="let the robot go standing (Ẋ = 0) instead of at the scenario's start velocity")
     args = p.parse_args(argv)
     try:
         scenario = resolve(args.scenario)
@@ -109,7 +113,8 @@ def main(argv: list[str]) -> int:
         raise ConfigError(str(exc)) from None
     load = args.load_kg if args.load_kg is not None else (scenario.source.load_kg if scenario.kind == "world" else None)
     params = load_params(ODriveSimParams, args.params,
-                         {"load_kg": load, "watchdog_timeout_s": args.watchdog_timeout})
+                         {"load_kg": load, "watchdog_timeout_s": args.watchdog_timeout,
+                                                   "start_at_rest": True if args.at_rest else None})
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
     bus = open_bus(args.can)

@@ -20,8 +20,17 @@ twin starts only when its services are up.
 Injectable faults (`Fault`), each from a time t_s on (s after the robot was let go, so a fault hits the driven
 robot however long the services took to start): `axis-error` (the axis reports
 DRV_FAULT and disarms), `encoder-loss` (its encoder estimates stop), `frozen` (the axis stops talking and
-ignores frames; its watchdog still disarms it), `bus-off` (an error frame with CAN_ERR_BUSOFF, then the bus is
-silent both ways), `drop` (each frame the ODrive sends is lost with probability `rate`, seeded).
+ignores frames; its watchdog still disarms it: a communication fault, the wheel still turns), `bus-off` (an error
+frame with CAN_ERR_BUSOFF, then the bus is silent both ways), `drop` (each frame the ODrive sends is lost with
+probability `rate`, seeded), `stall` (the wheel is mechanically jammed: a resisting rim force of up to `force_n` N
+opposes its rim motion, Coulomb-like, and holds it at rest while the other forces on it stay below that; math.inf,
+the default, blocks it outright, rim speed 0. The firmware notices nothing: the axis stays in closed loop and its
+encoder reports the jammed wheel's true speed). The jam acts on the rim along the wheel's rolling direction, as a
+constraint force b_i λ of eq. (1) (b_i the wheel's column of B(θ)): each physics step the impulse λ that would stop
+the rim (in the inertia metric, λ = b_iᵀẊ / b_iᵀM0⁻¹b_i) is applied, clipped to ±force_n·dt.
+
+`start_at_rest`: the robot is put down standing (Ẋ = 0 when it is let go) instead of at the scenario's Ẋ0, so the
+controller first has to accelerate it onto the moving reference (what a real robot does at the start of a path).
 """
 
 from __future__ import annotations
@@ -32,30 +41,35 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common import cansimple as cs
-from services.common.model import PHYSICS_HZ, PlantParams, integrate, wheel_speeds
+from services.common.model import PHYSICS_HZ, B, PlantParams, integrate, wheel_speeds
 
-FAULT_KINDS = ("axis-error", "encoder-loss", "frozen", "bus-off", "drop")
+FAULT_KINDS = ("axis-error", "encoder-loss", "frozen", "bus-off", "drop", "stall")
 DRV_FAULT = 0x00000020
 CAN_ERR_BUSOFF = 0x40
 
 
 @dataclass(frozen=True)
 class Fault:
-    """One injected fault: kind (FAULT_KINDS), axis (1–3; unused by bus-off and drop), from t_s (s), rate (drop)."""
+    """One injected fault: kind (FAULT_KINDS), axis (1–3; unused by bus-off and drop), from t_s (s), rate (drop),
+    force_n (stall: the jam's largest resisting rim force, N; math.inf blocks the wheel)."""
 
     kind: str
     axis: int = 1
     t_s: float = 0.0
     rate: float = 0.0
+    force_n: float = math.inf
 
     @staticmethod
     def parse(text: str) -> Fault:
-        """`KIND:AXIS:T` (axis-error, encoder-loss, frozen), `bus-off:T`, `drop:RATE`; ValueError otherwise."""
+        """`KIND:AXIS:T` (axis-error, encoder-loss, frozen, stall), `stall:AXIS:T:N`, `bus-off:T`, `drop:RATE`;
+        ValueError otherwise."""
         kind, _, rest = text.partition(":")
         parts = rest.split(":") if rest else []
         try:
-            if kind in ("axis-error", "encoder-loss", "frozen") and len(parts) == 2:
+            if kind in ("axis-error", "encoder-loss", "frozen", "stall") and len(parts) == 2:
                 f = Fault(kind, int(parts[0]), float(parts[1]))
+            elif kind == "stall" and len(parts) == 3:
+                f = Fault(kind, int(parts[0]), float(parts[1]), 0.0, float(parts[2]))
             elif kind == "bus-off" and len(parts) == 1:
                 f = Fault(kind, 1, float(parts[0]))
             elif kind == "drop" and len(parts) == 1:
@@ -63,10 +77,10 @@ class Fault:
             else:
                 raise ValueError
         except ValueError:
-            raise ValueError(f"--fault expects KIND:AXIS:T (axis-error, encoder-loss, frozen), bus-off:T or "
-                             f"drop:RATE, got {text!r}") from None
-        if not (1 <= f.axis <= 3 and math.isfinite(f.t_s) and f.t_s >= 0 and 0 <= f.rate <= 1):
-            raise ValueError(f"--fault {text!r}: axis 1-3, T >= 0 s, RATE in [0, 1]")
+            raise ValueError(f"--fault expects KIND:AXIS:T (axis-error, encoder-loss, frozen, stall), stall:AXIS:T:N, "
+                             f"bus-off:T or drop:RATE, got {text!r}") from None
+        if not (1 <= f.axis <= 3 and math.isfinite(f.t_s) and f.t_s >= 0 and 0 <= f.rate <= 1 and f.force_n > 0):
+            raise ValueError(f"--fault {text!r}: axis 1-3, T >= 0 s, RATE in [0, 1], N > 0")
         return f
 
 
@@ -76,7 +90,8 @@ class ODriveSimParams:
 
     load_kg: the TRUE user load (kg); physics_hz: RK4 rate; the other names as in BridgeParams; the current
     and velocity limits start at the firmware's defaults until Set_Limits; idle_drag_n_s_m: the drag of an
-    unpowered wheel (N·s/m of rim speed); seed: the drop fault's generator.
+    unpowered wheel (N·s/m of rim speed); seed: the drop fault's generator; start_at_rest: let the robot go at
+    Ẋ = 0 instead of the scenario's Ẋ0.
     """
 
     node_ids: tuple[int, int, int] = (0, 1, 2)
@@ -95,6 +110,7 @@ class ODriveSimParams:
     r0: float = 0.1
     idle_drag_n_s_m: float = 20.0
     seed: int = 0
+    start_at_rest: bool = False
 
     def validate(self) -> ODriveSimParams:
         if len(set(self.node_ids)) != 3 or not all(0 <= n <= cs.MAX_NODE_ID for n in self.node_ids):
@@ -153,7 +169,8 @@ class ODriveSim:
     def __post_init__(self) -> None:
         p = self.params.validate()
         self.X = np.asarray(self.X, dtype=float).copy()
-        self.Xdot = np.asarray(self.Xdot, dtype=float).copy()
+        self.Xdot = np.zeros(3) if p.start_at_rest else np.asarray(self.Xdot, dtype=float).copy()
+        self.stalled: dict[int, float] = {}  # axis index -> the jam's largest resisting rim force (N)
         self.axes = [SimAxis(n, s, p.current_limit_a, p.vel_limit_rev_s) for n, s in zip(p.node_ids, p.axis_signs,
                                                                                        strict=True)]
         self._by_node = {a.node_id: a for a in self.axes}
@@ -205,6 +222,14 @@ class ODriveSim:
                 w = self.rim_speeds() if w is None else w
                 f[i] -= p.idle_drag_n_s_m * w[i]
         return f
+
+    def _jam(self, dt: float) -> None:
+        """The stalled wheels' constraint impulses over one physics step of dt (s): see the module docstring."""
+        inv_m = 1.0 / np.diag(self._plant.M0())
+        for i, f_max in self.stalled.items():
+            b = B(float(self.X[2]), self._plant.l)[:, i]
+            lam = float(b @ self.Xdot) / float(b @ (inv_m * b))  # N·s: the impulse that stops the rim
+            self.Xdot = self.Xdot - inv_m * b * min(max(lam, -f_max * dt), f_max * dt)
 
     # -- frames in ----------------------------------------------------------------------
     def on_frame(self, arbitration_id: int, data: bytes, rtr: bool = False) -> list[cs.Frame]:
@@ -274,6 +299,8 @@ class ODriveSim:
                 a.encoder_lost = True
             elif f.kind == "frozen":
                 a.frozen = True
+            elif f.kind == "stall":
+                self.stalled[f.axis - 1] = f.force_n
             elif f.kind == "bus-off":
                 out.append(cs.Frame(CAN_ERR_BUSOFF, bytes(8)))  # an error frame: the node sends it as one
                 self.bus_off = True
@@ -297,6 +324,8 @@ class ODriveSim:
             if self.started:
                 self.X, self.Xdot = integrate(self.X, self.Xdot, self.wheel_forces(), self._dt_ns / 1e9, 1,
                                               self._plant)
+                if self.stalled:
+                    self._jam(self._dt_ns / 1e9)
                 self.counters["physics_steps"] += 1
             self._update_encoders(self._dt_ns / 1e9 if self.started else 0.0)
             if self.bus_off:

@@ -197,6 +197,7 @@ def main(argv: list[str]) -> int:
         core = BridgeCore(params, np.asarray(scenario.X0, dtype=float))
         with Node(SERVICE, args.robot, zenoh_config(args), log, auth_key=key) as node:
             bridge = BridgeNode(node, core, bus, round(duration * 1e9))
+            node.clock = lambda: bridge.t_ns  # its "done" is stamped with the last state (the monitor checks it)
             for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
                 bridge.on_estop(e)
             node.ready()

@@ -129,10 +129,49 @@ def eq13_step(v: float = 0.5) -> PiecewisePath:
     )
 
 
-PATHS = {"eq28": eq28, "eq13-step": eq13_step, "eq28-room": eq28_room}
+@dataclass(frozen=True)
+class ShuttlePath:
+    """Back and forth along one line at heading θ (rad), smoothly: s(t) = A (1 − cos ωt) for `periods` periods.
+
+    A (m), ω (rad/s): speed up to A ω, acceleration up to A ω² (the defaults: 0.5 m/s, 1 m/s²); the heading is
+    constant (θ̇_d = 0). Not in the paper: a path whose acceleration never stays zero for long, so the robot's
+    mass is observable from its motion (the shadow twin learns the load from it; on eq. (28)'s straight
+    stretches at constant speed the force is zero and the mass is not observable). Starts and ends at rest.
+    """
+
+    start: tuple[float, float] = (0.0, 0.0)
+    heading: float = math.pi / 4
+    A: float = 0.25
+    omega: float = 2.0
+    periods: int = 3
+    name: str = "shuttle"
+
+    @property
+    def duration(self) -> float:
+        return self.periods * 2.0 * math.pi / self.omega
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+        """(X_d, Ẋ_d, Ẍ_d, mode) at path time t (s), as PiecewisePath.sample."""
+        c, sn = math.cos(self.heading), math.sin(self.heading)
+        zero = np.zeros(3)
+        if t < 0 or t >= self.duration:
+            Xd = np.array([self.start[0], self.start[1], self.heading])
+            return Xd, zero, zero.copy(), "hold" if t < 0 else "arrived"
+        w = self.omega
+        pos, vel, acc = self.A * (1.0 - math.cos(w * t)), self.A * w * math.sin(w * t), self.A * w * w * math.cos(w * t)
+        return (np.array([self.start[0] + c * pos, self.start[1] + sn * pos, self.heading]),
+                np.array([c * vel, sn * vel, 0.0]), np.array([c * acc, sn * acc, 0.0]), "track")
 
 
-def get_path(name: str) -> PiecewisePath:
+def shuttle() -> ShuttlePath:
+    """The shuttle path (ShuttlePath's defaults): 0.25 m out and back along π/4, three times in 9.4 s."""
+    return ShuttlePath()
+
+
+PATHS = {"eq28": eq28, "eq13-step": eq13_step, "eq28-room": eq28_room, "shuttle": shuttle}
+
+
+def get_path(name: str) -> PiecewisePath | ShuttlePath:
     """Path by name from PATHS; ValueError naming the known ones otherwise."""
     try:
         return PATHS[name]()
@@ -140,7 +179,7 @@ def get_path(name: str) -> PiecewisePath:
         raise ValueError(f"unknown path {name!r}; known: {', '.join(sorted(PATHS))}.") from None
 
 
-def initial_state(path: PiecewisePath) -> tuple[np.ndarray, np.ndarray]:
+def initial_state(path: PiecewisePath | ShuttlePath) -> tuple[np.ndarray, np.ndarray]:
     """(X(0), Ẋ(0)): the robot starts ON the path, X(0) = X_d(0), Ẋ(0) = Ẋ_d(0).
 
     This is the V(0) = 0, θ̇(0) = 0 of docs/mathematics.md. It only matters for x, y: the θ axis starts

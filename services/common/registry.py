@@ -75,6 +75,9 @@ ENTRIES: tuple[Entry, ...] = (
     Entry("odrive-sim", "twin.odrive_node",
           "a simulated ODrive (three axes on a CAN link, the twin's dynamics): the motor bridge's test peer",
           service="odrive", publishes=("sim/truth",)),
+    Entry("shadow", "services.shadow.node",
+          "the shadow twin: the robot predicted with eq. (1) beside it, its residual and the load it learns",
+          service="shadow", publishes=("state/shadow", "shadow/residual", "control/load")),
 )
 
 #: service name -> its entry, in declaration order (implemented or not).

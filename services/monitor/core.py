@@ -69,6 +69,10 @@ wins:
   `services/controller/core.py` Anchor) each bound is widened by twice the
   error at the resume until every error is back within its own bound.
 - EstimateRule: the estimator coasts (camera feedback), see MonitorParams.
+- ResidualRule: the shadow twin (`shadow/residual`, services/shadow) finds a wheel force that no load in
+  the load range explains (a jammed or slipping wheel) beyond `Residual.wheel_force_n` in every valid
+  window for at least `Residual.hold_s` on the run's clock: STOP, the reason naming the residual and
+  the wheel; beyond it at all: DEGRADED.
 
 Stamps are judged before they move anything (`services.common.stamps`):
 one `state/plant` stamped more than `state_horizon_s` ahead of the newest
@@ -110,7 +114,7 @@ from enum import IntEnum
 from functools import cached_property
 from typing import Literal
 
-from schemas import EStop, Gains, Load, Message, PlantState, Reference, SafetyStatus, StateEstimate
+from schemas import EStop, Gains, Load, Message, PlantState, Reference, SafetyStatus, ShadowResidual, StateEstimate
 from services.common import registry
 from services.common.auth import HORIZON_S
 from services.common.limits import A_SAFE
@@ -213,6 +217,26 @@ class Tracking:
         return (self.position_m, self.heading_rad, self.position_rate_mps, self.heading_rate_radps)
 
 
+@dataclass(frozen=True)
+class Residual:
+    """Bounds of the residual rule (ResidualRule) on `ShadowResidual.unexplained_max`, the wheel force (N) no load
+    explains. wheel_force_n: the bound (N, 0 = off); hold_s: beyond it in every valid window for this long on the
+    run's clock (s) is a STOP (from the first window beyond to the newest).
+
+    Measured with the simulated ODrive (tests/integration/test_shadow.py): clean runs peak at a few newtons, a
+    wrong load (15 kg against the assumed 60) is explained away; a wheel jammed with 40 N shows about 40 N.
+    """
+
+    wheel_force_n: float = 10.0
+    hold_s: float = 0.1
+
+    def validate(self) -> None:
+        if not (math.isfinite(self.wheel_force_n) and 0 <= self.wheel_force_n <= 1e6):
+            raise ValueError(f"residual.wheel_force_n must be in [0, 1e6] N (0 = off), got {self.wheel_force_n}")
+        if not (math.isfinite(self.hold_s) and 0 <= self.hold_s <= 60):
+            raise ValueError(f"residual.hold_s must be in [0, 60] s, got {self.hold_s}")
+
+
 #: The tracking errors, in the order of Tracking.bounds: (tag, what, unit).
 TRACK_ERRORS = (("position", "|(x, y) − (x_d, y_d)|", "m"), ("heading", "|θ − θ_d|", "rad"),
                 ("position_rate", "|(ẋ, ẏ) − (ẋ_d, ẏ_d)|", "m/s"), ("heading_rate", "|θ̇ − θ̇_d|", "rad/s"))
@@ -255,7 +279,7 @@ class MonitorParams:
     on the run's clock before it counts as lost and stops (s); until then it
     is reported as a degraded source; state_horizon_s: how far ahead of the
     run's clock a stamp may lie (s, `services.common.stamps`); tracking: the
-    tracking-error rule's bounds (`Tracking`).
+    tracking-error rule's bounds (`Tracking`); residual: the shadow residual rule's (`Residual`).
     m_nom (kg), load_range (kg): the controller's nominal load and the true loads every
     `control/gains` must be certified for until a `control/load` report narrows them (the
     GainsRule re-checks each certificate itself, services/gains/verify.py).
@@ -281,6 +305,7 @@ class MonitorParams:
     m_nom: float = 60.0
     load_range: tuple[float, float] = (0.0, 75.0)
     tracking: Tracking = field(default_factory=Tracking)
+    residual: Residual = field(default_factory=Residual)
 
     def validate(self) -> MonitorParams:
         if not (math.isfinite(self.a) and 0 < self.a <= 10):
@@ -310,6 +335,7 @@ class MonitorParams:
             raise ValueError(f"estop_confirm_s must be in [0, 3600] s (0 = off), got {self.estop_confirm_s}")
         self.deadlines.validate()
         self.tracking.validate()
+        self.residual.validate()
         self.gain_requirements  # noqa: B018 - builds and validates them
         return self
 
@@ -459,6 +485,9 @@ class MonitorState:
     ref: RefSample | None = None          # the newest accepted reference (tracking rule, stalled-loop diagnosis)
     track: TrackStats = TrackStats()
     jump_ns: int | None = None            # a state rejected as beyond the horizon: a second one after it confirms
+    residual: ShadowResidual | None = None  # the shadow's newest residual (ResidualRule)
+    residual_since_ns: int | None = None  # the first window of the current run of windows beyond the bound
+    residual_peak: float = 0.0            # the largest unexplained wheel force judged (N)
     rejected_future: int = 0              # inputs rejected as stamped beyond the horizon
 
     @property
@@ -742,9 +771,25 @@ class GainsRule:
                           degraded=True)
 
 
+class ResidualRule:
+    """The shadow twin finds a wheel force no load explains (a jammed or slipping wheel): DEGRADED; for hold_s: STOP."""
+
+    name = "residual"
+
+    def findings(self, st: MonitorState, p: MonitorParams) -> Iterator[Finding]:
+        r, since = st.residual, st.residual_since_ns
+        if r is None or since is None:
+            return
+        held = (r.stamp_ns - since) / 1e9
+        yield Finding(self.name, Action.STOP if held >= p.residual.hold_s else Action.DEGRADED, "shadow/residual",
+                      f"residual: wheel {r.wheel} unexplained force {r.unexplained_max:.1f} N > bound "
+                      f"{p.residual.wheel_force_n:g} N for {held:.3f} s (hold {p.residual.hold_s:g} s) from "
+                      f"stamp_ns={since}: a jammed or slipping wheel (shadow/residual)", degraded=True)
+
+
 # Order matters: the first STOP names the latch. A stale or degraded source explains a tracking error.
 RULES = (ThetaRateRule(), CollisionRule(), LivelinessRule(), StalenessRule(), EstimateRule(), TrackingRule(),
-         GainsRule())
+         GainsRule(), ResidualRule())
 
 
 
@@ -804,6 +849,8 @@ def step(st: MonitorState, ev: Event, p: MonitorParams) -> tuple[MonitorState, O
             return on_load(st, ev.msg, p, ev.wall_s)
         if isinstance(ev.msg, Reference):
             return on_reference(st, ev.msg, p, ev.wall_s, ev.run_ns)
+        if isinstance(ev.msg, ShadowResidual):
+            return on_residual(st, ev.msg, p, ev.wall_s, ev.run_ns)
         return on_key(st, ev.rel, ev.msg.stamp_ns, p, ev.wall_s, ev.run_ns)
     if isinstance(ev, Alive):
         return on_alive(st, ev.service, ev.alive, p, ev.wall_s)
@@ -1002,6 +1049,25 @@ def on_estimate(st: MonitorState, msg: StateEstimate, p: MonitorParams, wall_s: 
     st = _evolve(st, estimate_reason=_clip(msg.reason))
     if not events:
         return st, out
+    return _conclude(st, p, events)
+
+
+def on_residual(st: MonitorState, msg: ShadowResidual, p: MonitorParams, wall_s: float,
+                run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
+    """The shadow's residual of one window: beyond the bound in a valid window starts (or continues) an episode;
+    a valid window within it ends one; a window that cannot be judged (an e-stop in it) changes nothing."""
+    st, out = on_key(st, "shadow/residual", msg.stamp_ns, p, wall_s, run_ns)
+    if out.rejected or st.last_ns.get("shadow/residual") != msg.stamp_ns or not msg.valid:
+        return st, out
+    bound = p.residual.wheel_force_n
+    over = bound > 0 and msg.unexplained_max > bound
+    since = (st.residual_since_ns if st.residual_since_ns is not None else msg.stamp_ns) if over else None
+    events = []
+    if over and st.residual_since_ns is None:
+        events.append(f"residual degraded: wheel {msg.wheel} unexplained force {msg.unexplained_max:.1f} N > "
+                      f"{bound:g} N at stamp_ns={msg.stamp_ns}")
+    st = _evolve(st, residual=msg, residual_since_ns=since,
+                 residual_peak=max(st.residual_peak, msg.unexplained_max))
     return _conclude(st, p, events)
 
 

@@ -51,7 +51,7 @@ from . import core
 SERVICE = "monitor"
 # The plant state last: the inputs judged against it are subscribed before it starts to flow.
 WATCHED = ("safety/estop", "control/gains", "control/load", "cmd/wheels", "plan/reference", "sense/ranges",
-           "state/estimate", "state/plant")
+           "state/estimate", "shadow/residual", "state/plant")
 #: The service whose diagnostics name the gains it runs (GainsRule).
 CONTROLLER = "controller"
 TICK_S = 0.02  # wall: tick the core when no input arrived for this long
@@ -184,7 +184,7 @@ class MonitorNode:
             duplicates=st.duplicates, estop=float(st.latched), lag_max_ms=1e3 * self.lag_max_s,
             estimate_degraded_episodes=st.estimate_episodes, gains_checked=st.gains.checked,
             gains_uncertified=st.gains.refused, rejected_future=st.rejected_future,
-            tracking_episodes=st.track.episodes, **{f"tracking_peak_{tag}": v
+            tracking_episodes=st.track.episodes, residual_peak_n=st.residual_peak, **{f"tracking_peak_{tag}": v
                                                     for (tag, _, _), v in zip(core.TRACK_ERRORS, st.track.peaks,
                                                                               strict=True)})
         fv = th.first_violation_ns

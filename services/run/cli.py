@@ -51,6 +51,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--plant", choices=["twin", "robot"], default="twin",
                    help="twin: the plant twin (default); robot: the motor bridge driving a simulated ODrive over a "
                         "loopback CAN link (wall clock)")
+    p.add_argument("--no-shadow", dest="shadow", action="store_false",
+                   help="--plant robot: do not run the shadow twin (residual monitor rule, load estimate)")
     p.add_argument("--load-kg", type=float,
                    help="true user load m in kg (default: 60, or the world scenario's); the controller assumes 60")
     p.add_argument("--gains", default="lmi",

@@ -75,6 +75,7 @@ VARIABLES: dict[str, str] = {
     "plant": "twin | robot (--plant)",
     "robot": "true with --plant robot: the motor bridge drives the simulated ODrive over the loopback CAN link",
     "can": "--plant robot: the loopback CAN link, cushion_loopback:127.0.0.1:PORT; unset otherwise",
+    "shadow": "true with --plant robot unless --no-shadow: the shadow twin runs beside the robot",
 }
 #: Values that come from the stack itself (placeholders only, not conditions).
 STACK_VALUES: dict[str, str] = {
@@ -258,6 +259,7 @@ def run_values(args: argparse.Namespace, spec, out: Path) -> dict[str, object]:
         "estimate_load": args.estimate_load,
         "auth_key": str(out / AUTH_KEY_FILE),
         "plant": args.plant, "robot": args.plant == "robot", "can": getattr(args, "can_link", None),
+        "shadow": args.plant == "robot" and getattr(args, "shadow", True),
     }
 
 

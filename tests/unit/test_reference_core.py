@@ -71,7 +71,7 @@ def test_eq13_step_first_corner():
     assert p.duration == 20.0
     assert p.sample(9.999)[0][2] == math.pi / 4 and p.sample(10.0)[0][2] == 0.136
     assert math.pi / 4 - 0.136 == pytest.approx(0.649, abs=5e-4)
-    assert set(PATHS) == {"eq28", "eq13-step", "eq28-room"}
+    assert set(PATHS) == {"eq28", "eq13-step", "eq28-room", "shuttle"}
     assert get_path("eq13-step") == p
     with pytest.raises(ValueError, match="eq28"):
         get_path("nope")

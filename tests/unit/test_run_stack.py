@@ -371,9 +371,12 @@ def test_plant_robot_starts_the_simulated_odrive_and_the_bridge_last(tmp_path):
         ["controller", "--gains", "paper-safe", "--clock", "wall", "--auth-key", key, "--monitor-timeout", "0.3"],
         ["reference", "--scenario", "eq28", "--clock", "wall"],
         ["odrive", "--can", can, "--scenario", "eq28", "--load-kg", "60.0"],
-        ["bridge", "--can", can, "--scenario", "eq28", "--wait-for", "monitor,controller,reference,odrive",
+        ["shadow"],
+        ["bridge", "--can", can, "--scenario", "eq28", "--wait-for", "monitor,controller,reference,odrive,shadow",
          "--auth-key", key, "--duration", "5.0", "--params", str(DEPLOY_DIR / "params" / "bridge.toml")],
     ]
+    without = started("--plant robot --gains paper-safe --duration 5 --no-record --no-shadow", tmp_path / "OUT2")
+    assert [g[0] for g in without] == ["monitor", "controller", "reference", "odrive", "bridge"]
 
 
 @pytest.mark.parametrize(("argv", "needle"), [

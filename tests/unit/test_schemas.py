@@ -137,6 +137,9 @@ def _sample(tp):
                 "a": 0.5, "f1": 1.0, "f2": 2.0, "f3": 3.0, "X": (0.0, 0.0, 0.0), "Xdot": (0.0, 0.0, 0.0),
                 "theta_dot": 0.1, "margin": 0.4, "peak": 0.2, "engaged": True, "service": "twin",
                 "reason": "not_found", "std": (0.01,) * 6,
+                "window_s": 0.05, "accel": (0.0, 0.0, 0.0), "wheel_force": (0.0, 0.0, 0.0),
+                "unexplained": (0.0, 0.0, 0.0), "unexplained_max": 0.0, "m_model": 60.0, "m_fit": 60.0,
+                "m_est": 60.0, "m_std": 1.0,
             }[f.name]
     return tp(**values)
 
