@@ -100,8 +100,6 @@ def main(argv: list[str]) -> int:
     p.add_argument("--fault", action="append", default=[],
                    help="inject a fault: axis-error:AXIS:T, encoder-loss:AXIS:T, frozen:AXIS:T, stall:AXIS:T[:N] "
                         "(the wheel jammed: blocked, or resisted by up to N newtons), bus-off:T, drop:RATE")
-    p.add_argument("--at-rest", action="store_true",
-                   help="let the robot go standing (Ẋ = 0) instead of at the scenario's start velocity")
     args = p.parse_args(argv)
     try:
         scenario = resolve(args.scenario)
@@ -113,8 +111,7 @@ def main(argv: list[str]) -> int:
         raise ConfigError(str(exc)) from None
     load = args.load_kg if args.load_kg is not None else (scenario.source.load_kg if scenario.kind == "world" else None)
     params = load_params(ODriveSimParams, args.params,
-                         {"load_kg": load, "watchdog_timeout_s": args.watchdog_timeout,
-                                                   "start_at_rest": True if args.at_rest else None})
+                         {"load_kg": load, "watchdog_timeout_s": args.watchdog_timeout})
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()
     bus = open_bus(args.can)

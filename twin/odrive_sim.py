@@ -28,9 +28,6 @@ the default, blocks it outright, rim speed 0. The firmware notices nothing: the 
 encoder reports the jammed wheel's true speed). The jam acts on the rim along the wheel's rolling direction, as a
 constraint force b_i λ of eq. (1) (b_i the wheel's column of B(θ)): each physics step the impulse λ that would stop
 the rim (in the inertia metric, λ = b_iᵀẊ / b_iᵀM0⁻¹b_i) is applied, clipped to ±force_n·dt.
-
-`start_at_rest`: the robot is put down standing (Ẋ = 0 when it is let go) instead of at the scenario's Ẋ0, so the
-controller first has to accelerate it onto the moving reference (what a real robot does at the start of a path).
 """
 
 from __future__ import annotations
@@ -90,8 +87,7 @@ class ODriveSimParams:
 
     load_kg: the TRUE user load (kg); physics_hz: RK4 rate; the other names as in BridgeParams; the current
     and velocity limits start at the firmware's defaults until Set_Limits; idle_drag_n_s_m: the drag of an
-    unpowered wheel (N·s/m of rim speed); seed: the drop fault's generator; start_at_rest: let the robot go at
-    Ẋ = 0 instead of the scenario's Ẋ0.
+    unpowered wheel (N·s/m of rim speed); seed: the drop fault's generator.
     """
 
     node_ids: tuple[int, int, int] = (0, 1, 2)
@@ -110,7 +106,6 @@ class ODriveSimParams:
     r0: float = 0.1
     idle_drag_n_s_m: float = 20.0
     seed: int = 0
-    start_at_rest: bool = False
 
     def validate(self) -> ODriveSimParams:
         if len(set(self.node_ids)) != 3 or not all(0 <= n <= cs.MAX_NODE_ID for n in self.node_ids):
@@ -169,7 +164,7 @@ class ODriveSim:
     def __post_init__(self) -> None:
         p = self.params.validate()
         self.X = np.asarray(self.X, dtype=float).copy()
-        self.Xdot = np.zeros(3) if p.start_at_rest else np.asarray(self.Xdot, dtype=float).copy()
+        self.Xdot = np.asarray(self.Xdot, dtype=float).copy()
         self.stalled: dict[int, float] = {}  # axis index -> the jam's largest resisting rim force (N)
         self.axes = [SimAxis(n, s, p.current_limit_a, p.vel_limit_rev_s) for n, s in zip(p.node_ids, p.axis_signs,
                                                                                        strict=True)]

@@ -272,7 +272,7 @@ class Shadow:
             if dt > p.max_gap_s:
                 valid = False
             u = h[j - p.lag_steps].u
-            th = float(h[j].X[2])
+            th = float(h[j].X[2]) + 0.5 * dt * float(h[j].Xdot[2])  # the heading at the step's middle
             G += B(th, p.l) @ u * dt
             fb = body_force(u)
             c, sn = math.cos(th), math.sin(th)

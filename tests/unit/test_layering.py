@@ -136,7 +136,8 @@ def test_twin_imports_no_service():
 def test_the_localiser_and_calibration_import_nothing_from_twin():
     """The real camera path runs on the robot without the renderer (the calibrate tool's `demo` renders with the
     twin, lazily, and is the one exception)."""
-    files = _modules("services/localiser/*.py", "services/calibrate/core.py", "services/estimator/*.py", "services/shadow/*.py")
+    files = _modules("services/localiser/*.py", "services/calibrate/core.py", "services/estimator/*.py",
+                     "services/shadow/*.py")
     bad = _violations(files, lambda m: not _under(m, "twin"))
     assert not bad, "\n".join(bad)
 

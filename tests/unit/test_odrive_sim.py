@@ -86,3 +86,31 @@ def test_estop_frame_disarms_with_estop_requested():
     sim = armed_sim()
     sim.on_frame(*cs.estop(2))
     assert sim.axes[2].state == cs.AXIS_STATE_IDLE and sim.axes[2].error == cs.ESTOP_REQUESTED
+
+
+def _drive(sim: ODriveSim, torques, until_ms: int, start_ms: int = 0) -> None:
+    for t in range(start_ms + 1, until_ms + 1):
+        for a, tau in zip(sim.axes, torques, strict=True):
+            sim.on_frame(*cs.set_input_torque(a.node_id, tau))  # feeds the watchdogs too
+        sim.advance(t * MS)
+
+
+def test_a_stalled_wheel_is_blocked_or_jammed_and_the_firmware_notices_nothing():
+    assert Fault.parse("stall:2:1.5") == Fault("stall", 2, 1.5)
+    assert Fault.parse("stall:3:0:40") == Fault("stall", 3, 0.0, 0.0, 40.0)
+    with pytest.raises(ValueError, match="N > 0"):
+        Fault.parse("stall:1:0:-5")
+    push = (0.0, -0.4, 0.4)  # wheels 2 and 3 drive the robot along its body x axis
+    free = armed_sim()
+    _drive(free, push, 200)
+    blocked = armed_sim()
+    blocked.faults = (Fault("stall", 2, 0.0),)
+    _drive(blocked, push, 200)
+    w = blocked.rim_speeds()
+    assert abs(w[1]) < 1e-9 and blocked.axes[1].vel_rev_s == pytest.approx(0.0, abs=1e-9)  # its encoder sees it still
+    assert np.abs(free.rim_speeds()).max() > 0.1 and all(a.state == cs.AXIS_STATE_CLOSED_LOOP_CONTROL
+                                                         for a in blocked.axes)
+    jammed = armed_sim()
+    jammed.faults = (Fault("stall", 2, 0.0, 0.0, 20.0),)
+    _drive(jammed, push, 200)  # the drive (100 N per wheel) beats a 20 N jam: the wheel turns, slower than free
+    assert 0 < abs(jammed.rim_speeds()[1]) < abs(free.rim_speeds()[1])
