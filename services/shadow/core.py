@@ -27,7 +27,8 @@ Load estimate (recursive least squares with forgetting) on the translational dyn
 window's translational impulse: the regressor is the applied force (known), the noise is in the measured
 velocity only, so k is not biased by noise in the regressor (estimating m from measured accelerations would
 be). Each window gives two equations (x, y). It learns only from windows with excitation: mean translational
-force |G_xy| ≥ f_min_n and measured acceleration |a_xy| ≥ a_min, valid (no e-stop), and explained by some load
+force |G_xy| ≥ f_min_n and measured acceleration |a_xy| ≥ a_min, valid (no e-stop, no gap, no stale odometry:
+see ShadowParams.max_hold_states), and explained by some load
 (|unexplained| ≤ outlier_n: a window no load explains, a jam or a jump in the measurement, teaches nothing).
 The covariance is divided by `forgetting` at each such window (never without excitation, so it cannot wind
 up), the noise level is the running mean square of the posterior errors (floor dv_noise), and k is kept within
@@ -57,7 +58,9 @@ class ShadowParams:
     """The shadow's parameters (deploy/params/shadow.toml can override them; units in the names).
 
     window: states per window (the control rate's; 10 = 50 ms at 200 Hz); lag_steps: see the module docstring;
-    max_gap_s: a window with two states further apart than this is not judged; M, l, I0, r0: the robot
+    max_gap_s: a window with two states further apart than this is not judged; max_hold_states: nor one whose
+    measured rim speeds repeat exactly (and is not zero) over more than this many states in a row (the encoder estimates
+    stopped coming: the bridge holds the last one); M, l, I0, r0: the robot
     (Table I, `services.common.model.PlantParams`); m_nom: the load assumed before any control/load (kg);
     load_range: the loads possible (kg); forgetting: RLS forgetting factor per excited window (0 < λ ≤ 1);
     f_min_n: excitation, least mean translational force (N); a_min: excitation, least measured acceleration
@@ -70,6 +73,7 @@ class ShadowParams:
     window: int = 10
     lag_steps: int = 1
     max_gap_s: float = 0.05
+    max_hold_states: int = 3
     M: float = 15.0
     l: float = 0.45
     I0: float = 0.67
@@ -93,6 +97,8 @@ class ShadowParams:
             raise ValueError(f"window must be an integer number of states in [2, 1000], got {self.window!r}")
         if not (isinstance(self.lag_steps, int) and -1 <= self.lag_steps <= 5):
             raise ValueError(f"lag_steps must be an integer in [-1, 5], got {self.lag_steps!r}")
+        if not (isinstance(self.max_hold_states, int) and self.max_hold_states >= 1):
+            raise ValueError(f"max_hold_states must be an integer >= 1, got {self.max_hold_states!r}")
         if not (isinstance(self.min_updates, int) and self.min_updates >= 1):
             raise ValueError(f"min_updates must be an integer >= 1, got {self.min_updates!r}")
         lo, hi = self.load_range
@@ -119,13 +125,15 @@ class ShadowParams:
 
 @dataclass(frozen=True)
 class Sample:
-    """One measured robot state: stamp (ns), X [m, m, rad], Ẋ [m/s, m/s, rad/s], u [N] as reported, e-stop."""
+    """One measured robot state: stamp (ns), X [m, m, rad], Ẋ [m/s, m/s, rad/s], u [N] as reported, e-stop, and the
+    encoders' rim speeds w [m/s] when the plant reports them (else Ẋ is checked for staleness)."""
 
     stamp_ns: int
     X: np.ndarray
     Xdot: np.ndarray
     u: np.ndarray
     estop: bool = False
+    w: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -232,7 +240,8 @@ class Shadow:
         self.hist: deque[Sample] = deque(maxlen=p.window + 1 + abs(p.lag_steps))
         self.since_window = 0  # states since the last window's end
         self.last_report_ns: int | None = None
-        self.counters = {"states": 0, "windows": 0, "excited": 0, "reports": 0, "out_of_order": 0, "invalid": 0}
+        self.counters = {"states": 0, "windows": 0, "excited": 0, "reports": 0, "out_of_order": 0, "invalid": 0,
+                         "held": 0}
 
     # -- inputs ------------------------------------------------------------------------
     def set_load(self, m: float) -> None:
@@ -266,7 +275,7 @@ class Shadow:
         X, V = s0.X.astype(float), s0.Xdot.astype(float)
         G = np.zeros(3)
         phi = np.zeros(2)
-        valid = not any(x.estop for x in h[start:end + 1])
+        valid = not any(x.estop for x in h[start:end + 1]) and not self._held(h[start:end + 1])
         for j in range(start, end):
             dt = (h[j + 1].stamp_ns - h[j].stamp_ns) / 1e9
             if dt > p.max_gap_s:
@@ -303,6 +312,20 @@ class Shadow:
                       unexplained=unexplained, m_model=self.m_model, m_fit=m_fit, m_est=self.rls.m,
                       m_std=self.rls.m_std, excited=excited, updates=self.rls.updates, valid=valid,
                       u_last=s1.u.astype(float))
+
+    def _held(self, states: list[Sample]) -> bool:
+        """The measured rim speeds (or Ẋ) repeat exactly, and are not zero, for more than max_hold_states states in a
+        row: stale odometry (encoder frames 10 ms apart, states 5 ms: a healthy measurement changes every second
+        state while the robot moves; a robot at rest reads exactly zero, and that is no staleness: a jam can hold it
+        there). The rim speeds, because the bridge's Ẋ also turns with the odometry's heading."""
+        run = 1
+        for a, b in zip(states, states[1:], strict=False):
+            va, vb = (a.w, b.w) if a.w is not None and b.w is not None else (a.Xdot, b.Xdot)
+            run = run + 1 if np.array_equal(va, vb) and np.any(vb) else 1
+            if run > self.params.max_hold_states:
+                self.counters["held"] += 1
+                return True
+        return False
 
     # -- the load report -------------------------------------------------------------------
     @property

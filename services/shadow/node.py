@@ -69,7 +69,8 @@ class ShadowNode:
     def _on_state(self, msg: PlantState) -> None:
         if msg.source == "shadow":
             return
-        s = Sample(msg.stamp_ns, np.array(msg.X), np.array(msg.Xdot), np.array(msg.u_applied), msg.estop)
+        s = Sample(msg.stamp_ns, np.array(msg.X), np.array(msg.Xdot), np.array(msg.u_applied), msg.estop,
+                   None if msg.wheel_speeds is None else np.array(msg.wheel_speeds))
         with self.lock:
             w = self.core.on_state(s)
             report = self.core.load_report(msg.stamp_ns) if w is not None else None

@@ -164,3 +164,19 @@ def test_params_load_and_bad_ones_are_config_errors(tmp_path):
         f.write_text(bad + "\n")
         with pytest.raises(ConfigError):
             load_params(ShadowParams, f)
+
+
+def test_stale_odometry_is_not_judged_but_a_robot_held_still_is():
+    """Encoder estimates that stop coming (the bridge holds the last one) would look like an unexplained force."""
+    states = robot(60.0, seconds=1.0)
+    held = [s if not (100 <= i < 110) else Sample(s.stamp_ns, s.X, states[99].Xdot, s.u, w=np.ones(3))
+            for i, s in enumerate(states)]
+    held = [Sample(s.stamp_ns, s.X, s.Xdot, s.u, w=s.w if s.w is not None else s.Xdot.copy()) for s in held]
+    sh = Shadow(ShadowParams())
+    windows = feed(sh, held)
+    assert sh.counters["held"] >= 1 and not all(w.valid for w in windows)
+    assert max(w.unexplained_max for w in windows if w.valid) < 2.0
+    still = [Sample(s.stamp_ns, np.zeros(3), np.zeros(3), np.array([0.0, 40.0, 0.0]), w=np.zeros(3))
+             for s in states]  # pushed, and not moving: a blocked robot, judged
+    windows = feed(Shadow(ShadowParams()), still)
+    assert all(w.valid for w in windows) and min(w.unexplained_max for w in windows) > 10.0
