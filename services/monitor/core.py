@@ -223,8 +223,9 @@ class Residual:
     explains. wheel_force_n: the bound (N, 0 = off); hold_s: beyond it in every valid window for this long on the
     run's clock (s) is a STOP (from the first window beyond to the newest).
 
-    Measured with the simulated ODrive (tests/integration/test_shadow.py): clean runs peak at a few newtons, a
-    wrong load (15 kg against the assumed 60) is explained away; a wheel jammed with 40 N shows about 40 N.
+    Measured with the simulated ODrive on the shuttle path: a clean run at 60 kg peaked at 3.4 N on a loaded
+    machine (late encoder frames), a wrong load (15 kg against the assumed 60) is explained away (0.1 N), a wheel
+    jammed with 20 N shows 16-20 N (tests/integration/test_shadow.py). On the robot, set it above its clean peak.
     """
 
     wheel_force_n: float = 10.0
