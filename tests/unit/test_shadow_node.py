@@ -10,7 +10,6 @@ from schemas import Load, PlantState, codec
 from services.common.model import wheel_speeds
 from services.shadow.core import ShadowParams
 from services.shadow.node import ShadowNode
-
 from tests.unit.fakes import FakeNode
 from tests.unit.test_shadow_core import robot
 
