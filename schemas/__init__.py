@@ -20,6 +20,7 @@ from .messages import (
     Reference,
     SafetyStatus,
     ServiceStatus,
+    ShadowResidual,
     SimTruth,
     StateEstimate,
     Verdict,
@@ -30,7 +31,8 @@ __all__ = [
     "CameraFrame", "DEFAULT_ROBOT", "EStop", "Gains", "Goal", "Keys", "LATCHED", "Load",
     "MESSAGE_TYPES", "Message", "PlantActive", "PlantHandover", "PlantState", "PlantSwitch",
     "Pose2D", "PoseLost", "Ranges", "Reference", "SafetyStatus",
-    "SchemaError", "ServiceStatus", "SimTruth", "StateEstimate", "TOPICS", "Verdict", "WheelForces", "decode", "encode",
+    "SchemaError", "ServiceStatus", "ShadowResidual", "SimTruth", "StateEstimate", "TOPICS", "Verdict", "WheelForces",
+    "decode", "encode",
     "key_for",
     "relative", "type_for", "validate",
 ]

@@ -36,6 +36,8 @@ TOPICS: dict[str, type[m.Message]] = {
     "plant/active": m.PlantActive,  # runs with a standby plant: which plant drives (cushion switch)
     "plant/switch": m.PlantSwitch,
     "plant/handover": m.PlantHandover,
+    "state/shadow": m.PlantState,  # the shadow twin's prediction (source "shadow")
+    "shadow/residual": m.ShadowResidual,
 }
 
 #: Relative keys whose value a late joiner must get (served by a queryable).

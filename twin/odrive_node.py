@@ -49,7 +49,8 @@ class ODriveNode:
         self.pub.put(SimTruth(stamp_ns=stamp_ns, X=tuple(map(float, s.X)), Xdot=tuple(map(float, s.Xdot)),
                               clearance=clearance, collision=collision,
                               axis_states=tuple(a.state for a in s.axes),
-                              watchdog_trips=sum(a.watchdog_trips for a in s.axes)))
+                              watchdog_trips=sum(a.watchdog_trips for a in s.axes),
+                              stalled=tuple(i in s.stalled for i in range(3))))
 
     def run(self, stop: threading.Event) -> None:
         s = self.sim
@@ -97,7 +98,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--load-kg", type=float, help="true user load m (kg)")
     p.add_argument("--watchdog-timeout", type=float, help="the axes' watchdog_timeout (s)")
     p.add_argument("--fault", action="append", default=[],
-                   help="inject a fault: axis-error:AXIS:T, encoder-loss:AXIS:T, frozen:AXIS:T, bus-off:T, drop:RATE")
+                   help="inject a fault: axis-error:AXIS:T, encoder-loss:AXIS:T, frozen:AXIS:T, stall:AXIS:T[:N] "
+                        "(the wheel jammed: blocked, or resisted by up to N newtons), bus-off:T, drop:RATE")
     args = p.parse_args(argv)
     try:
         scenario = resolve(args.scenario)

@@ -54,6 +54,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--standby", choices=["twin", "robot"],
                    help="also start the other plant on standby (wall clock only): it publishes no state and drives "
                         "nothing until `cushion switch` hands over to it")
+    p.add_argument("--no-shadow", dest="shadow", action="store_false",
+                   help="--plant robot: do not run the shadow twin (residual monitor rule, load estimate)")
     p.add_argument("--load-kg", type=float,
                    help="true user load m in kg (default: 60, or the world scenario's); the controller assumes 60")
     p.add_argument("--gains", default="lmi",

@@ -81,6 +81,7 @@ VARIABLES: dict[str, str] = {
     "robot_up": "true when the run starts the motor bridge and the simulated ODrive (its plant, or its standby)",
     "twin_role": "with --standby: active | standby, the twin's role",
     "robot_role": "with --standby: active | standby, the bridge's role",
+    "shadow": "true with --plant robot unless --no-shadow: the shadow twin runs beside the robot",
 }
 #: Values that come from the stack itself (placeholders only, not conditions).
 STACK_VALUES: dict[str, str] = {
@@ -271,6 +272,7 @@ def run_values(args: argparse.Namespace, spec, out: Path) -> dict[str, object]:
         "auth_key": str(out / AUTH_KEY_FILE),
         "plant": args.plant, "robot": args.plant == "robot", "can": getattr(args, "can_link", None),
         **_plant_values(args.plant, getattr(args, "standby", None)),
+        "shadow": args.plant == "robot" and getattr(args, "shadow", True),
     }
 
 

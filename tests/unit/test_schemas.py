@@ -138,6 +138,9 @@ def _sample(tp):
                 "theta_dot": 0.1, "margin": 0.4, "peak": 0.2, "engaged": True, "service": "twin",
                 "reason": "not_found", "std": (0.01,) * 6,
                 "plant": "twin", "epoch": 1, "step": "stand_down", "request_ns": 5, "ok": True,
+                "window_s": 0.05, "accel": (0.0, 0.0, 0.0), "wheel_force": (0.0, 0.0, 0.0),
+                "unexplained": (0.0, 0.0, 0.0), "unexplained_max": 0.0, "m_model": 60.0, "m_fit": 60.0,
+                "m_est": 60.0, "m_std": 1.0,
             }[f.name]
     return tp(**values)
 
