@@ -31,6 +31,8 @@ class Entry:
 
 ENTRIES: tuple[Entry, ...] = (
     Entry("run", "services.run.cli", "run a scenario on the distributed stack (router + services as processes)"),
+    Entry("launch", "services.deploy.cli",
+          "check a deployment manifest, or run one host of it (router, services, restart policy, systemd units)"),
     Entry("router", "services.runtime.router", "run a zenoh router (Python session in router mode)",
           service="router"),
     Entry("twin", "twin.node", "the plant twin service", service="twin", publishes=("state/plant",)),

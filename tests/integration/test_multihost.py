@@ -1,0 +1,423 @@
+"""Three hosts in network namespaces: `cushion launch deploy/netns-test.toml --host robot|lab|station`.
+
+The namespaces r12m-robot, r12m-lab and r12m-station are joined to the robot by veth pairs (10.213.1.0/24
+robot-lab, 10.213.2.0/24 robot-station); each runs its host's launcher through `ip netns exec`, so every
+message between hosts crosses a router-to-router link over a veth. Two runs, one module fixture each:
+
+1. paper-sim on the sim clock (the lockstep across hosts): the fuzzy planner on the lab host; the twin,
+   controller, monitor, gain manager and ultrasonics on the robot host; the recorder on the station. It
+   reaches the goal with |θ̇| ≤ a, and the station's recording holds exactly the messages each publisher's
+   diagnostics say it sent, on every key.
+2. eq28 on the wall clock with the reference source on the lab host: the robot↔lab link is cut and
+   restored, the lab's router is killed (its launcher restarts it), the controller is killed (never
+   restarted: the launcher engages the e-stop), the recorder is killed (restarted into a new file).
+
+Skipped where network namespaces cannot be created (not root, no `ip`, no netns support).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from schemas import EStop, PlantState, Reference, WheelForces, codec, relative
+from services.common.auth import create_key
+from services.common.limits import A_SAFE, REST_SPEED
+from services.recorder.mcap_writer import read_mcap
+from twin.catalog import resolve
+
+ROOT = Path(__file__).resolve().parents[2]
+MANIFEST = ROOT / "deploy" / "netns-test.toml"
+PREFIX = "r12m"
+HOSTS = ("robot", "lab", "station")
+NS = {h: f"{PREFIX}-{h}" for h in HOSTS}
+#: (host, device, address) pairs of each veth link
+VETHS = ((("robot", f"{PREFIX}-rl", "10.213.1.1/24"), ("lab", f"{PREFIX}-lr", "10.213.1.2/24")),
+         (("robot", f"{PREFIX}-rs", "10.213.2.1/24"), ("station", f"{PREFIX}-sr", "10.213.2.2/24")))
+ROBOT_LAB_DEV = f"{PREFIX}-rl"  # the robot's end of the robot-lab veth
+REF_TIMEOUT_S = 0.1  # deploy/params/controller.toml ref_timeout_s: stale this long after the promised sample
+PY = sys.executable
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], check=True, capture_output=True, text=True, timeout=10)
+
+
+def _delete_namespaces() -> None:
+    for ns in NS.values():
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=10)
+
+
+def _create_namespaces() -> str | None:
+    """Create the namespaces and links; the reason they cannot be, or None."""
+    if shutil.which("ip") is None:
+        return "no `ip` command"
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    _delete_namespaces()
+    try:
+        for ns in NS.values():
+            _ip("netns", "add", ns)
+            _ip("-n", ns, "link", "set", "lo", "up")
+        for (h1, d1, a1), (h2, d2, a2) in VETHS:
+            _ip("link", "add", d1, "type", "veth", "peer", "name", d2)
+            for h, d, a in ((h1, d1, a1), (h2, d2, a2)):
+                _ip("link", "set", d, "netns", NS[h])
+                _ip("-n", NS[h], "addr", "add", a, "dev", d)
+                _ip("-n", NS[h], "link", "set", d, "up")
+    except (subprocess.CalledProcessError, OSError) as exc:
+        _delete_namespaces()
+        return f"cannot create network namespaces here: {getattr(exc, 'stderr', '') or exc}".strip()
+    return None
+
+
+@pytest.fixture(scope="module")
+def namespaces():
+    reason = _create_namespaces()
+    if reason is not None:
+        pytest.skip(reason)
+    try:
+        yield NS
+    finally:
+        _delete_namespaces()
+
+
+class Deployment:
+    """The three launchers of one run, each in its namespace."""
+
+    def __init__(self, d: Path, sets: tuple[str, ...] = ()):
+        self.d, self.sets = d, sets
+        d.mkdir(parents=True, exist_ok=True)
+        self.key = d / "auth.key"
+        create_key(self.key)
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def out(self, host: str) -> Path:
+        return self.d / host
+
+    def start(self, host: str) -> None:
+        log = open(self.d / f"{host}.out", "wb")  # noqa: SIM115 - owned by the child
+        cmd = ["ip", "netns", "exec", NS[host], PY, "-m", "services.cli", "launch", str(MANIFEST), "--host", host,
+               "--out", str(self.out(host)), "--auth-key", str(self.key), *[f"--set={s}" for s in self.sets]]
+        self.procs[host] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+                                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        log.close()
+
+    def wait(self, host: str, timeout: float) -> int | None:
+        try:
+            return self.procs[host].wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def stop(self, host: str, timeout: float = 30.0) -> int | None:
+        p = self.procs[host]
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+        code = self.wait(host, timeout)
+        if code is None:
+            p.kill()
+            p.wait(10)
+        return code
+
+    def stop_all(self) -> dict[str, int | None]:
+        return {h: self.stop(h) for h in ("robot", "lab", "station") if h in self.procs}
+
+    def state(self, host: str) -> dict:
+        return json.loads((self.out(host) / "launch.json").read_text())
+
+    def text(self, host: str) -> str:
+        return (self.d / f"{host}.out").read_text(errors="replace")
+
+    def wait_log(self, host: str, service: str, needle: str, timeout: float) -> bool:
+        path = self.out(host) / "logs" / f"{service}.log"
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if path.exists() and needle in path.read_text(errors="replace"):
+                return True
+            if any(p.poll() is not None for p in self.procs.values()):
+                return False
+            time.sleep(0.05)  # polling a log file, bounded by the deadline
+        return False
+
+    def netns(self, host: str, *cmd: str, timeout: float = 30) -> subprocess.CompletedProcess:
+        return subprocess.run(["ip", "netns", "exec", NS[host], *cmd], capture_output=True, text=True, cwd=ROOT,
+                              timeout=timeout, env=dict(os.environ))
+
+    def reset(self) -> subprocess.CompletedProcess:
+        return self.netns("robot", PY, "-m", "services.cli", "estop", "--reset", "--auth-key", str(self.key),
+                          "--config", str(self.out("robot") / "zenoh" / "client.json5"), "--timeout", "5")
+
+
+def _messages(paths: list[Path], robot: str = "r1") -> dict[str, list[tuple[int, object]]]:
+    """rel key -> [(log_time ns, decoded message)] of the data keys, in file order."""
+    types = {"state/plant": PlantState, "cmd/wheels": WheelForces, "plan/reference": Reference,
+             "safety/estop": EStop}
+    out: dict[str, list] = {k: [] for k in types}
+    for path in paths:
+        for m in read_mcap(path):
+            rel = relative(robot, m.topic)
+            if rel in types:
+                out[rel].append((m.log_time, codec.decode(types[rel], m.data)))
+    return out
+
+
+def _stats(values: list[float]) -> tuple[float, float]:
+    v = sorted(values)
+    return statistics.median(v), v[min(len(v) - 1, int(0.99 * len(v)))]
+
+
+def _speed(st: PlantState) -> float:
+    return math.hypot(st.Xdot[0], st.Xdot[1])
+
+
+# -- run 1: paper-sim on the sim clock across three hosts -------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def paper(namespaces, tmp_path_factory):
+    dep = Deployment(tmp_path_factory.mktemp("paper"))
+    t0 = time.monotonic()
+    for h in ("station", "lab", "robot"):
+        dep.start(h)
+    try:
+        robot_code = dep.wait("robot", 240)
+        wall = time.monotonic() - t0
+        codes = dep.stop_all()
+    finally:
+        for h in dep.procs:
+            dep.stop(h, 10)
+    codes["robot"] = robot_code
+    print(f"\npaper-sim across 3 hosts: {wall:.1f} s wall from launch to arrival")
+    return dep, codes, wall
+
+
+def test_paper_sim_across_hosts_reaches_the_goal_within_a(paper):
+    dep, codes, _ = paper
+    assert codes == {"robot": 0, "lab": 0, "station": 0}, {h: dep.text(h)[-800:] for h in HOSTS}
+    assert "the robot arrived at the goal" in dep.text("robot")
+    states = [m for _, m in _messages([dep.out("station") / "run.mcap"])["state/plant"]]
+    assert len(states) > 1000
+    goal = resolve("paper-sim").source
+    last = states[-1]
+    assert math.hypot(last.X[0] - goal.goal[0], last.X[1] - goal.goal[1]) <= goal.goal_tolerance
+    assert max(abs(s.Xdot[2]) for s in states) <= A_SAFE
+    assert not any(s.estop or s.collision for s in states)
+
+
+def test_the_station_records_every_message_each_publisher_sent(paper):
+    """Per key, the station's MCAP holds what the publishers' diagnostics (asked by their launchers at the end)
+    say they sent: every lockstep key and the gains exactly. The twin's own count comes from its states."""
+    from services.recorder.mcap_writer import mcap_counts
+
+    dep, _, _ = paper
+    counts = {relative("r1", k): v for k, v in mcap_counts(dep.out("station") / "run.mcap").items()}
+    sent: dict[str, int] = {}
+    for h in ("robot", "lab"):
+        for d in dep.state(h)["diags"].values():
+            for key, n in d["published"].items():
+                sent[key] = sent.get(key, 0) + n
+    assert {"cmd/wheels", "plan/reference", "sense/ranges", "safety/verdict", "control/gains"} <= set(sent), sent
+    print("recorded / sent: " + ", ".join(f"{k} {counts.get(k, 0)}/{n}" for k, n in sorted(sent.items())))
+    for key, n in sent.items():
+        assert counts.get(key, 0) == n, (key, counts.get(key, 0), n)
+    # one state per command (the lockstep), every one of them recorded
+    assert counts["state/plant"] == counts["cmd/wheels"] == counts["safety/verdict"]
+
+
+def test_hop_latency_within_and_across_hosts(namespaces, tmp_path):
+    """Half the round trip through the generated router configs: client → robot router → client (within a
+    host) and client → robot router → lab router → client (across the veth). Printed, not asserted on time."""
+    from services.deploy.manifest import check_manifest
+    from services.deploy.zconf import write_configs
+
+    dep = Deployment(tmp_path)
+    p = check_manifest(MANIFEST)
+    for h in ("robot", "lab"):
+        write_configs(p, h, dep.out(h) / "zenoh")
+    routers = {h: subprocess.Popen(["ip", "netns", "exec", NS[h], PY, "-m", "services.runtime.router", "--config",
+                                    str(dep.out(h) / "zenoh" / "router.json5")], cwd=ROOT,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for h in ("robot", "lab")}
+    probe = [PY, "-m", "tests.integration.hop_probe"]
+    echoes = [subprocess.Popen(["ip", "netns", "exec", NS[h], *probe, "echo", "--config",
+                                str(dep.out(h) / "zenoh" / "client.json5"), "--name", name, "--seconds", "20"],
+                               cwd=ROOT, stdout=open(tmp_path / f"echo-{name}.log", "wb"), stderr=subprocess.STDOUT)
+              for h, name in (("robot", "local"), ("lab", "remote"))]
+    try:
+        results = {}
+        for name in ("local", "remote"):
+            r = dep.netns("robot", *probe, "ping", "--config", str(dep.out("robot") / "zenoh" / "client.json5"),
+                          "--name", name, "--count", "200", "--rate", "100")
+            assert r.returncode == 0, r.stdout + r.stderr + (tmp_path / f"echo-{name}.log").read_text()
+            results[name] = json.loads(r.stdout.strip().splitlines()[-1])
+    finally:
+        for p in (*echoes, *routers.values()):
+            p.send_signal(signal.SIGTERM)
+        for p in (*echoes, *routers.values()):
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    for name, r in results.items():
+        assert r["received"] >= 0.95 * r["sent"], r
+        print(f"hop latency {'within the robot host' if name == 'local' else 'robot host -> lab host'}: "
+              f"median {r['median_us']:.0f} µs, p99 {r['p99_us']:.0f} µs (half the round trip, 100 Hz, 200 B)")
+
+
+# -- run 2: eq28 on the wall clock, with faults ---------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def faults(namespaces, tmp_path_factory):
+    """eq28 (wall clock, 27 s) with the reference on the lab host; the timeline of faults (wall ns)."""
+    dep = Deployment(tmp_path_factory.mktemp("faults"), ("scenario=eq28", "clock=wall", "duration=27"))
+    t: dict[str, int] = {}
+    resets = {}
+    try:
+        for h in ("station", "lab", "robot"):
+            dep.start(h)
+        assert dep.wait_log("robot", "twin", "start: clock=", 90), {h: dep.text(h)[-800:] for h in HOSTS}
+        t["start"] = time.time_ns()
+        time.sleep(3.0)
+        t["cut"] = time.time_ns()
+        _ip("-n", NS["robot"], "link", "set", ROBOT_LAB_DEV, "down")
+        time.sleep(2.5)
+        _ip("-n", NS["robot"], "link", "set", ROBOT_LAB_DEV, "up")
+        t["restore"] = time.time_ns()
+        time.sleep(2.5)
+        t["reset1"] = time.time_ns()
+        resets["after link"] = dep.reset()
+        t["reset1_done"] = time.time_ns()
+        time.sleep(3.0)
+        t["router_kill"] = time.time_ns()
+        os.kill(dep.state("lab")["procs"]["router"]["pid"], signal.SIGKILL)
+        time.sleep(3.5)
+        t["reset2"] = time.time_ns()
+        resets["after router"] = dep.reset()
+        t["reset2_done"] = time.time_ns()
+        time.sleep(3.0)
+        t["controller_kill"] = time.time_ns()
+        os.kill(dep.state("robot")["procs"]["controller"]["pid"], signal.SIGKILL)
+        time.sleep(2.5)
+        t["recorder_kill"] = time.time_ns()
+        os.kill(dep.state("station")["procs"]["recorder"]["pid"], signal.SIGKILL)
+        time.sleep(2.5)
+        robot_code = dep.wait("robot", 60)
+        codes = dep.stop_all()
+        codes["robot"] = robot_code
+    finally:
+        for h in dep.procs:
+            dep.stop(h, 10)
+    station = dep.out("station")
+    files = sorted(station.glob("run.*.mcap")) + [station / "run.mcap"]
+    return dep, t, resets, codes, _messages([f for f in files if f.exists()])
+
+
+def _link_cut_figures(t, msgs) -> dict:
+    refs = [(lt, m) for lt, m in msgs["plan/reference"]]
+    last_ref = max((m for lt, m in refs if lt < t["restore"]), key=lambda m: m.stamp_ns)
+    promised = last_ref.next_ns or last_ref.stamp_ns + 50_000_000
+    stale = promised + round(REF_TIMEOUT_S * 1e9)
+    cmds = [m for _, m in msgs["cmd/wheels"] if m.stamp_ns >= last_ref.stamp_ns]
+    onset = next(m.stamp_ns for m in cmds if m.mode != "track")
+    states = [m for _, m in msgs["state/plant"]]
+    after = [s for s in states if s.stamp_ns >= onset]
+    rest = next(s.stamp_ns for s in after if _speed(s) < REST_SPEED and abs(s.Xdot[2]) < REST_SPEED)
+    window = [s for s in states if t["cut"] <= s.stamp_ns <= t["reset1"]]
+    return {"stale_ns": stale, "onset_ms": (onset - stale) / 1e6, "rest_s": (rest - stale) / 1e9,
+            "speed_at_stale": max((_speed(s) for s in states if abs(s.stamp_ns - stale) < 10_000_000), default=0.0),
+            "max_thetadot": max(abs(s.Xdot[2]) for s in window)}
+
+
+def test_link_cut_stops_the_robot_and_it_stays_stopped_until_reset(faults):
+    dep, t, resets, codes, msgs = faults
+    f = _link_cut_figures(t, msgs)
+    engaged = [(lt, m) for lt, m in msgs["safety/estop"] if m.engaged and t["cut"] < lt < t["reset1"]]
+    print(f"\nlink cut robot-lab: reference stale at +{(f['stale_ns'] - t['cut']) / 1e6:.0f} ms after the cut; "
+          f"controlled stop began {f['onset_ms']:.0f} ms after it went stale (speed then {f['speed_at_stale']:.3f} "
+          f"m/s); e-stop latched by {engaged[0][1].source if engaged else 'nobody'} at "
+          f"+{(engaged[0][1].stamp_ns - f['stale_ns']) / 1e6:.0f} ms; at rest {f['rest_s']:.2f} s after stale; "
+          f"max |θ̇| {f['max_thetadot']:.3f} rad/s")
+    assert f["onset_ms"] <= 200.0
+    assert engaged, "the monitor latched no e-stop when the reference went stale"
+    assert f["max_thetadot"] <= A_SAFE
+    assert f["rest_s"] <= 3.0  # the stopping budget: rest within ~2 s from 0.5 m/s (docs/safety.md)
+    states = [m for _, m in msgs["state/plant"]]
+    # the link is back (the lab's references arrive again) but nothing moves until the reset
+    assert any(t["restore"] < lt < t["reset1"] for lt, _ in msgs["plan/reference"])
+    held = [s for s in states if t["restore"] + 500_000_000 <= s.stamp_ns <= t["reset1"]]
+    assert held and max(_speed(s) for s in held) < REST_SPEED
+    assert resets["after link"].returncode == 0, resets["after link"].stdout + resets["after link"].stderr
+    moving = [s for s in states if t["reset1_done"] <= s.stamp_ns <= t["router_kill"]]
+    assert max(_speed(s) for s in moving) > 2 * REST_SPEED, "the run did not resume after the reset"
+
+
+def test_router_restart_on_the_lab_host_stops_then_resumes_with_a_reset(faults):
+    dep, t, resets, codes, msgs = faults
+    lab = dep.state("lab")
+    assert lab["restarts"].get("router") == 1, lab["events"]
+    refs = [lt for lt, _ in msgs["plan/reference"]]
+    before = max(lt for lt in refs if lt < t["router_kill"] + 50_000_000)
+    back = min(lt for lt in refs if lt > t["router_kill"] + 50_000_000)
+    engaged = [m for lt, m in msgs["safety/estop"] if m.engaged and t["router_kill"] < lt < t["reset2"]]
+    states = [m for _, m in msgs["state/plant"]]
+    stopped = [s for s in states if back <= s.stamp_ns <= t["reset2"]]
+    window = [s for s in states if t["router_kill"] <= s.stamp_ns <= t["reset2_done"]]
+    print(f"\nlab router SIGKILL: references gap {(back - before) / 1e9:.2f} s (restarted by its launcher, clients "
+          f"reconnected); e-stop by {engaged[0].source if engaged else 'nobody'}; max |θ̇| "
+          f"{max(abs(s.Xdot[2]) for s in window):.3f} rad/s")
+    assert engaged
+    assert stopped and _speed(stopped[-1]) < REST_SPEED
+    assert max(abs(s.Xdot[2]) for s in window) <= A_SAFE
+    assert resets["after router"].returncode == 0, resets["after router"].stdout + resets["after router"].stderr
+    moving = [s for s in states if t["reset2_done"] <= s.stamp_ns <= t["controller_kill"]]
+    assert max(_speed(s) for s in moving) > 2 * REST_SPEED, "the run did not resume after the reset"
+
+
+def test_a_lost_controller_is_not_restarted_the_launcher_stops_the_robot(faults):
+    dep, t, _, codes, msgs = faults
+    robot = dep.state("robot")
+    assert "controller" not in robot["restarts"]
+    assert any("controller" in f and "not restarted" in f for f in robot["failures"]), robot["failures"]
+    assert codes["robot"] == 1  # a lost safety-loop service is a failed run
+    by_launch = [m for lt, m in msgs["safety/estop"] if m.engaged and m.source == "launch"]
+    assert by_launch and "controller" in by_launch[0].reason
+    states = [m for _, m in msgs["state/plant"] if m.stamp_ns > t["controller_kill"]]
+    assert states and max(abs(s.Xdot[2]) for s in states) <= A_SAFE
+
+
+def test_the_recorder_is_restarted_into_a_new_file(faults):
+    dep, t, _, codes, msgs = faults
+    station = dep.state("station")
+    assert station["restarts"].get("recorder") == 1, station["events"]
+    assert (dep.out("station") / "run.1.mcap").exists() and (dep.out("station") / "run.mcap").exists()
+    assert any(lt > t["recorder_kill"] for lt, _ in msgs["state/plant"])
+    assert codes["station"] == 0
+
+
+def test_control_tick_on_the_robot_host_with_and_without_the_remote_services(faults):
+    """The twin's tick (its states' receive times on the station; their stamps are the tick schedule) and the
+    loop's turnaround (state → command, both as received by
+    the station: the robot-local part), while the lab's reference is attached (before the cut) and while the
+    lab is cut off (the controller commands the stop on the robot host alone). Printed."""
+    _, t, _, _, msgs = faults
+    st_log = {m.stamp_ns: lt for lt, m in msgs["state/plant"]}
+    cmd_log = {m.stamp_ns: lt for lt, m in msgs["cmd/wheels"]}
+    f = _link_cut_figures(t, msgs)
+    for label, lo, hi in (("remote attached", t["start"] + 500_000_000, t["cut"]),
+                          ("lab cut off", f["stale_ns"] + 500_000_000, t["restore"])):
+        stamps = sorted(s for s in st_log if lo <= s <= hi)
+        assert len(stamps) > 100, (label, len(stamps))
+        received = [st_log[s] for s in stamps]
+        tick = _stats([(b - a) / 1e6 for a, b in zip(received, received[1:], strict=False)])
+        turn = _stats([(cmd_log[s] - st_log[s]) / 1e6 for s in stamps if s in cmd_log])
+        print(f"robot tick, {label}: period (as received on the station) median {tick[0]:.2f} ms p99 "
+              f"{tick[1]:.2f} ms; state→command median {turn[0]:.2f} ms p99 {turn[1]:.2f} ms ({len(stamps)} ticks)")
+        assert 4.0 <= tick[0] <= 6.0  # 200 Hz
