@@ -24,7 +24,8 @@ of `state/plant`), started once everything else is up. Plants may carry
 conditions (the twin `when = "not robot"`, the motor bridge `when = "robot"`)
 as long as every run starts exactly one of them, last.
 Unknown keys, unknown services, bad placeholders or conditions: one-line
-ConfigError (exit 2). The multi-host issue adds a `host` key to `[[service]]`.
+ConfigError (exit 2). Which host runs each service of a stack is a deployment manifest's
+(`services/deploy/manifest.py`, `cushion launch`).
 """
 
 from __future__ import annotations

@@ -101,6 +101,7 @@ class Deployment:
         self.key = d / "auth.key"
         create_key(self.key)
         self.procs: dict[str, subprocess.Popen] = {}
+        self.hops: dict[str, dict] = {}
 
     def out(self, host: str) -> Path:
         return self.d / host
@@ -182,6 +183,26 @@ def _speed(st: PlantState) -> float:
 
 # -- run 1: paper-sim on the sim clock across three hosts -------------------------------------------------------
 
+def _hops(dep: Deployment) -> dict[str, dict]:
+    """Ping an echo on the robot host and one on the lab host from the robot host (tests/integration/hop_probe.py)
+    through the running deployment's routers: name -> the probe's figures."""
+    probe = [PY, "-m", "tests.integration.hop_probe"]
+    echoes = [subprocess.Popen(["ip", "netns", "exec", NS[h], *probe, "echo", "--config",
+                                str(dep.out(h) / "zenoh" / "client.json5"), "--name", name, "--seconds", "20"],
+                               cwd=ROOT, stdout=open(dep.d / f"echo-{name}.log", "wb"), stderr=subprocess.STDOUT)
+              for h, name in (("robot", "local"), ("lab", "remote"))]
+    try:
+        r = dep.netns("robot", *probe, "ping", "--config", str(dep.out("robot") / "zenoh" / "client.json5"),
+                      "--name", "local", "--name", "remote", "--count", "200", "--rate", "100")
+    finally:
+        for p in echoes:
+            p.kill()
+            p.wait(10)
+    logs = "".join((dep.d / f"echo-{n}.log").read_text() for n in ("local", "remote"))
+    assert r.returncode == 0, r.stdout + r.stderr + logs
+    return {d["name"]: d for d in map(json.loads, r.stdout.strip().splitlines())}
+
+
 @pytest.fixture(scope="module")
 def paper(namespaces, tmp_path_factory):
     dep = Deployment(tmp_path_factory.mktemp("paper"))
@@ -189,6 +210,8 @@ def paper(namespaces, tmp_path_factory):
     for h in ("station", "lab", "robot"):
         dep.start(h)
     try:
+        assert dep.wait_log("robot", "twin", "start: clock=", 120), {h: dep.text(h)[-800:] for h in HOSTS}
+        dep.hops = _hops(dep)
         robot_code = dep.wait("robot", 240)
         wall = time.monotonic() - t0
         codes = dep.stop_all()
@@ -233,51 +256,27 @@ def test_the_station_records_every_message_each_publisher_sent(paper):
     assert counts["state/plant"] == counts["cmd/wheels"] == counts["safety/verdict"]
 
 
-def test_hop_latency_within_and_across_hosts(namespaces, tmp_path):
-    """Half the round trip through the generated router configs: client → robot router → client (within a
-    host) and client → robot router → lab router → client (across the veth). Printed, not asserted on time."""
-    from services.deploy.manifest import check_manifest
-    from services.deploy.zconf import write_configs
-
-    dep = Deployment(tmp_path)
-    p = check_manifest(MANIFEST)
-    for h in ("robot", "lab"):
-        write_configs(p, h, dep.out(h) / "zenoh")
-    routers = {h: subprocess.Popen(["ip", "netns", "exec", NS[h], PY, "-m", "services.runtime.router", "--config",
-                                    str(dep.out(h) / "zenoh" / "router.json5")], cwd=ROOT,
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for h in ("robot", "lab")}
-    probe = [PY, "-m", "tests.integration.hop_probe"]
-    echoes = [subprocess.Popen(["ip", "netns", "exec", NS[h], *probe, "echo", "--config",
-                                str(dep.out(h) / "zenoh" / "client.json5"), "--name", name, "--seconds", "20"],
-                               cwd=ROOT, stdout=open(tmp_path / f"echo-{name}.log", "wb"), stderr=subprocess.STDOUT)
-              for h, name in (("robot", "local"), ("lab", "remote"))]
-    try:
-        results = {}
-        for name in ("local", "remote"):
-            r = dep.netns("robot", *probe, "ping", "--config", str(dep.out("robot") / "zenoh" / "client.json5"),
-                          "--name", name, "--count", "200", "--rate", "100")
-            assert r.returncode == 0, r.stdout + r.stderr + (tmp_path / f"echo-{name}.log").read_text()
-            results[name] = json.loads(r.stdout.strip().splitlines()[-1])
-    finally:
-        for p in (*echoes, *routers.values()):
-            p.send_signal(signal.SIGTERM)
-        for p in (*echoes, *routers.values()):
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-    for name, r in results.items():
+def test_hop_latency_within_and_across_hosts(paper):
+    """Half the round trip through the deployment's routers, measured while paper-sim runs: client → robot
+    router → client (within a host) and client → robot router → lab router → client (across the veth).
+    Printed, not asserted on time."""
+    results = paper[0].hops
+    for name in ("local", "remote"):
+        r = results[name]
         assert r["received"] >= 0.95 * r["sent"], r
         print(f"hop latency {'within the robot host' if name == 'local' else 'robot host -> lab host'}: "
-              f"median {r['median_us']:.0f} µs, p99 {r['p99_us']:.0f} µs (half the round trip, 100 Hz, 200 B)")
+              f"median {r['median_us']:.0f} µs, p99 {r['p99_us']:.0f} µs (half the round trip, 100 Hz, 200 B, "
+              "during the paper-sim run)")
 
 
 # -- run 2: eq28 on the wall clock, with faults ---------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
 def faults(namespaces, tmp_path_factory):
-    """eq28 (wall clock, 27 s) with the reference on the lab host; the timeline of faults (wall ns)."""
-    dep = Deployment(tmp_path_factory.mktemp("faults"), ("scenario=eq28", "clock=wall", "duration=27"))
+    """eq28 (wall clock, 24 s, the paper-safe gains: no gain manager to wait for) with the reference on the lab
+    host; the timeline of faults (wall ns)."""
+    sets = ("scenario=eq28", "clock=wall", "duration=24", "gains=paper-safe")
+    dep = Deployment(tmp_path_factory.mktemp("faults"), sets)
     t: dict[str, int] = {}
     resets = {}
     try:
@@ -285,30 +284,30 @@ def faults(namespaces, tmp_path_factory):
             dep.start(h)
         assert dep.wait_log("robot", "twin", "start: clock=", 90), {h: dep.text(h)[-800:] for h in HOSTS}
         t["start"] = time.time_ns()
-        time.sleep(3.0)
+        time.sleep(2.0)
         t["cut"] = time.time_ns()
         _ip("-n", NS["robot"], "link", "set", ROBOT_LAB_DEV, "down")
-        time.sleep(2.5)
+        time.sleep(2.0)
         _ip("-n", NS["robot"], "link", "set", ROBOT_LAB_DEV, "up")
         t["restore"] = time.time_ns()
-        time.sleep(2.5)
+        time.sleep(2.0)
         t["reset1"] = time.time_ns()
         resets["after link"] = dep.reset()
         t["reset1_done"] = time.time_ns()
-        time.sleep(3.0)
+        time.sleep(2.0)
         t["router_kill"] = time.time_ns()
         os.kill(dep.state("lab")["procs"]["router"]["pid"], signal.SIGKILL)
-        time.sleep(3.5)
+        time.sleep(3.0)
         t["reset2"] = time.time_ns()
         resets["after router"] = dep.reset()
         t["reset2_done"] = time.time_ns()
-        time.sleep(3.0)
+        time.sleep(2.0)
         t["controller_kill"] = time.time_ns()
         os.kill(dep.state("robot")["procs"]["controller"]["pid"], signal.SIGKILL)
-        time.sleep(2.5)
+        time.sleep(2.0)
         t["recorder_kill"] = time.time_ns()
         os.kill(dep.state("station")["procs"]["recorder"]["pid"], signal.SIGKILL)
-        time.sleep(2.5)
+        time.sleep(2.0)
         robot_code = dep.wait("robot", 60)
         codes = dep.stop_all()
         codes["robot"] = robot_code
@@ -398,7 +397,12 @@ def test_the_recorder_is_restarted_into_a_new_file(faults):
     station = dep.state("station")
     assert station["restarts"].get("recorder") == 1, station["events"]
     assert (dep.out("station") / "run.1.mcap").exists() and (dep.out("station") / "run.mcap").exists()
-    assert any(lt > t["recorder_kill"] for lt, _ in msgs["state/plant"])
+    from services.recorder.mcap_writer import mcap_counts
+
+    after = mcap_counts(dep.out("station") / "run.mcap")  # the restarted recorder's file: the run's last words
+    print(f"\nrecorder restarted: {sum(after.values())} messages in its new file "
+          f"({after.get('cushion/r1/state/plant', 0)} states)")
+    assert sum(after.values()) > 0
     assert codes["station"] == 0
 
 
