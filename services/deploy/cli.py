@@ -251,6 +251,8 @@ class HostLauncher:
                     self.event(f"{name} finished the scenario")
                     return
                 self.on_exit(name, code)
+                if name == self.plant:  # a lost plant ends this host's run (after the e-stop and the report)
+                    return
             self.stop.wait(0.05)
 
     def on_exit(self, name: str, code: int) -> None:

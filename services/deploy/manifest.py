@@ -584,6 +584,10 @@ def plan(m: Manifest, run_dirs: dict[str, Path | str] | None = None) -> Plan:
                 warnings.append(f"{m.path}: warning: {msg} (split_safety_loop = true)")
             else:
                 err(msg + "; keep it on the safety host or say split_safety_loop = true")
+    sec = m.security
+    if sec.dir is not None and not sec.dir.is_dir():
+        warnings.append(f"{m.path}: warning: [security] dir {sec.dir} does not exist yet: create the "
+                        f"{'credentials' if sec.mode == 'usrpwd' else 'certificates'} there before launching")
     if values["clock"] == "sim" and len({s.host for s in out.services}) > 1:
         warnings.append(f"{m.path}: note: sim clock across hosts: the plant owns the clock and waits for remote "
                         "services each tick, so the run goes at the pace of the slowest link")

@@ -235,3 +235,22 @@ def test_set_aside_keeps_every_recording(tmp_path):
     (tmp_path / "run.1.mcap").write_text("old")
     assert set_aside([str(f), str(tmp_path / "missing.rrd")]) == [tmp_path / "run.2.mcap"]
     assert not f.exists() and (tmp_path / "run.1.mcap").read_text() == "old"
+
+
+def test_per_service_parameters_arguments_and_restart(tmp_path):
+    params = tmp_path / "planner.toml"
+    params.write_text("")
+    text = BASE.format(split="") + f"""
+[service.planner]
+params = "{params.name}"
+args = ["--log-level", "DEBUG"]
+
+[service.ultrasonics]
+restart = "never"
+"""
+    p = check_manifest(_write(tmp_path, text))
+    planner = next(s for s in p.services if s.name == "planner")
+    assert planner.args[-4:] == ("--log-level", "DEBUG", "--params", str(params.resolve()))
+    assert next(s for s in p.services if s.name == "ultrasonics").restart == "never"
+    assert next(s for s in p.services if s.name == "recorder").restart == "on-failure"
+    assert all(s.restart == "never" for s in p.services if s.name in ("twin", "controller", "monitor", "planner"))
