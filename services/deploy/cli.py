@@ -268,7 +268,10 @@ class HostLauncher:
             self.event(f"{name} exited (code {code}): restarting ({policy}, restart {n + 1})", "warning")
             if name == "router":
                 time.sleep(ROUTER_RESTART_DELAY_S)
-                self.start_router()
+                try:
+                    self.start_router()
+                except RuntimeError as exc:  # its exit is seen on the next pass and restarted again (bounded)
+                    self.event(str(exc), "error")
             else:
                 self.stop.wait(RESTART_DELAY_S)
                 if self.stop.is_set():

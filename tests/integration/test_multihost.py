@@ -154,9 +154,16 @@ class Deployment:
         return subprocess.run(["ip", "netns", "exec", NS[host], *cmd], capture_output=True, text=True, cwd=ROOT,
                               timeout=timeout, env=dict(os.environ))
 
-    def reset(self) -> subprocess.CompletedProcess:
-        return self.netns("robot", PY, "-m", "services.cli", "estop", "--reset", "--auth-key", str(self.key),
-                          "--config", str(self.out("robot") / "zenoh" / "client.json5"), "--timeout", "5")
+    def reset(self, tries: int = 3) -> subprocess.CompletedProcess:
+        """`cushion estop --reset` on the robot host; again (up to `tries`, 1 s apart) while the monitor refuses
+        it because the cause persists (a link or router still coming back on the loaded machine)."""
+        for _ in range(tries):
+            r = self.netns("robot", PY, "-m", "services.cli", "estop", "--reset", "--auth-key", str(self.key),
+                           "--config", str(self.out("robot") / "zenoh" / "client.json5"), "--timeout", "5")
+            if r.returncode == 0:
+                return r
+            time.sleep(1.0)
+        return r
 
 
 def _messages(paths: list[Path], robot: str = "r1") -> dict[str, list[tuple[int, object]]]:
