@@ -12,7 +12,8 @@
 
 Every service unit stops with `KillSignal=SIGINT`, as zenoh's own `zenohd.service` (the services turn SIGINT
 and SIGTERM into a clean close of their zenoh session). The recorder's unit moves its previous files aside
-before a restart (`ExecStartPre`), so a restart does not overwrite the recording.
+before a restart (`ExecStartPre`), so a restart does not overwrite the recording. Unlike the launcher,
+systemd does not watch the run: the twin stops at its scenario's end (its time limit), not on arrival.
 """
 
 from __future__ import annotations
