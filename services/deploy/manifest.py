@@ -512,8 +512,15 @@ def run_values(m: Manifest, run_dir: Path | str) -> dict[str, object]:
         "calibration": None, "marker_size": None, "occlude": None, "occlude_from": None, "occlude_for": None,
         "odometry": True, "estimate_load": False, "plant": m.plant, "robot": robot_plant,
         "can": r.get("can") if robot_plant else None,
+        # run values of stacks with a standby plant and a shadow twin (`cushion run --standby`, `--no-shadow`):
+        # one plant, no standby, no shadow twin unless the robot is the plant
+        "standby": None, "twin_up": not robot_plant, "robot_up": robot_plant, "twin_role": None,
+        "robot_role": None, "shadow": robot_plant,
     }
-    assert set(values) == set(VARIABLES), sorted(set(values) ^ set(VARIABLES))  # a new run value: map it here
+    missing = sorted(set(VARIABLES) - set(values))
+    if missing:  # a run value added to the stacks that a manifest cannot set yet: say so, do not guess
+        raise ManifestError([f"{m.path}: the stack's run value {missing[0]} is not known to cushion launch "
+                             "(services/deploy/manifest.py run_values)"])
     return values
 
 
