@@ -25,7 +25,8 @@ conditions (the twin `when = "twin_up"`, the motor bridge `when = "robot_up"`)
 as long as every run starts exactly one of them, last, or with `--standby` two, the last two (the run ends
 when both have finished).
 Unknown keys, unknown services, bad placeholders or conditions: one-line
-ConfigError (exit 2). The multi-host issue adds a `host` key to `[[service]]`.
+ConfigError (exit 2). Which host runs each service of a stack is a deployment manifest's
+(`services/deploy/manifest.py`, `cushion launch`).
 """
 
 from __future__ import annotations
