@@ -241,7 +241,7 @@ def names(service: str, text: str) -> bool:
 def run_case(case: Case, out: Path, seed: int = SEED, timeout: float = 180.0) -> Outcome:
     """Run one case; return its outcome (the run directory is `out`)."""
     from services.run.cli import parser, run
-    from services.runtime.bus import Node, build_config
+    from services.runtime.bus import Node
 
     spec = SCENARIOS[case.scenario]
     argv = list(spec.argv)
@@ -287,7 +287,7 @@ def run_case(case: Case, out: Path, seed: int = SEED, timeout: float = 180.0) ->
 
     def hook(stack, watch) -> None:
         watch_ref["w"] = watch
-        node = Node("faults", args.robot, build_config(connect=[stack.endpoint]))
+        node = Node("faults", args.robot, stack.client_config("operator"))  # a read-only probe
         node.open()
         probe.append(node)
         node.subscribe("safety/estop", on_estop)

@@ -16,6 +16,11 @@ no key (it is signed when one is given). The command then waits, bounded by `--t
    request, or the monitor's refusal (it re-publishes the engaged e-stop
    when a reset from a source it does not allow arrives).
 
+Against a router with access control (every `cushion run` unless `--insecure`) the session needs the
+operator's credentials: `--run-dir runs/<name>` takes them from the run directory (`zenoh/operator.json`),
+with its router's endpoint and, for `--reset`, its deployment key; or give `--zenoh-auth FILE` (and
+`--connect`, `--auth-key`) yourself. The operator may put `safety/estop` and nothing that moves the robot.
+
 It prints one line. Exit codes: 0 delivered (and, if a monitor answered, it
 agrees); 1 not delivered, refused or contradicted by the monitor, or the
 router cannot be reached; 2 bad arguments.
@@ -92,6 +97,32 @@ def _same(a: EStop, b: EStop) -> bool:
     return (a.engaged, a.source, a.reason, a.stamp_ns) == (b.engaged, b.source, b.reason, b.stamp_ns)
 
 
+def from_run_dir(args) -> None:
+    """Fill --zenoh-auth, --connect and --auth-key from a run directory (ConfigError, naming what is missing)."""
+    from pathlib import Path
+
+    from services.runtime.errors import ConfigError
+    from services.runtime.security import OPERATOR
+
+    d = Path(args.run_dir)
+    if not d.is_dir():
+        raise ConfigError(f"--run-dir: {d} is not a directory")
+    if args.zenoh_auth is None:
+        creds = d / "zenoh" / f"{OPERATOR}.json"
+        if creds.is_file():
+            args.zenoh_auth = str(creds)
+        elif (d / "zenoh").exists() or not (d / "endpoint").exists():  # neither a secured nor an --insecure run
+            raise ConfigError(f"--run-dir: no operator credentials in {d} ({creds} not found; cushion run makes "
+                              "them unless --insecure)")
+    if not args.connect:
+        endpoint = d / "endpoint"
+        if not endpoint.is_file():
+            raise ConfigError(f"--run-dir: no router endpoint in {d} ({endpoint}); give --connect")
+        args.connect = [endpoint.read_text().strip()]
+    if args.auth_key is None and (d / "auth.key").is_file():
+        args.auth_key = str(d / "auth.key")
+
+
 def main(argv: list[str]) -> int:
     from services.runtime.bus import Node
     from services.runtime.config import auth_key, service_parser, zenoh_config
@@ -103,7 +134,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--source", default="user", help="who asks (the monitor allows resets only from its "
                    "reset sources, default user)")
     p.add_argument("--timeout", type=float, default=3.0, help="bound on waiting for delivery and the monitor (s)")
+    p.add_argument("--run-dir", metavar="DIR", help="a cushion run's directory: the operator's zenoh credentials "
+                   "(DIR/zenoh/operator.json), the router's endpoint (DIR/endpoint) and the deployment key "
+                   "(DIR/auth.key), unless given by --zenoh-auth, --connect or --auth-key")
     args = p.parse_args(argv)
+    if args.run_dir is not None:
+        from_run_dir(args)
     if not _SOURCE_RE.match(args.source):
         raise ConfigError(f"--source must be 1-64 of [A-Za-z0-9_.:/-], got {args.source!r}")
     if len(args.reason) > 512:
@@ -136,7 +172,8 @@ def main(argv: list[str]) -> int:
                 delivered, verdict, last = w.delivered, w.verdict(engage, args.source), w.status
     except ConnectionError as exc:
         where = ", ".join(args.connect) or "the configured router"
-        print(f"error: cannot reach the zenoh router at {where}: {str(exc).split('  at ')[0]}")
+        print(f"error: cannot reach the zenoh router at {where}: {str(exc).split('  at ')[0]}"
+              + ("" if args.zenoh_auth else "; for a cushion run: --run-dir runs/<name>"))
         return 1
     head = f"e-stop {what} by {args.source} ({reason!r})"
     if verdict is not None:

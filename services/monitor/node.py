@@ -217,8 +217,16 @@ def _is_warning(text: str) -> bool:
 
 
 def main(argv: list[str]) -> int:
-    from services.runtime.bus import Node, build_config
-    from services.runtime.config import _Parser, auth_key, load_params, service_parser, setup_logging, stop_event
+    from services.runtime.bus import Node
+    from services.runtime.config import (
+        _Parser,
+        auth_key,
+        load_params,
+        service_parser,
+        setup_logging,
+        stop_event,
+        zenoh_config,
+    )
 
     prog, about = "cushion monitor", ("Live safety monitor: |θ̇| ≤ a, collisions, lost or stale critical services; "
                                       "latches safety/estop in enforce mode.")
@@ -252,8 +260,7 @@ def main(argv: list[str]) -> int:
         from dataclasses import replace
 
         params = replace(params, deadlines=replace(params.deadlines, state_estimate=0.1)).validate()
-    conf = build_config(args.config, mode=args.zenoh_mode, connect=args.connect, listen=args.listen,
-                        overrides=args.cfg)
+    conf = zenoh_config(args, mode=args.zenoh_mode)
     key = auth_key(args)
     log = setup_logging(SERVICE, args.log_level)
     stop = stop_event()

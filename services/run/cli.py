@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from services.runtime.config import DEPLOY_DIR, _Parser
 from services.runtime.errors import ConfigError
 
 from .camera_fit import check_camera_view
-from .stack import AUTH_KEY_FILE, DEFAULT_STACK, build, load_stack, run_values
+from .stack import AUTH_KEY_FILE, CREDENTIALS_DIR, DEFAULT_STACK, build, load_stack, run_values
 from .summary import format_summary, recording_summary, summarize
 from .supervise import BusWatch, supervise
 
@@ -61,7 +62,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--stack", default=str(DEFAULT_STACK),
                    help="stack file: the services to start, their arguments and start order "
                         "(default deploy/stacks/twin.toml)")
-    p.add_argument("--connect", help="use this router endpoint instead of starting an embedded one")
+    p.add_argument("--connect", help="use this router endpoint instead of starting an embedded one (needs --insecure: "
+                   "the run cannot give credentials to a router it did not start)")
+    p.add_argument("--security", choices=["usrpwd", "mtls"], default="usrpwd",
+                   help="how the run's sessions authenticate to its router, which enforces the access control "
+                        "(README, Security): usrpwd (default) a random password per service, mtls a client "
+                        "certificate per service from a fresh CA; credentials in <run dir>/zenoh/ (mode 0600)")
+    p.add_argument("--insecure", action="store_true",
+                   help="debugging only: no credentials, no access control (anyone who reaches the router may "
+                        "publish anything); every log line and the summary say INSECURE")
     p.add_argument("--robot", default="r1")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--view", action="store_true", help="spawn a rerun viewer and stream the run to it live")
@@ -140,6 +149,8 @@ def check_args(args: argparse.Namespace):
         raise ConfigError("--estimate-load and --no-estimate-load need --feedback camera")
     if not (args.timeout > 0):
         raise ConfigError("--timeout must be positive")
+    if args.connect is not None and not args.insecure:
+        raise ConfigError("--connect needs --insecure: the run cannot give credentials to a router it did not start")
     if args.duration is not None and not (0 < args.duration <= 3600):
         raise ConfigError(f"--duration must be in (0, 3600] s, got {args.duration:g}")
     try:
@@ -220,8 +231,10 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     if spec.kind == "world":
         watch.goal = (*spec.source.goal, spec.source.goal_tolerance)
     services = build(stack, run_values(args, spec, out))
-    codes, failures = supervise(args, services, watch, out, on_started)
+    security = credentials(args, services, out)
+    codes, failures = supervise(args, services, watch, out, on_started, security)
     summary = summarize(args, spec, gains, watch, time.monotonic() - t_wall0, codes, failures, out)
+    summary["security"] = security_summary(security)
     if any(s.name == "recorder" for s in services):
         summary["recording"] = recording_summary(out, args.robot)
         summary["failures"] += recording_gaps(summary["recording"], summary["messages"])
@@ -229,6 +242,31 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     summary["exit_code"] = code
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     return code, summary
+
+
+def credentials(args: argparse.Namespace, services, out: Path):
+    """Fresh credentials for this run's router and every process of it in `<out>/zenoh/` (0700; each file
+    0600), or None with --insecure (then the old ones are removed: they would describe another run)."""
+    import shutil
+
+    from services.runtime.security import prepare, principals_for
+
+    shutil.rmtree(out / CREDENTIALS_DIR, ignore_errors=True)
+    if args.insecure:
+        print("INSECURE: --insecure: no zenoh credentials and no access control on this run's router", file=sys.stderr)
+        return None
+    try:
+        return prepare(out / CREDENTIALS_DIR, principals_for(s.name for s in services), args.security, args.robot)
+    except ConfigError as exc:
+        raise ConfigError(f"{exc} (a service the registry does not know has no principal: run it --insecure)") \
+            from None
+
+
+def security_summary(security) -> dict:
+    """What the summary says of the run's security."""
+    if security is None:
+        return {"mode": "insecure", "principals": [], "credentials": None}
+    return {"mode": security.mode, "principals": sorted(security.files), "credentials": str(security.directory)}
 
 
 def recording_gaps(recording: dict, seen: dict[str, int]) -> list[str]:

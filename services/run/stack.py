@@ -42,6 +42,8 @@ from services.runtime.errors import ConfigError
 
 DEFAULT_STACK = DEPLOY_DIR / "stacks" / "twin.toml"
 AUTH_KEY_FILE = "auth.key"  # in the run directory: `cushion run` writes a fresh one (services.common.auth)
+CREDENTIALS_DIR = "zenoh"  # in the run directory: the run's zenoh credentials (services.runtime.security)
+ENDPOINT_FILE = "endpoint"  # in the run directory: the embedded router's endpoint (for cushion estop --run-dir)
 
 #: The run values a stack may name in a placeholder or a condition (units where they have one).
 VARIABLES: dict[str, str] = {

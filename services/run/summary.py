@@ -284,6 +284,12 @@ def format_summary(s: dict) -> str:
     if rec and rec.get("mcap"):
         lines.append(f"  recorded          {sum(rec['messages'].values())} messages to {rec['mcap']}"
                      + (f" and {rec['rrd']}" if rec.get("rrd") else ""))
+    sec = s.get("security")
+    if sec:
+        lines.append("  security          " + (
+            "INSECURE (--insecure): no zenoh credentials, no access control" if sec["mode"] == "insecure" else
+            f"{sec['mode']} + access control ({len(sec['principals'])} principals; credentials in "
+            f"{sec['credentials']})"))
     for f in s["failures"]:
         lines.append(f"  FAILURE: {f}")
     if s.get("stopped_by"):

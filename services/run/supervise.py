@@ -40,12 +40,13 @@ from schemas import (
 from services.common.limits import REST_SPEED
 from services.common.stamps import STATE_HORIZON_S, state_rejection
 from services.common.ticks import TickGrid
-from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.bus import Node, wait_alive
 from services.runtime.errors import RunError
 from services.runtime.launch import Stack
+from services.runtime.security import SUPERVISOR, Prepared
 from services.vision.camera import CameraModel
 
-from .stack import Launch
+from .stack import ENDPOINT_FILE, Launch
 
 
 @dataclass
@@ -140,19 +141,21 @@ class BusWatch:
 
 
 def supervise(args: argparse.Namespace, services: list[Launch], watch: BusWatch, out: Path,
-              on_started: Callable[[Stack, BusWatch], None] | None = None) -> tuple[dict[str, int | None], list[str]]:
+              on_started: Callable[[Stack, BusWatch], None] | None = None,
+              security: Prepared | None = None) -> tuple[dict[str, int | None], list[str]]:
     """Start `services` in order (the plant last), wait for the plant to finish, stop everything.
 
     Returns (exit code per service, failures). `on_started(stack, watch)` runs once every service has
-    started (a test hook).
+    started (a test hook). `security`: the credentials of the router and every process (None: insecure).
     """
     failures: list[str] = []
     plant = services[-1].name
-    with Stack(out / "logs", robot=args.robot, endpoint=args.connect) as stack:
+    with Stack(out / "logs", robot=args.robot, endpoint=args.connect, security=security) as stack:
         if args.connect is None:
             stack.start_router()
+            (out / ENDPOINT_FILE).write_text(stack.endpoint + "\n")
         router = stack.procs.get("router")
-        with Node("run", args.robot, build_config(connect=[stack.endpoint])) as sup:
+        with Node("run", args.robot, stack.client_config(SUPERVISOR)) as sup:
             sup.session.declare_subscriber(sup.keys.all, watch.on_sample)
             sup.watch_alive(watch.on_alive)
             for svc in services:

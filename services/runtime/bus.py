@@ -61,8 +61,10 @@ def build_config(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     overrides: Sequence[str] = (),
+    auth: str | Path | None = None,
 ) -> zenoh.Config:
-    """Build a zenoh Config: file, then mode/connect/listen flags, then KEY:VALUE overrides.
+    """Build a zenoh Config: file, then mode/connect/listen flags, then the credentials file `auth`
+    (`--zenoh-auth`: zenoh key paths -> values, services.runtime.security), then KEY:VALUE overrides.
 
     With no file and no endpoints a client connecting to the local router on
     127.0.0.1:7447 is configured. Raises ConfigError with one line on any
@@ -88,6 +90,11 @@ def build_config(
             conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if auth is not None:
+            from .security import read_overrides
+
+            for key, value in read_overrides(auth).items():
+                conf.insert_json5(key, value)
         for item in overrides:
             key, sep, value = item.partition(":")
             if not sep or not key:
@@ -96,6 +103,17 @@ def build_config(
     except zenoh.ZError as exc:
         raise ConfigError(f"bad zenoh config: {exc}") from None
     return conf
+
+
+def authenticated(conf: zenoh.Config) -> bool:
+    """Whether a config authenticates its sessions: a client by user/password or a client certificate
+    (mutual TLS); a router by a password dictionary or mutual TLS (a session without them is open to
+    anyone who reaches it, or opens one to anything)."""
+    usrpwd = json.loads(conf.get_json("transport/auth/usrpwd"))
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    if json.loads(conf.get_json("mode")) == "router":
+        return bool(usrpwd.get("dictionary_file")) or bool(tls.get("enable_mtls") and tls.get("listen_certificate"))
+    return bool(usrpwd.get("user")) or bool(tls.get("enable_mtls") and tls.get("connect_certificate"))
 
 
 class TypedPublisher:
@@ -169,7 +187,11 @@ class Node:
         try:
             self.session = zenoh.open(self._config)
         except zenoh.ZError as exc:
-            raise ConnectionError(f"{self.name}: cannot open zenoh session: {exc}") from None
+            hint = "" if authenticated(self._config) else (
+                " (this session has no zenoh credentials, which a router with access control refuses: give "
+                "--zenoh-auth FILE, e.g. <run dir>/zenoh/<principal>.json)")
+            raise ConnectionError(f"{self.name}: cannot open zenoh session: {str(exc).split('  at ')[0]}{hint}") \
+                from None
         diag_key = self.keys.diag(self.name)
         self._diag_pub = self.session.declare_publisher(
             diag_key, encoding=_encoding(ServiceStatus), congestion_control=zenoh.CongestionControl.BLOCK)

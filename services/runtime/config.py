@@ -146,6 +146,9 @@ def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
                    help="zenoh endpoint to connect to (default tcp/127.0.0.1:7447)")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on")
     g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE", help="zenoh config override (JSON5)")
+    g.add_argument("--zenoh-auth", metavar="FILE", help="this process's zenoh credentials (JSON of zenoh config "
+                   "key paths, mode 0600; `cushion run` writes one per service in <run dir>/zenoh/): user/password "
+                   "or client certificate; the router's file adds the access control")
     p.add_argument("--params", help="service parameter file (TOML)")
     p.add_argument("--auth-key", metavar="FILE", help="the deployment key (hex, mode 0600; `cushion run` makes one "
                    "per run): signs this service's diagnostics, and e-stop resets are obeyed only with its tag")
@@ -153,11 +156,36 @@ def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
     return p
 
 
-def zenoh_config(args: argparse.Namespace):
-    from .bus import build_config
+def zenoh_config(args: argparse.Namespace, mode: str | None = "--mode"):
+    """The zenoh config the common flags describe (`mode`: the zenoh mode instead of --mode's, for the
+    monitor's --zenoh-mode). A config without credentials marks every log line of this process INSECURE."""
+    from .bus import authenticated, build_config
 
-    return build_config(args.config, mode=args.mode, connect=args.connect, listen=args.listen,
-                        overrides=args.cfg)
+    conf = build_config(args.config, mode=args.mode if mode == "--mode" else mode, connect=args.connect,
+                        listen=args.listen, overrides=args.cfg, auth=getattr(args, "zenoh_auth", None))
+    mark_insecure(not authenticated(conf))
+    return conf
+
+
+INSECURE_PREFIX = "INSECURE "
+_insecure = False
+
+
+def _format(name: str) -> str:
+    return f"%(asctime)s {INSECURE_PREFIX if _insecure else ''}{name} %(levelname)s %(message)s"
+
+
+def mark_insecure(insecure: bool = True) -> None:
+    """Prefix every log line of this process with INSECURE (its zenoh session has no credentials: anyone
+    who reaches the router may speak as it), from now on, also for loggers set up before."""
+    global _insecure
+    _insecure = insecure
+    for h in logging.getLogger().handlers:
+        fmt = h.formatter._fmt if h.formatter is not None else ""
+        fmt = fmt.replace(f" {INSECURE_PREFIX}", " ", 1)
+        if insecure:
+            fmt = fmt.replace("%(asctime)s ", f"%(asctime)s {INSECURE_PREFIX}", 1)
+        h.setFormatter(logging.Formatter(fmt, datefmt="%H:%M:%S"))
 
 
 def auth_key(args: argparse.Namespace) -> bytes | None:
@@ -174,8 +202,7 @@ def auth_key(args: argparse.Namespace) -> bytes | None:
 
 
 def setup_logging(name: str, level: str = "INFO") -> logging.Logger:
-    logging.basicConfig(stream=sys.stderr, level=getattr(logging, level),
-                        format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(stream=sys.stderr, level=getattr(logging, level), format=_format(name), datefmt="%H:%M:%S")
     return logging.getLogger(f"cushion.{name}")
 
 

@@ -3,7 +3,8 @@
 Each service is `python -m <module> ...` with its stdout/stderr in a log
 file of the run directory. Processes are stopped with SIGTERM (background
 processes of a non-interactive shell ignore SIGINT, docs/libraries.md), and
-SIGKILL after a bound.
+SIGKILL after a bound. With credentials (`Stack.security`, services.runtime.security) every process
+gets its principal's `--zenoh-auth` file (never a secret on the command line) and the router the ACL.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.common.registry import SERVICES
+
+from .security import Prepared
 
 #: Service name -> Python module that runs it (the implemented services of the registry).
 MODULES: dict[str, str] = {name: e.module for name, e in SERVICES.items() if e.module is not None}
@@ -74,6 +77,7 @@ class Stack:
     endpoint: str | None = None  # connect here; None = start an embedded router on a free port
     procs: dict[str, Proc] = field(default_factory=dict)
     python: str = sys.executable
+    security: Prepared | None = None  # credentials of the router and every principal; None: insecure
 
     def __enter__(self) -> Stack:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -91,7 +95,9 @@ class Stack:
         timeout: wall s for the port to accept connections.
         """
         port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{port}"
+        # mutual TLS: the name the router's certificate carries (services.runtime.security.default_addresses)
+        mtls = self.security is not None and self.security.mode == "mtls"
+        self.endpoint = f"tls/localhost:{port}" if mtls else f"tcp/127.0.0.1:{port}"
         proc = self.start("router", ["--listen", self.endpoint], connect=False)
         if not wait_port(port, timeout, proc.popen):
             raise RuntimeError(f"router did not start on {self.endpoint}: {proc.tail()}")
@@ -104,7 +110,7 @@ class Stack:
             if self.endpoint is None:
                 raise RuntimeError("no router endpoint: call start_router() first")
             cmd += ["--connect", self.endpoint]
-        cmd += list(args)
+        cmd += list(args) + self.auth_args(name)
         log_path = self.log_dir / f"{name.replace('#', '-')}.log"
         log = open(log_path, "wb")  # noqa: SIM115 - owned by the child process
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -114,6 +120,17 @@ class Stack:
         proc = Proc(name, popen, log_path)
         self.procs[name] = proc
         return proc
+
+    def auth_args(self, principal: str) -> list[str]:
+        """The flags that give a process `principal`'s credentials (none when the stack is insecure)."""
+        return [] if self.security is None else ["--zenoh-auth", str(self.security.file(principal))]
+
+    def client_config(self, principal: str):
+        """A zenoh client config for a session of `principal` on this stack's router (tests, tools)."""
+        from .bus import build_config
+
+        return build_config(connect=[self.endpoint],
+                            auth=None if self.security is None else self.security.file(principal))
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         self.procs[name].popen.send_signal(sig)

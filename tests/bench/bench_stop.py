@@ -24,14 +24,10 @@ REST = 0.01  # m/s and rad/s: at rest
 KILL_AT_NS = 5_000_000_000
 
 
-def _session(endpoint: str):
+def _session(stack):
     import zenoh
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
+    return zenoh.open(stack.client_config("operator"))  # a read-only probe (every principal may read)
 
 
 def stop_figures(states: list, t_loss_ns: int) -> dict:
@@ -58,7 +54,7 @@ def run_case(case: str, out: str) -> dict:
 
     def hook(stack, watch):
         seen["watch"] = watch
-        s = seen["session"] = _session(stack.endpoint)
+        s = seen["session"] = _session(stack)
 
         def on_cmd(sample):
             msg = codec.decode(WheelForces, sample.payload.to_bytes())
@@ -72,7 +68,8 @@ def run_case(case: str, out: str) -> dict:
             stack.kill("reference", signal.SIGKILL)
         else:
             subprocess.run([sys.executable, "-m", "services.monitor.estop_cli", "--connect", stack.endpoint,
-                            "--reason", "bench"], check=False, capture_output=True, timeout=30)
+                            *stack.auth_args("operator"), "--reason", "bench"],
+                           check=False, capture_output=True, timeout=30)
 
     args = parser().parse_args(["--scenario", "eq28", "--gains", "paper-safe", "--out", out, "--no-record"])
     args.duration = 12.0

@@ -23,12 +23,8 @@ WATCHDOG_S = 0.1  # deploy/params/bridge.toml and the simulated ODrive's default
 class Truth:
     """Collect sim/truth (the simulated robot's true state) on a second session to the run's router."""
 
-    def __init__(self, endpoint: str, robot: str = "r1"):
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        self.session = zenoh.open(conf)
+    def __init__(self, stack, robot: str = "r1"):
+        self.session = zenoh.open(stack.client_config("operator"))  # every principal may read
         self.cond = threading.Condition()
         self.samples: list[tuple[float, SimTruth]] = []  # (monotonic arrival s, message)
         self.session.declare_subscriber(Keys(robot)["sim/truth"], self._on)
@@ -60,7 +56,7 @@ def test_the_bridge_tracks_eq28_through_the_simulated_odrive(run_args):
     seen = {}
 
     def hook(stack, watch):
-        seen["truth"], seen["watch"] = Truth(stack.endpoint), watch
+        seen["truth"], seen["watch"] = Truth(stack), watch
 
     args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--plant", "robot", name="robot")
     args.duration = 5.0
@@ -92,7 +88,7 @@ def test_a_killed_bridge_is_disarmed_by_the_axis_watchdogs_and_the_robot_comes_t
     seen = {}
 
     def hook(stack, watch):
-        truth = Truth(stack.endpoint)
+        truth = Truth(stack)
         seen["truth"] = truth
         assert watch.wait_state(time.time_ns() + 1_500_000_000, timeout=60), "no states from the bridge"
         moving = truth.wait(lambda m: m.axis_states == (8, 8, 8) and math.hypot(*m.Xdot[:2]) > 0.2, 5.0)

@@ -1,8 +1,10 @@
 """Safety against forged messages and any one process's death, on the distributed stack.
 
-A stranger — a second zenoh session on the run's router, without the run's deployment key — replays
-the attacks measured before resets were authenticated: forged resets naming the monitor or the
-user, a forged "done" for the controller before killing it. And the latch must outlive any one
+A second zenoh session on the run's router, with a legitimate principal's zenoh credentials (the run's
+access control admits nobody else) but without the run's deployment key, replays the attacks measured
+before resets were authenticated: forged resets naming the monitor or the user (the operator's
+credentials, which may put safety/estop), a forged "done" for the controller before killing it (the
+controller's credentials: a compromised controller host). And the latch must outlive any one
 process: SIGKILL of the monitor is a controlled stop, and a controller started after an e-stop
 starts stopped. Each run is short (`--duration` a few seconds where the property allows).
 """
@@ -20,7 +22,8 @@ import pytest
 from schemas import EStop, ServiceStatus, WheelForces
 from services.common.limits import A_SAFE
 from services.run.cli import EXIT_FAILED, run
-from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.bus import Node, wait_alive
+from services.runtime.security import OPERATOR
 from tests.integration.test_monitor import Probe, estop_cli, ordered
 
 pytestmark = pytest.mark.integration
@@ -33,10 +36,10 @@ def key_of(stack) -> str:
 
 
 class Stranger:
-    """A session without the key: it may publish anything on any key."""
+    """A session with the operator's zenoh credentials (it may put safety/estop) but without the key."""
 
-    def __init__(self, endpoint: str) -> None:
-        self.node = Node("stranger", "r1", build_config(connect=[endpoint]))
+    def __init__(self, stack) -> None:
+        self.node = Node("stranger", "r1", stack.client_config(OPERATOR))
         self.node.open()
         self.estop = self.node.publisher("safety/estop")
         self.node.alive_services(timeout=1.0)  # a round trip: the router knows our publisher now
@@ -54,7 +57,7 @@ def run_stack(run_args, name: str, hook, *argv: str, duration: float):
 
     def on_started(stack, watch):
         seen["watch"] = watch
-        probe.open(stack.endpoint)
+        probe.open(stack)
         assert not wait_alive(probe.node, ["monitor"], timeout=20), stack.procs["monitor"].tail()
         hook(stack, watch, probe)
 
@@ -87,11 +90,11 @@ def test_forged_resets_are_refused_and_the_robot_stays_stopped_and_the_keyed_res
     def attack(stack, watch, probe):
         # After eq13-step's path (20 s), as test_monitor's reset test: the reference holds still.
         assert watch.wait_state(20 * S, timeout=120)
-        e = estop_cli(stack.endpoint, "--reason", "operator")  # engaging needs no key
+        e = estop_cli(stack, "--reason", "operator")  # engaging needs no key
         assert e.returncode == 0, (e.stdout, e.stderr)
         t_on = plant_estop_from(watch, 0)
         assert t_on is not None, "the plant never showed the operator's e-stop"
-        stranger = Stranger(stack.endpoint)
+        stranger = Stranger(stack)
         try:
             for source in ("monitor", "user"):  # the measured attacks: a "monitor" reset, a "user" reset
                 stranger.forge_reset(watch.last_state_ns, source)
@@ -100,8 +103,8 @@ def test_forged_resets_are_refused_and_the_robot_stays_stopped_and_the_keyed_res
             stranger.close()
         assert watch.wait_state(t_forged + S // 2, timeout=30)
         out["stopped"] = (t_on, watch.last_state_ns)
-        out["no_key"] = estop_cli(stack.endpoint, "--reset")  # the operator tool without the key
-        out["reset"] = estop_cli(stack.endpoint, "--reset", "--auth-key", key_of(stack))
+        out["no_key"] = estop_cli(stack, "--reset")  # the operator tool without the key
+        out["reset"] = estop_cli(stack, "--reset", "--auth-key", key_of(stack))
         t_reset = watch.last_state_ns
         assert watch.wait_state(t_reset + S // 5, timeout=30)
         out["after"] = t_reset
@@ -109,9 +112,9 @@ def test_forged_resets_are_refused_and_the_robot_stays_stopped_and_the_keyed_res
                         for s in ("twin", "controller", "monitor")}
         # A genuine reset played back after a new e-stop is refused (it is not newer than the last).
         genuine = next(m for _, m in probe.estops if not m.engaged and m.source == "user" and m.auth)
-        assert estop_cli(stack.endpoint, "--reason", "again").returncode == 0
+        assert estop_cli(stack, "--reason", "again").returncode == 0
         t_again = plant_estop_from(watch, t_reset + S // 5)
-        replay = Stranger(stack.endpoint)
+        replay = Stranger(stack)
         try:
             replay.estop.put(genuine)  # renumbered on the way out, so the tag no longer fits either
             replay.node.session.put(replay.node.keys["safety/estop"], _raw(genuine))  # byte-for-byte
@@ -158,13 +161,16 @@ def test_a_forged_done_does_not_exempt_a_killed_controller(run_args):
 
     def attack(stack, watch, probe):
         assert watch.wait_state(S, timeout=60)
-        stranger = Node("stranger", "r1", build_config(connect=[stack.endpoint]))
-        stranger.open()
+        # Each forged "done" from a session with its service's own zenoh credentials (the access control lets
+        # nobody else put diag/<service>) but without the key: a compromised host, not the service.
+        strangers = {svc: Node("stranger", "r1", stack.client_config(svc)) for svc in ("controller", "twin")}
+        for s in strangers.values():
+            s.open()
         try:
-            stranger.alive_services(timeout=1.0)
-            for svc in ("controller", "twin"):  # the twin's "done" used to downgrade every liveliness finding
+            for svc, s in strangers.items():  # the twin's "done" used to downgrade every liveliness finding
+                s.alive_services(timeout=1.0)
                 forged = ServiceStatus(stamp_ns=watch.last_state_ns, service=svc, state="done")
-                stranger.session.put(stranger.keys.diag(svc), _raw_status(forged))
+                s.session.put(s.keys.diag(svc), _raw_status(forged))
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline:  # the monitor counts the forged "done" it refused
                 mon = probe.node.get("diag/monitor", ServiceStatus, timeout=1.0)
@@ -173,7 +179,8 @@ def test_a_forged_done_does_not_exempt_a_killed_controller(run_args):
                 time.sleep(0.05)
             out["monitor_diag"] = mon[0]
         finally:
-            stranger.close()
+            for s in strangers.values():
+                s.close()
         out["kill"] = time.monotonic()
         stack.kill("controller", signal.SIGKILL)
         out["trip"] = probe.wait_estop(lambda m: m.source == "monitor" and m.engaged, timeout=5)
@@ -229,7 +236,7 @@ def test_the_latch_outlives_the_monitor_and_a_late_controller_starts_stopped(run
 
     def late(stack, watch, probe):
         assert watch.wait_state(S, timeout=60)
-        assert estop_cli(stack.endpoint, "--reason", "operator").returncode == 0
+        assert estop_cli(stack, "--reason", "operator").returncode == 0
         assert plant_estop_from(watch, 0) is not None
         stack.kill("monitor", signal.SIGKILL)
         assert stack.wait("monitor", 10) is not None

@@ -71,7 +71,7 @@ def test_a_forged_monitor_reset_does_not_release_the_monitors_own_estop(run_args
         assert trip is not None, "the monitor did not latch on the heading step"
         t_on = plant_estop_from(watch, trip[1].stamp_ns)
         assert t_on is not None, "the plant never showed the monitor's e-stop"
-        stranger = Stranger(stack.endpoint)
+        stranger = Stranger(stack)  # the operator's credentials, not the key
         wrong_key = b"\x5a" * 32
         try:
             stranger.forge_reset(watch.last_state_ns, "monitor")

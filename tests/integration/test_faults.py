@@ -78,11 +78,9 @@ BAD_PAYLOADS = {
 def test_bad_commands_are_rejected_counted_and_the_twin_keeps_running(run_args):
     def inject(stack, watch):
         assert watch.wait_state(2_000_000_000, timeout=60)
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["{stack.endpoint}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        with zenoh.open(conf) as s:
+        # The run's access control admits cmd/wheels only from the controller's principal: a second session
+        # with its credentials (a controller gone wrong) sends what strict decoding must reject.
+        with zenoh.open(stack.client_config("controller")) as s:
             for payload in BAD_PAYLOADS.values():
                 s.put(Keys("r1")["cmd/wheels"], payload, congestion_control=zenoh.CongestionControl.BLOCK)
 

@@ -1,4 +1,8 @@
-"""Forged full-force commands from a second session on the run's router: the monitor's latch acts within two ticks.
+"""Forged full-force commands from a compromised controller: the monitor's latch acts within two ticks.
+
+The run's access control lets only the controller's principal put `cmd/wheels` (a stranger's session is
+refused at the router: tests/integration/test_acl.py), so the forger here is a second session with the
+controller's own zenoh credentials: a compromised controller host, which the router cannot tell apart.
 
 Measured before the e-stop joined the lockstep: `cmd/wheels` at +750 N per wheel, answering each twin
 state ahead of the controller, was applied for 32 ticks and drove |θ̇| to 115.6 rad/s (221 × a): the
@@ -36,11 +40,7 @@ def _attacked_run(run_args, name: str):
 
     def hook(stack, watch):
         seen["watch"] = watch
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["{stack.endpoint}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        s = seen["session"] = zenoh.open(conf)
+        s = seen["session"] = zenoh.open(stack.client_config("controller"))
         pub = s.declare_publisher(Keys("r1")["cmd/wheels"], congestion_control=zenoh.CongestionControl.BLOCK)
 
         def on_state(sample):

@@ -1,4 +1,8 @@
-"""Forged `control/gains` from a second session on the run's router are refused and reported.
+"""Forged `control/gains` from a compromised gain manager are refused and reported.
+
+The run's access control lets only the gain manager's principal put `control/gains` (from any other
+principal the router drops them: tests/integration/test_acl.py), so the forger here is a second session
+with the gain manager's own zenoh credentials: what the controller's certificate check must stop.
 
 Measured before the controller re-checked certificates (eq. 28, LMI gains, sim clock): Kp = −1e6,
 Kd = −1e-3 claiming a bound of 0.1 rad/s was adopted and drove |θ̇| to 43.8 rad/s; Kp = Kd = −1e-9
@@ -18,7 +22,6 @@ from schemas import Gains, Keys, encode
 from services.common.gains import Gains as GainSet
 from services.common.limits import A_SAFE
 from services.run.cli import run
-from services.runtime.bus import build_config
 from services.sim.batch import simulate
 from services.sim.metrics import metrics_from
 
@@ -43,7 +46,7 @@ def test_forged_gains_are_refused_reported_and_change_nothing(run_args, name):
     def inject(stack, watch):
         seen["watch"] = watch
         assert watch.wait_state(INJECT_AT_NS, timeout=120), "the run did not reach t = 3 s"
-        with zenoh.open(build_config(connect=[stack.endpoint])) as s:  # a stranger: a plain client session
+        with zenoh.open(stack.client_config("gains")) as s:  # the gain manager's credentials, another session
             s.put(Keys("r1")["control/gains"], encode(forged), congestion_control=zenoh.CongestionControl.BLOCK)
             # The genuine certificate stapled to the forged gains, a second try.
             genuine = next(g for _, g in watch.gains if g.certificate is not None)

@@ -1,4 +1,8 @@
-"""One message stamped in the far future, from a second session on the run's router, captures no service.
+"""One message stamped in the far future, from a compromised producer of its key, captures no service.
+
+The run's access control lets only a key's producers put it, so each forgery comes from a second session
+with its producer's own zenoh credentials (the reference source's for `plan/reference`, the twin's for
+`state/plant`): a compromised host, which the router cannot tell apart.
 
 Measured before the horizons existed: one `plan/reference` stamped 1e18 ns made the controller
 ignore every genuine reference afterwards ("older") and park off the path; one `state/plant`
@@ -19,8 +23,8 @@ import pytest
 import zenoh
 
 from schemas import Keys, PlantState, Reference, encode
+from services.common.registry import producers
 from services.run.cli import run
-from services.runtime.bus import build_config
 from services.sim.batch import simulate
 from services.sim.metrics import metrics_from
 
@@ -38,8 +42,8 @@ def _run_with(run_args, name: str, forged: dict):
     def inject(stack, watch):
         seen["watch"] = watch
         assert watch.wait_state(INJECT_AT_NS, timeout=120), "the run did not reach t = 3 s"
-        with zenoh.open(build_config(connect=[stack.endpoint])) as s:  # a stranger: a plain client session
-            for rel, msg in forged.items():
+        for rel, msg in forged.items():
+            with zenoh.open(stack.client_config(producers(rel)[0])) as s:  # the producer's credentials
                 s.put(Keys("r1")[rel], encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
     args = run_args("--scenario", "eq28", "--gains", "paper-safe", name=name)

@@ -23,6 +23,7 @@ from services.common.limits import A_SAFE
 from services.monitor.core import REASSERT_PREFIX
 from services.run.cli import EXIT_ESTOP, EXIT_FAILED, run
 from services.runtime.bus import Node, build_config, wait_alive
+from services.runtime.security import OPERATOR
 
 pytestmark = pytest.mark.integration
 
@@ -41,8 +42,11 @@ class Probe:
     node: Node | None = None
     ready_state_ns: int | None = None  # newest plant stamp when the monitor's token showed
 
-    def open(self, endpoint: str) -> None:
-        self.node = Node("probe", "r1", build_config(connect=[endpoint]))
+    def open(self, target) -> None:
+        """Join `target`: a Stack (as its operator: a read-only probe, which the run's access control admits)
+        or an endpoint of a router without access control."""
+        conf = build_config(connect=[target]) if isinstance(target, str) else target.client_config(OPERATOR)
+        self.node = Node("probe", "r1", conf)
         self.node.open()
         self.node.subscribe("safety/status", lambda m: self._keep(self.statuses, m))
         self.node.subscribe("safety/estop", lambda m: self._keep(self.estops, m))
@@ -67,7 +71,7 @@ class Probe:
 
 def start_monitor(stack, watch, probe: Probe, *args: str) -> None:
     """`cushion run` starts the monitor (enforce) before the twin; the probe just joins it."""
-    probe.open(stack.endpoint)
+    probe.open(stack)
     missing = wait_alive(probe.node, ["monitor"], timeout=20)
     assert not missing, f"the monitor did not come up: {stack.procs['monitor'].tail()}"
     probe.ready_state_ns = watch.last_state_ns
@@ -196,8 +200,12 @@ def test_killed_controller_latches_the_estop_within_its_deadline(run_args):
 
 # -- (c) cushion estop by hand ----------------------------------------------------------------
 
-def estop_cli(endpoint: str, *argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.monitor.estop_cli", "--connect", endpoint, *argv],
+def estop_cli(target, *argv: str) -> subprocess.CompletedProcess:
+    """`cushion estop` against `target`: a Stack (with the operator's credentials when it has any, never the
+    deployment key unless given) or the endpoint of a router without access control."""
+    where = ["--connect", target] if isinstance(target, str) else ["--connect", target.endpoint,
+                                                                    *target.auth_args(OPERATOR)]
+    return subprocess.run([sys.executable, "-m", "services.monitor.estop_cli", *where, *argv],
                           capture_output=True, text=True, timeout=30)
 
 
@@ -208,13 +216,13 @@ def test_cushion_estop_engages_and_resets_and_only_allowed_sources_reset(run_arg
         # After the path's end (20 s): the reference holds still, so the reset does not make the
         # controller chase a reference that went on without the robot (that catch-up exceeds a).
         assert watch.wait_state(20_500_000_000, timeout=60)
-        out["engage"] = estop_cli(stack.endpoint, "--reason", "hand on the button")
+        out["engage"] = estop_cli(stack, "--reason", "hand on the button")
         t_engaged = watch.last_state_ns
-        out["intruder"] = estop_cli(stack.endpoint, "--reset", "--source", "intruder")
+        out["intruder"] = estop_cli(stack, "--reset", "--source", "intruder")
         out["still"] = probe.statuses[-1][1]
         t_before_reset = watch.last_state_ns
         key = str(stack.log_dir.parent / "auth.key")  # the run's deployment key: resets need it
-        out["reset"] = estop_cli(stack.endpoint, "--reset", "--auth-key", key)
+        out["reset"] = estop_cli(stack, "--reset", "--auth-key", key)
         t_reset = watch.last_state_ns
         assert watch.wait_state(t_reset + 200_000_000, timeout=30)
         out["window"] = (t_engaged, t_before_reset)

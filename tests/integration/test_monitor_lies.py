@@ -1,7 +1,9 @@
 """The safety monitor against lies the data tells and liveliness that lies, on the distributed stack.
 
-A stranger's second zenoh session on the run's router (or a fault) makes every message look
-fresh while the robot is not where it should be, or keeps a dead service's name alive:
+A second zenoh session on the run's router (or a fault) makes every message look fresh while the
+robot is not where it should be, or keeps a dead service's name alive. The run's access control lets
+only the controller's principal declare `alive/controller`, so the impostor here holds the controller's
+own zenoh credentials (a compromised controller host):
 
 - (forged `control/gains` Kp = Kd = −1e-9, which left the robot uncontrolled 1.66 m off the path with no
   alarm, are now refused by the controller: tests/integration/test_forged_gains.py; the tracking rule that
@@ -29,12 +31,9 @@ from .test_monitor import run_with_monitor
 pytestmark = pytest.mark.integration
 
 
-def _stranger(endpoint: str) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
+def _impostor(stack) -> zenoh.Session:
+    """A second session with the controller's zenoh credentials."""
+    return zenoh.open(stack.client_config("controller"))
 
 
 def _monitor_trip(probe, timeout: float):
@@ -91,7 +90,7 @@ def test_a_strangers_token_does_not_hide_the_controllers_death(run_args):
     def impersonate_then_kill(stack, watch, probe):
         vanish = _Vanish(probe.node, "controller")
         assert watch.wait_state(3_000_000_000, timeout=60)
-        with _stranger(stack.endpoint) as s:
+        with _impostor(stack) as s:
             token = s.liveliness().declare_token(Keys("r1").alive("controller"))
             list(s.liveliness().get(Keys("r1").alive("controller"), timeout=2.0))  # the router has it
             timing["kill"] = time.monotonic()
