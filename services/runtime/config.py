@@ -175,6 +175,11 @@ def _format(name: str) -> str:
     return f"%(asctime)s {INSECURE_PREFIX if _insecure else ''}{name} %(levelname)s %(message)s"
 
 
+def insecure() -> bool:
+    """Whether this process's zenoh session has no credentials (see mark_insecure)."""
+    return _insecure
+
+
 def mark_insecure(insecure: bool = True) -> None:
     """Prefix every log line of this process with INSECURE (its zenoh session has no credentials: anyone
     who reaches the router may speak as it), from now on, also for loggers set up before."""

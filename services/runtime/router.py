@@ -5,7 +5,8 @@ the same file works with a stock `zenohd -c FILE`. The file is loaded whether or
 endpoints are given: `--listen`/`--connect` only replace its endpoint lists (and `--cfg`
 any other key), so the shipped lease (1000 ms: a frozen service's liveliness token
 vanishes within about a lease) and scouting settings (no multicast, no gossip) hold for the
-embedded router of `cushion run` too. Runs until SIGTERM/SIGINT.
+embedded router of `cushion run` too. `--zenoh-auth FILE` adds its credentials and the access control
+(services.runtime.security); without them every line it logs says INSECURE. Runs until SIGTERM/SIGINT.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import sys
 
 import zenoh
 
+from . import config
 from .config import DEPLOY_DIR, service_parser, setup_logging, stop_event, zenoh_config
 
 DEFAULT_ROUTER_CONFIG = DEPLOY_DIR / "zenoh" / "router.json5"
@@ -31,7 +33,7 @@ def main(argv: list[str]) -> int:
     try:
         with zenoh.open(conf) as session:
             log.info("router %s listening on %s", session.zid(), conf.get_json("listen/endpoints"))
-            print(f"router ready {session.zid()}", flush=True)
+            print(f"{config.INSECURE_PREFIX if config.insecure() else ''}router ready {session.zid()}", flush=True)
             stop.wait()
     except zenoh.ZError as exc:
         print(f"error: cannot start router: {exc}", file=sys.stderr)

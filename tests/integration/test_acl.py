@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -205,3 +206,23 @@ def test_the_full_force_attack_on_a_run_drives_nothing(run_args):
     assert len(states) == 601 and not any(st.u_applied == (F, F, F) for st in states), "a forgery was applied"
     print(f"\n  {seen['sent']} forged +{F:g} N commands from the operator's session: max |θ̇| "
           f"{s['max_abs_theta_dot']:.4f} rad/s, {s['saturated_steps']} saturated steps, exit {code}")
+
+
+@pytest.mark.parametrize("how", ["mtls", "insecure"])
+def test_a_run_over_mutual_tls_and_an_insecure_run_that_says_so_on_every_line(run_args, how):
+    flags = ["--security", "mtls"] if how == "mtls" else ["--insecure"]
+    args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--no-record", *flags, name=how)
+    args.duration = 1.0
+    code, s = run(args, on_started=None)
+    assert code == 0, s["failures"]
+    out = Path(args.out)
+    assert s["security"]["mode"] == how
+    lines = [ln for f in sorted((out / "logs").glob("*.log")) for ln in f.read_text().splitlines() if ln.strip()]
+    assert len(lines) >= 6
+    if how == "mtls":
+        assert (out / "endpoint").read_text().startswith("tls/localhost:")
+        assert sec.cert_principals(out / "zenoh") == sorted(s["security"]["principals"])
+        assert not any("INSECURE" in ln for ln in lines)
+    else:
+        assert not (out / "zenoh").exists()
+        assert all("INSECURE" in ln for ln in lines), [ln for ln in lines if "INSECURE" not in ln][:3]
