@@ -186,7 +186,9 @@ def mark_insecure(insecure: bool = True) -> None:
     global _insecure
     _insecure = insecure
     for h in logging.getLogger().handlers:
-        fmt = h.formatter._fmt if h.formatter is not None else ""
+        fmt = h.formatter._fmt if type(h.formatter) is logging.Formatter else None
+        if not fmt or not fmt.startswith("%(asctime)s ") or not fmt.endswith(" %(levelname)s %(message)s"):
+            continue  # not a handler of setup_logging (e.g. a test runner's)
         fmt = fmt.replace(f" {INSECURE_PREFIX}", " ", 1)
         if insecure:
             fmt = fmt.replace("%(asctime)s ", f"%(asctime)s {INSECURE_PREFIX}", 1)

@@ -16,22 +16,31 @@ import time
 from pathlib import Path
 
 
-def open_times(kind: str, n: int, d: Path) -> list[float]:
+def open_times(n: int, d: Path) -> dict[str, list[float]]:
+    """Open + close times (s) against three routers up at once (none, usrpwd + ACL, mTLS + ACL), interleaved
+    round-robin so the machine's load falls on each alike."""
+    import contextlib
+
     import zenoh
 
     from services.runtime import security as sec
     from services.runtime.launch import Stack
 
-    prep = None if kind == "none" else sec.prepare(d / kind, sec.principals_for(["controller"]), mode=kind)
-    out = []
-    with Stack(d / f"logs-{kind}", security=prep) as stack:
-        stack.start_router()
-        conf = stack.client_config("controller")
-        zenoh.open(conf).close()  # warm up
+    kinds = ("none", "usrpwd", "mtls")
+    out: dict[str, list[float]] = {k: [] for k in kinds}
+    with contextlib.ExitStack() as es:
+        confs = {}
+        for kind in kinds:
+            prep = None if kind == "none" else sec.prepare(d / kind, sec.principals_for(["controller"]), mode=kind)
+            stack = es.enter_context(Stack(d / f"logs-{kind}", security=prep))
+            stack.start_router()
+            confs[kind] = stack.client_config("controller")
+            zenoh.open(confs[kind]).close()  # warm up
         for _ in range(n):
-            t0 = time.perf_counter()
-            zenoh.open(conf).close()
-            out.append(time.perf_counter() - t0)
+            for kind in kinds:
+                t0 = time.perf_counter()
+                zenoh.open(confs[kind]).close()
+                out[kind].append(time.perf_counter() - t0)
     return out
 
 
@@ -47,8 +56,8 @@ def main(argv: list[str]) -> int:
 
     out: dict = {"open_ms_median": {}, "runs": args.repeat}
     with tempfile.TemporaryDirectory() as d:
-        for kind in ("none", "usrpwd", "mtls"):
-            out["open_ms_median"][kind] = 1e3 * statistics.median(open_times(kind, args.opens, Path(d)))
+        for kind, times in open_times(args.opens, Path(d)).items():
+            out["open_ms_median"][kind] = 1e3 * statistics.median(times)
         walls: dict[str, list[float]] = {"secure": [], "insecure": []}
         for i in range(0 if args.no_runs else args.repeat):
             for label, extra in (("secure", []), ("insecure", ["--insecure"])):
