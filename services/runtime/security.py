@@ -20,6 +20,13 @@ what a session's *principal* has no business publishing (docs/libraries.md, "Zen
   on a command line (`ps` shows those to everyone).
 - `prepare(dir, principals, mode, robot)`: all of it for one router, as `cushion run` uses it.
 
+Several hosts (a deployment manifest): `services.runtime.certs.write_tls(dir, {"robot": ["robot",
+"10.0.0.2"], ...}, principals, robot)` makes the certificates and the files; each host's router runs with
+`--zenoh-auth dir/router-<host>.json --listen tls/<address>:<port>`, each process with
+`--zenoh-auth dir/<principal>.json --connect tls/<host>:<port>`. A router that connects to another presents
+its client certificate CN = router, which the ACL lets relay everything (router-to-router links under the
+ACL are not exercised by this repository's tests yet).
+
 Nothing here starts a process except `openssl`; nothing here knows of `cushion run`.
 """
 
@@ -387,7 +394,7 @@ def _signed(d: Path, name: str, cn: str, ext: str, days: int) -> None:
 def make_certs(directory: str | Path, hosts: Mapping[str, Sequence[str]], principals: Sequence[str],
                days: int = 365, ca_name: str = "cushion development CA") -> Path:
     """A development CA (`ca.pem`, `ca.key`; kept if already there), a router certificate per host
-    (`router-<host>.pem/.key`, serverAuth, subjectAltName = its addresses) and a client certificate per
+    (`router-<host>.pem/.key`, CN = router, serverAuth, subjectAltName = its names and addresses) and a client certificate per
     principal (`<principal>.pem/.key`, clientAuth, CN = principal). Keys are P-256, mode 0600. Returns
     the directory. For a development CA: keep `ca.key` off the robot."""
     d = _private_dir(Path(directory))
@@ -398,8 +405,9 @@ def make_certs(directory: str | Path, hosts: Mapping[str, Sequence[str]], princi
         _openssl("req", "-x509", "-new", "-key", CA_KEY, "-subj", f"/CN={ca_name}", "-days", str(days),
                  "-addext", "basicConstraints=critical,CA:TRUE", "-addext", "keyUsage=critical,keyCertSign,cRLSign",
                  "-out", CA_CERT, cwd=d)
-    for host, addrs in hosts.items():
-        _signed(d, f"router-{host}", host, f"subjectAltName={_san(addrs)}\nextendedKeyUsage=serverAuth", days)
+    for host, addrs in hosts.items():  # CN = router on every router's certificate: the ACL's relay subject, in
+        # whichever direction two routers' link was opened (the host is in the subjectAltName)
+        _signed(d, f"router-{host}", ROUTER, f"subjectAltName={_san(addrs)}\nextendedKeyUsage=serverAuth", days)
     for p in dict.fromkeys(principals):
         _signed(d, p, p, "extendedKeyUsage=clientAuth", days)
     return d
