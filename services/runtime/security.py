@@ -394,9 +394,9 @@ def _signed(d: Path, name: str, cn: str, ext: str, days: int) -> None:
 def make_certs(directory: str | Path, hosts: Mapping[str, Sequence[str]], principals: Sequence[str],
                days: int = 365, ca_name: str = "cushion development CA") -> Path:
     """A development CA (`ca.pem`, `ca.key`; kept if already there), a router certificate per host
-    (`router-<host>.pem/.key`, CN = router, serverAuth, subjectAltName = its names and addresses) and a client certificate per
-    principal (`<principal>.pem/.key`, clientAuth, CN = principal). Keys are P-256, mode 0600. Returns
-    the directory. For a development CA: keep `ca.key` off the robot."""
+    (`router-<host>.pem/.key`, CN = router, serverAuth, subjectAltName = its names and addresses) and a
+    client certificate per principal (`<principal>.pem/.key`, clientAuth, CN = principal). Keys are
+    P-256, mode 0600. Returns the directory. For a development CA: keep `ca.key` off the robot."""
     d = _private_dir(Path(directory))
     for p in principals:
         grants(p)

@@ -39,6 +39,8 @@ def test_no_service_may_put_another_services_keys():
     # the ones the measured attacks used
     assert not sec.may_put(ACL, "planner", K["cmd/wheels"]) and not sec.may_put(ACL, "twin", K["control/gains"])
     assert not sec.may_put(ACL, "controller", K["safety/estop"])
+    # the router relays: it may put anything of its robot (what other routers' clients publish)
+    assert all(sec.may_put(ACL, sec.ROUTER, K[rel]) for rel in CATALOGUE)
 
 
 def test_the_operator_may_put_only_the_estop_and_its_own_diagnostics():
