@@ -10,6 +10,8 @@ from one with the operator's credentials (which may put safety/estop) it drops e
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -19,7 +21,7 @@ import zenoh
 
 from schemas import EStop, Gains, Keys, PlantState, ServiceStatus, WheelForces, codec, encode
 from services.common.limits import A_SAFE
-from services.run.cli import run
+from services.run.cli import EXIT_ESTOP, run
 from services.runtime import security as sec
 from services.runtime.bus import Node, build_config, wait_alive
 from services.runtime.launch import Stack
@@ -209,13 +211,25 @@ def test_the_full_force_attack_on_a_run_drives_nothing(run_args):
 
 
 @pytest.mark.parametrize("how", ["mtls", "insecure"])
-def test_a_run_over_mutual_tls_and_an_insecure_run_that_says_so_on_every_line(run_args, how):
+def test_a_run_over_mutual_tls_with_the_operators_estop_and_an_insecure_run_that_says_so_on_every_line(run_args, how):
     flags = ["--security", "mtls"] if how == "mtls" else ["--insecure"]
     args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--no-record", *flags, name=how)
-    args.duration = 1.0
-    code, s = run(args, on_started=None)
-    assert code == 0, s["failures"]
     out = Path(args.out)
+    seen = {}
+
+    def operator(stack, watch):  # mTLS: the operator engages the e-stop with what the run directory holds
+        assert watch.wait_state(200_000_000, timeout=60)
+        seen["estop"] = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--run-dir", str(out),
+                                        "--reason", "acl test"], capture_output=True, text=True, timeout=60)
+
+    args.duration = 6.0 if how == "mtls" else 1.0
+    code, s = run(args, on_started=operator if how == "mtls" else None)
+    if how == "mtls":
+        e = seen["estop"]
+        assert e.returncode == 0 and "estop=on" in e.stdout, (e.stdout, e.stderr)
+        assert code == EXIT_ESTOP and s["stopped_by"]["source"] == "user", (s["failures"], s["stopped_by"])
+    else:
+        assert code == 0, s["failures"]
     assert s["security"]["mode"] == how
     lines = [ln for f in sorted((out / "logs").glob("*.log")) for ln in f.read_text().splitlines() if ln.strip()]
     assert len(lines) >= 6
