@@ -268,9 +268,11 @@ class PlantState(Message, frozen=True, kw_only=True, forbid_unknown_fields=True)
     saturation, watchdog and e-stop); saturated and cmd_stale say why it
     differs from the command. wheel_speeds [m/s] are the wheels' rim speeds
     (encoders: w = B(θ)ᵀ Ẋ), the odometry an estimator may use without
-    reading X. In a world scenario, clearance [m] is the
-    distance from the footprint to the nearest obstacle or wall (negative:
-    penetration) and collision says they meet.
+    reading X. Only what the hardware knows: on the robot X is the encoder
+    odometry. collision and clearance are deprecated and never set (False /
+    None) by the twin or the bridge: what only a simulator knows (the true
+    pose, clearance, collision) is on `sim/truth` (SimTruth). They stay in
+    the schema so that older recordings still decode.
     """
 
     X: Vec3
@@ -286,19 +288,23 @@ class PlantState(Message, frozen=True, kw_only=True, forbid_unknown_fields=True)
 
 
 class SimTruth(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """What only a simulator knows (`sim/truth`, from the simulated ODrive; never on the robot).
+    """What only a simulator knows (`sim/truth`; never on the real robot): from the twin (every tick, published
+    just before its `state/plant` of the same stamp) and from the simulated ODrive (100 Hz, wall clock).
 
-    X [m, m, rad], Xdot [m/s, m/s, rad/s]: the true state the robot's odometry estimates; clearance [m] and
-    collision as in PlantState (world scenarios; None / False otherwise); axis_states: the three axes'
-    ODrive axis states (1 IDLE, 8 CLOSED_LOOP_CONTROL); watchdog_trips: axis watchdog expiries so far.
+    X [m, m, rad], Xdot [m/s, m/s, rad/s]: the true state (the robot's odometry estimates it); in a world
+    scenario clearance [m] is the distance from the footprint to the nearest obstacle or wall (negative:
+    penetration) and collision says they meet (None / False otherwise); axis_states: the simulated ODrive's
+    three axis states (1 IDLE, 8 CLOSED_LOOP_CONTROL; None from the twin, which has no axes);
+    watchdog_trips: axis watchdog expiries so far; source: who simulates.
     """
 
     X: Vec3
     Xdot: Vec3
     clearance: Metres | None = None
     collision: bool = False
-    axis_states: tuple[Count, Count, Count] = (1, 1, 1)
+    axis_states: tuple[Count, Count, Count] | None = None
     watchdog_trips: Count = 0
+    source: Literal["twin", "odrive"] = "odrive"
 
 
 class StateEstimate(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -325,7 +331,10 @@ class StateEstimate(Message, frozen=True, kw_only=True, forbid_unknown_fields=Tr
 class SafetyStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Live safety status (`safety/status`), 10 Hz and on every change.
 
-    theta_dot, a, margin = a − |θ̇|, peak = running max |θ̇| (rad/s).
+    theta_dot, a, margin = a − |θ̇|, peak = running max |θ̇| (rad/s). collisions: whether the collision rule
+    sees anything: "observed" (`sim/truth` flows, a simulated plant), "unobserved" (no `sim/truth`: the real
+    robot, whose encoders know no obstacle, or none seen yet), "lost" (the run expects `sim/truth` and none came
+    for longer than the monitor's timeout).
     """
 
     theta_dot: Finite
@@ -339,6 +348,7 @@ class SafetyStatus(Message, frozen=True, kw_only=True, forbid_unknown_fields=Tru
     source: Name = "state/plant"
     degraded: tuple[Name, ...] = ()
     reason: Text = ""
+    collisions: Literal["observed", "unobserved", "lost"] = "unobserved"
 
 
 class EStop(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):

@@ -1,4 +1,4 @@
-"""The plant twin node: subscribes `cmd/wheels` and `safety/estop`, publishes `state/plant`.
+"""The plant twin node: subscribes `cmd/wheels` and `safety/estop`, publishes `state/plant` and `sim/truth`.
 
 It presents the plant contract that the motor bridge presents too, so
 nothing upstream knows which one it drives. Clocks (see the README, "Clocks"):
@@ -36,7 +36,7 @@ import time
 
 import numpy as np
 
-from schemas import EStop, PlantState, Verdict, WheelForces
+from schemas import EStop, PlantState, SimTruth, Verdict, WheelForces
 from services.common import auth
 from services.runtime.lockstep import LockstepWait
 from services.runtime.monitor_watch import MonitorWatch
@@ -75,6 +75,7 @@ class TwinNode:
             node.subscribe("safety/verdict", self.on_verdict)
             node.watch_alive(self._on_judge_alive)
         self.pub = node.publisher("state/plant")
+        self.truth_pub = node.publisher("sim/truth")
         node.subscribe("cmd/wheels", self.on_cmd)
         node.subscribe("safety/estop", self.on_estop)
         node.watch_alive(self.on_alive)
@@ -176,18 +177,22 @@ class TwinNode:
 
     # -- main loop -----------------------------------------------------------------------
     def publish_state(self) -> None:
+        """The tick's `sim/truth` (what only a simulator knows), then its `state/plant` (what the hardware knows),
+        both stamped t: a subscriber that needs the truth of a state has it when the state arrives."""
         c, rep = self.core, self.report
         clearance, collision = None, False
         if self.world is not None:
             clearance = float(self.world.clearance(float(c.X[0]), float(c.X[1])))
             collision = clearance <= 0.0
+        X, Xdot = tuple(map(float, c.X)), tuple(map(float, c.Xdot))
+        self.truth_pub.put(SimTruth(stamp_ns=c.t_ns, X=X, Xdot=Xdot, clearance=clearance, collision=collision,
+                                    source="twin"))
         self.pub.put(PlantState(
-            stamp_ns=c.t_ns, X=tuple(map(float, c.X)), Xdot=tuple(map(float, c.Xdot)),
+            stamp_ns=c.t_ns, X=X, Xdot=Xdot,
             u_applied=tuple(map(float, rep.u_applied)) if rep else (0.0, 0.0, 0.0),
             saturated=bool(rep.saturated) if rep else False,
             cmd_stale=bool(rep.cmd_stale) if rep else False,
-            estop=c.estop_since_ns is not None, collision=collision, clearance=clearance,
-            wheel_speeds=tuple(map(float, c.wheel_speeds())), source="twin"))
+            estop=c.estop_since_ns is not None, wheel_speeds=tuple(map(float, c.wheel_speeds())), source="twin"))
         self.published_ns = c.t_ns
 
     def wait_command(self, stop: threading.Event) -> WheelForces | None:

@@ -47,7 +47,7 @@ class ODriveNode:
             clearance = float(self.world.clearance(float(s.X[0]), float(s.X[1])))
             collision = clearance <= 0.0
         self.pub.put(SimTruth(stamp_ns=stamp_ns, X=tuple(map(float, s.X)), Xdot=tuple(map(float, s.Xdot)),
-                              clearance=clearance, collision=collision,
+                              clearance=clearance, collision=collision, source="odrive",
                               axis_states=tuple(a.state for a in s.axes),
                               watchdog_trips=sum(a.watchdog_trips for a in s.axes)))
 

@@ -2,8 +2,9 @@
 
 Subscribes `cmd/wheels` and `safety/estop`, publishes `state/plant` (source "robot") at the control rate on the
 wall clock, like the twin on `--clock wall`: X from the encoder odometry, Ẋ and `wheel_speeds` from the
-encoder rim speeds, `u_applied` the forces whose torques went to the motors. What only a simulator knows is
-left out: `clearance` None, `collision` False. The core (`services.bridge.core`) arms the axes, runs the plant
+encoder rim speeds, `u_applied` the forces whose torques went to the motors. What only a simulator knows (the
+true pose, clearance, collision: `sim/truth`) the robot cannot measure; the deprecated PlantState fields
+`clearance` and `collision` stay None / False. The core (`services.bridge.core`) arms the axes, runs the plant
 gate and judges the axes; a fault it finds is published as an engaged `safety/estop` (source "bridge") with
 its reason, so the controller stops under control and the monitor sees why. A dead bridge stops feeding the
 axis watchdogs (every Set_Input_Torque feeds them), and the ODrives disarm by themselves.
@@ -39,6 +40,10 @@ class BridgeNode:
         node.subscribe("cmd/wheels", self.on_cmd)
         node.subscribe("safety/estop", self.on_estop)
         self._state = core.state
+        # The diagnostics' stamp is the newest state published, so the bridge's "done" names the last state the
+        # monitor can have seen (the run's end), as the twin's does; stamped 0 it is refused as stale.
+        self.published_ns = 0
+        node.clock = lambda: self.published_ns
 
     # -- callbacks (zenoh threads): hand over to the core under the lock ------------------
     def on_cmd(self, msg: WheelForces) -> None:
@@ -112,7 +117,8 @@ class BridgeNode:
         self.pub.put(PlantState(
             stamp_ns=self.t_ns, X=tuple(map(float, X)), Xdot=tuple(map(float, Xdot)),
             u_applied=tuple(map(float, rep.u_applied)), saturated=bool(rep.saturated), cmd_stale=bool(rep.cmd_stale),
-            estop=estop, collision=False, clearance=None, wheel_speeds=tuple(map(float, w)), source="robot"))
+            estop=estop, wheel_speeds=tuple(map(float, w)), source="robot"))
+        self.published_ns = self.t_ns
         if pending is not None:
             self.node.event(f"fault, e-stop: {pending}")
             self.node.latch("safety/estop", EStop(stamp_ns=self.t_ns, engaged=True, reason=pending[:512],

@@ -33,7 +33,7 @@ ENTRIES: tuple[Entry, ...] = (
     Entry("run", "services.run.cli", "run a scenario on the distributed stack (router + services as processes)"),
     Entry("router", "services.runtime.router", "run a zenoh router (Python session in router mode)",
           service="router"),
-    Entry("twin", "twin.node", "the plant twin service", service="twin", publishes=("state/plant",)),
+    Entry("twin", "twin.node", "the plant twin service", service="twin", publishes=("state/plant", "sim/truth")),
     Entry("controller", "services.controller.node", "the computed-torque controller service",
           service="controller", publishes=("cmd/wheels",)),
     Entry("reference", "services.reference.node", "the fixed reference path source",

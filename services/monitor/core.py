@@ -12,7 +12,13 @@ wins:
   flagged on the very sample whose |θ̇| exceeds a + tol. Running peak,
   violation count (samples over a + tol), worst event (stamp of the peak)
   and the stamp of the crossing that started each episode.
-- CollisionRule: `PlantState.collision`.
+- CollisionRule: `SimTruth.collision` (`sim/truth`, what only a simulator knows: the twin's every tick,
+  just before its state; the simulated ODrive's at 100 Hz). The robot's encoders know no obstacle, so
+  without `sim/truth` collisions are not observed, and the status says so (`SafetyStatus.collisions`,
+  "unobserved"): `MonitorParams.collisions` "none" (the real robot) ignores `sim/truth`; "truth" (a
+  simulated plant) expects it and reports "lost" (DEGRADED, tag `sim/truth:lost`) when the plant's states
+  run on for longer than `truth_timeout_s` of wall time past the newest truth (or its first state, with
+  none yet); "auto" (default) judges it once it appears and reports its loss after that.
 - GainsRule: every `control/gains` re-checked with the same pure check the
   controller runs before it adopts (services/gains/verify.py), against the
   monitor's own a, m_nom and load interval: an uncertified offer is reported
@@ -110,7 +116,7 @@ from enum import IntEnum
 from functools import cached_property
 from typing import Literal
 
-from schemas import EStop, Gains, Load, Message, PlantState, Reference, SafetyStatus, StateEstimate
+from schemas import EStop, Gains, Load, Message, PlantState, Reference, SafetyStatus, SimTruth, StateEstimate
 from services.common import registry
 from services.common.auth import HORIZON_S
 from services.common.limits import A_SAFE
@@ -281,6 +287,8 @@ class MonitorParams:
     m_nom: float = 60.0
     load_range: tuple[float, float] = (0.0, 75.0)
     tracking: Tracking = field(default_factory=Tracking)
+    collisions: Literal["auto", "truth", "none"] = "auto"
+    truth_timeout_s: float = 0.5
 
     def validate(self) -> MonitorParams:
         if not (math.isfinite(self.a) and 0 < self.a <= 10):
@@ -289,6 +297,8 @@ class MonitorParams:
             raise ValueError(f"tolerance must be in [0, 10] rad/s, got {self.tolerance}")
         if self.mode not in ("observe", "enforce"):
             raise ValueError(f"mode must be observe or enforce, got {self.mode!r}")
+        if self.collisions not in ("auto", "truth", "none"):
+            raise ValueError(f"collisions must be auto, truth or none, got {self.collisions!r}")
         for svc in self.critical:
             if not _SERVICE_RE.match(svc):
                 raise ValueError(f"critical service name {svc!r} is not a service name ([a-z0-9_]+)")
@@ -300,7 +310,7 @@ class MonitorParams:
         if self.name in self.reset_sources:
             raise ValueError(f"the monitor ({self.name!r}) cannot be one of its own reset_sources")
         for name in ("status_period_s", "heartbeat_wall_s", "state_wall_timeout_s", "stale_wall_slack_s",
-                     "missing_grace_s", "clock_restart_s", "max_degraded_s", "state_horizon_s"):
+                     "missing_grace_s", "clock_restart_s", "max_degraded_s", "state_horizon_s", "truth_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 < v <= 3600):
                 raise ValueError(f"{name} must be in (0, 3600] s, got {v}")
@@ -423,6 +433,8 @@ class MonitorState:
     collision_ns: int | None = None
     collision_clearance: float | None = None
     collisions: int = 0
+    truth_wall_s: float | None = None     # wall time of the newest sim/truth (the collision rule's source)
+    truths: int = 0
     plant_estop: bool = False
     now_ns: int | None = None             # the run's clock: newest plant stamp (or wall-clock run time)
     first_state_ns: int | None = None
@@ -563,7 +575,7 @@ class ThetaRateRule:
 
 
 class CollisionRule:
-    """The plant reports its footprint meets an obstacle: STOP."""
+    """`sim/truth` says the footprint meets an obstacle: STOP. The truth a simulated run expects is lost: DEGRADED."""
 
     name = "collision"
 
@@ -572,6 +584,33 @@ class CollisionRule:
             c = "" if st.collision_clearance is None else f", clearance {st.collision_clearance:.3f} m"
             yield Finding(self.name, Action.STOP, self.name,
                           f"collision: footprint meets an obstacle from stamp_ns={st.collision_ns}{c}")
+        lapse = truth_lapse(st, p)
+        if lapse is not None:
+            yield Finding(self.name, Action.DEGRADED, "sim/truth:lost",
+                          f"collision: no sim/truth for {lapse:.2f} s of wall time while the plant runs (timeout "
+                          f"{p.truth_timeout_s:g} s): collisions not observed", degraded=True)
+
+
+def truth_lapse(st: MonitorState, p: MonitorParams) -> float | None:
+    """How long (wall s) the plant's states have run on past the newest `sim/truth` (past its first state with
+    none yet), when that is over `truth_timeout_s` and the run expects the truth; else None. Measured against the
+    states, not the wall: a stalled sim loop stalls both, and is the staleness rule's."""
+    if (p.collisions == "none" or (p.collisions == "auto" and st.truth_wall_s is None)
+            or st.state_wall_s is None or st.plant_finished):
+        return None
+    since = st.truth_wall_s if st.truth_wall_s is not None else st.first_state_wall_s
+    lapse = st.state_wall_s - since
+    return lapse if lapse > p.truth_timeout_s else None
+
+
+def collisions_seen(st: MonitorState, p: MonitorParams) -> str:
+    """`SafetyStatus.collisions`: "observed" (sim/truth judged), "unobserved" (none: the real robot, or none yet
+    without --collisions truth), "lost" (expected, and lapsed)."""
+    if p.collisions == "none":
+        return "unobserved"
+    if truth_lapse(st, p) is not None:
+        return "lost"
+    return "observed" if st.truth_wall_s is not None else "unobserved"
 
 
 class LivelinessRule:
@@ -804,6 +843,8 @@ def step(st: MonitorState, ev: Event, p: MonitorParams) -> tuple[MonitorState, O
             return on_load(st, ev.msg, p, ev.wall_s)
         if isinstance(ev.msg, Reference):
             return on_reference(st, ev.msg, p, ev.wall_s, ev.run_ns)
+        if isinstance(ev.msg, SimTruth):
+            return on_truth(st, ev.msg, p, ev.wall_s, ev.run_ns)
         return on_key(st, ev.rel, ev.msg.stamp_ns, p, ev.wall_s, ev.run_ns)
     if isinstance(ev, Alive):
         return on_alive(st, ev.service, ev.alive, p, ev.wall_s)
@@ -884,13 +925,6 @@ def step_state(st: MonitorState, msg: PlantState, p: MonitorParams, wall_s: floa
     elif not over and st.theta.over:
         events.append(f"|θ̇| back within a+tol at stamp_ns={t} (peak {peak:.4f} rad/s at stamp_ns={worst})")
     st = _evolve(st, theta=th)
-    if msg.collision:
-        if not st.collision:
-            events.append(f"collision at stamp_ns={t} (clearance {msg.clearance})")
-            st = _evolve(st, collision_ns=t)
-        st = _evolve(st, collision=True, collision_clearance=msg.clearance, collisions=st.collisions + 1)
-    elif st.collision:
-        st = _evolve(st, collision=False)
     st = _evolve(st, track=_track(st, msg, p, events))
     return _conclude(st, p, events)
 
@@ -962,6 +996,39 @@ def on_key(st: MonitorState, rel: str, stamp_ns: int, p: MonitorParams, wall_s: 
         last[rel] = stamp_ns
         st = _evolve(st, last_ns=last, last_wall_s={**st.last_wall_s, rel: wall_s})
     return _conclude(st, p, [])
+
+
+def on_truth(st: MonitorState, msg: SimTruth, p: MonitorParams, wall_s: float,
+             run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
+    """`sim/truth`: what only a simulator knows; its collision flag is the collision rule's input. Ignored with
+    `collisions = "none"` (the real robot: nothing on the bus can know). Stamps as any key (`on_key`)."""
+    st = _advance(st, wall_s, run_ns)
+    if p.collisions == "none":
+        return st, Outputs()
+    t = msg.stamp_ns
+    if st.now_ns is not None and t > st.now_ns + p.horizon_ns:  # it would keep the truth "fresh" for ever
+        st = _evolve(st, rejected_future=st.rejected_future + 1)
+        state, out = _conclude(st, p, [])
+        why = (f"stamped {t / 1e9:.3f} s, more than {p.state_horizon_s:g} s ahead of the run's clock "
+               f"({st.now_ns / 1e9:.3f} s)")
+        return state, replace(out, rejected=(("sim/truth", why),))
+    events = [] if st.truth_wall_s is not None else [f"collisions observed on sim/truth from {msg.source}"]
+    lapsed = truth_lapse(st, p)
+    was = st.collision
+    st = _evolve(st, truth_wall_s=wall_s if st.truth_wall_s is None else max(st.truth_wall_s, wall_s),
+                 truths=st.truths + 1)
+    if lapsed is not None:
+        events.append(f"sim/truth back after {lapsed:.2f} s: collisions observed again")
+    if msg.collision:
+        if not st.collision:
+            events.append(f"collision at stamp_ns={t} (clearance {msg.clearance})")
+            st = _evolve(st, collision_ns=t)
+        st = _evolve(st, collision=True, collision_clearance=msg.clearance, collisions=st.collisions + 1)
+    elif st.collision:
+        st = _evolve(st, collision=False)
+    if not events and st.collision == was:
+        return st, Outputs()  # nothing the rules judge changed: no evaluation at up to 200 Hz (the next input's)
+    return _conclude(st, p, events)
 
 
 def on_reference(st: MonitorState, msg: Reference, p: MonitorParams, wall_s: float,
@@ -1232,4 +1299,4 @@ def make_status(st: MonitorState, p: MonitorParams, findings: list[Finding] | No
         stamp_ns=_now(st), theta_dot=th.theta_dot, a=p.a, margin=p.a - abs(th.theta_dot), peak=th.peak,
         violations=th.violations, worst_stamp_ns=th.worst_stamp_ns, mode=p.mode, estop=st.latched,
         source=th.source, degraded=tuple(dict.fromkeys(f.tag for f in findings if f.degraded)),
-        reason=_clip(reason))
+        reason=_clip(reason), collisions=collisions_seen(st, p))

@@ -51,7 +51,7 @@ from . import core
 SERVICE = "monitor"
 # The plant state last: the inputs judged against it are subscribed before it starts to flow.
 WATCHED = ("safety/estop", "control/gains", "control/load", "cmd/wheels", "plan/reference", "sense/ranges",
-           "state/estimate", "state/plant")
+           "state/estimate", "sim/truth", "state/plant")
 #: The service whose diagnostics name the gains it runs (GainsRule).
 CONTROLLER = "controller"
 TICK_S = 0.02  # wall: tick the core when no input arrived for this long
@@ -180,7 +180,7 @@ class MonitorNode:
         th = st.theta
         self.node.extra.update(
             peak=th.peak, violations=th.violations, latches=st.latches, resets=st.resets,
-            refused_resets=st.refused_resets, reasserts=st.reasserts, collisions=st.collisions,
+            refused_resets=st.refused_resets, reasserts=st.reasserts, collisions=st.collisions, truths=st.truths,
             duplicates=st.duplicates, estop=float(st.latched), lag_max_ms=1e3 * self.lag_max_s,
             estimate_degraded_episodes=st.estimate_episodes, gains_checked=st.gains.checked,
             gains_uncertified=st.gains.refused, rejected_future=st.rejected_future,
@@ -238,6 +238,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--feedback", choices=["state", "camera"], default="state",
                    help="camera: the controller runs on state/estimate; watch its freshness (0.1 s) and how long "
                         "it is degraded")
+    p.add_argument("--collisions", choices=["auto", "truth", "none"],
+                   help="where collisions are seen: truth (a simulated plant: sim/truth expected, its loss reported), "
+                        "none (the real robot: collisions are not observed, sim/truth ignored), auto (default: "
+                        "sim/truth judged once it appears)")
     p.add_argument("--max-degraded", type=float, help="camera feedback: degraded estimate for longer than this "
                    "stops (s, default 2)")
     args = p.parse_args(argv)
@@ -247,7 +251,8 @@ def main(argv: list[str]) -> int:
 
     params = load_params(core.MonitorParams, args.params, {
         "mode": args.mode, "a": args.a, "tolerance": args.tolerance, "critical": csv(args.critical),
-        "reset_sources": csv(args.reset_sources), "max_degraded_s": args.max_degraded})
+        "reset_sources": csv(args.reset_sources), "max_degraded_s": args.max_degraded,
+        "collisions": args.collisions})
     if args.feedback == "camera" and params.deadlines.state_estimate == 0:
         from dataclasses import replace
 
@@ -264,8 +269,8 @@ def main(argv: list[str]) -> int:
         mon.fetch_latched()
         mon.fetch_gains()
         node.ready()
-        log.info("mode %s: a=%.4f rad/s tolerance=%.4f critical=%s reset by %s", params.mode, params.a,
-                 params.tolerance, ",".join(params.critical), ",".join(params.reset_sources))
+        log.info("mode %s: a=%.4f rad/s tolerance=%.4f critical=%s reset by %s collisions %s", params.mode, params.a,
+                 params.tolerance, ",".join(params.critical), ",".join(params.reset_sources), params.collisions)
         mon.run(stop)
         node.state = "done"
     return 0

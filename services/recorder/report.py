@@ -41,6 +41,7 @@ from schemas import (
     Reference,
     SafetyStatus,
     SchemaError,
+    SimTruth,
     WheelForces,
     codec,
 )
@@ -71,6 +72,7 @@ class Recording:
     undecodable: dict[str, int] = field(default_factory=dict)
     robot: str = "r1"
     states: dict[int, PlantState] = field(default_factory=dict)
+    truths: dict[int, SimTruth] = field(default_factory=dict)  # sim/truth: what only a simulator knows
     refs: dict[int, Reference] = field(default_factory=dict)
     cmds: dict[int, WheelForces] = field(default_factory=dict)
     gains: list[Gains] = field(default_factory=list)
@@ -105,6 +107,8 @@ def load_recording(path: Path) -> Recording:
         if isinstance(msg, PlantState):
             rec.states[msg.stamp_ns] = msg  # a re-sent state has the same stamp: keep one
             rec.state_messages += 1
+        elif isinstance(msg, SimTruth):
+            rec.truths[msg.stamp_ns] = msg
         elif isinstance(msg, Reference):
             rec.refs[msg.stamp_ns] = msg
         elif isinstance(msg, WheelForces):
@@ -193,7 +197,9 @@ def summarize(rec: Recording, s: Series) -> dict:
     a, a_src = safe_a(rec)
     spec = _scenario(rec)
     world = spec.source if spec is not None and spec.kind == "world" else None
-    met, nav = metrics_from(rec.states, rec.refs, a, world)
+    # A recording without sim/truth is the real robot's (collisions not observed) or one made before the split
+    # (the truth rode on the deprecated PlantState fields): both read from the states.
+    met, nav = metrics_from(rec.states, rec.refs, a, world, rec.truths if "sim/truth" in rec.counts else None)
     wdot = s.Xdot[:, 2] if len(s.t) else np.zeros(0)
     over = np.abs(wdot) > a
     first_cross = float(s.t[np.argmax(over)]) if over.any() else None
@@ -462,8 +468,9 @@ def index_md(summary: dict) -> str:
     ]
     nav = s.get("navigation")
     if nav:
-        rows.append(("navigation", f"path {nav['path_length_m']:.2f} m, {nav['collisions']} collisions, min clearance "
-                                   f"{_fmt(nav['min_clearance_m'], '.3f')} m, arrived {nav['arrived']}"))
+        seen = (f"{nav['collisions']} collisions, min clearance {_fmt(nav['min_clearance_m'], '.3f')} m"
+                if nav.get("collisions_observed", True) else "collisions not observed (no sim/truth)")
+        rows.append(("navigation", f"path {nav['path_length_m']:.2f} m, {seen}, arrived {nav['arrived']}"))
     lines = [f"# Run report: {s['scenario'] or Path(s['file']).stem}", "",
              f"From `{s['file']}` alone"
              + ("." if s["file_finished"] else

@@ -14,7 +14,8 @@ Entities, under R = `/cushion/<robot>` (units: m, rad, rad/s, N):
 - R/state/plant/theta_dot: Scalars [θ̇, +a, −a] (rad/s), every state;
 - R/state/plant/error: Scalars [e_x, e_y, e_θ] = X − X_d (m, m, rad; θ wrapped)
   against the latest reference, extrapolated to the state's stamp;
-- R/state/plant/events: TextLog (|θ̇| crossing a, collisions, the plant's e-stop flag);
+- R/state/plant/events: TextLog (|θ̇| crossing a, the plant's e-stop flag);
+- R/sim/truth/events: TextLog (collisions: only a simulator knows them, `sim/truth`);
 - R/plan/reference/point, R/plan/reference/path/<k>: Points2D, LineStrips2D;
 - R/plan/goal: Points2D (radius = tolerance);
 - R/sense/ranges: LineStrips2D, the three rays at +45°, 0°, −45° of the heading,
@@ -73,6 +74,7 @@ from schemas import (
     Reference,
     SafetyStatus,
     ServiceStatus,
+    SimTruth,
     WheelForces,
 )
 from services.common.limits import A_SAFE
@@ -297,14 +299,18 @@ class RerunMapper:
         elif self._over_a and not over:
             out.append(self._text(f"{rel}/events", f"|θ̇| back under a at t = {t:.3f} s"))
         self._over_a = over
-        if s.collision and not self._collision:
-            out.append(self._text(f"{rel}/events", f"collision at t = {t:.3f} s (clearance {s.clearance} m)",
-                                  "ERROR"))
-        self._collision = s.collision
         if s.estop != self._estop_flag:
             out.append(self._text(f"{rel}/events", f"plant e-stop {'engaged' if s.estop else 'released'} "
                                   f"at t = {t:.3f} s", "WARN" if s.estop else "INFO"))
         self._estop_flag = s.estop
+        return out
+
+    def _truth(self, rel: str, s: SimTruth) -> list[LogCall | ScalarRow]:
+        out = []
+        if s.collision and not self._collision:
+            out.append(self._text(f"{rel}/events", f"collision at t = {s.stamp_ns / 1e9:.3f} s (clearance "
+                                  f"{s.clearance} m)", "ERROR"))
+        self._collision = s.collision
         return out
 
     def _reference(self, rel: str, r: Reference) -> list[LogCall | ScalarRow]:
@@ -400,6 +406,7 @@ class RerunMapper:
 
 _HANDLERS = {
     PlantState: RerunMapper._state,
+    SimTruth: RerunMapper._truth,
     Reference: RerunMapper._reference,
     WheelForces: RerunMapper._wheels,
     Ranges: RerunMapper._ranges,

@@ -25,7 +25,8 @@ def summarize(args: argparse.Namespace, spec, gains, watch: BusWatch, wall_s: fl
 
     `gains` is the preset the run used (None: lmi); `wall_s` the run's wall time (s).
     """
-    met, nav = metrics_from(watch.states, watch.refs, A_SAFE, spec.source if spec.kind == "world" else None)
+    met, nav = metrics_from(watch.states, watch.refs, A_SAFE, spec.source if spec.kind == "world" else None,
+                            watch.truths)
     planned_s = args.duration if args.duration is not None else spec.duration_s
     arrival_s = nav["arrival_t_s"] if nav is not None else None
     obs = observed(watch, planned_s, arrival_s, codes, WALL_GAP_S if args.clock == "wall" else 0.0)
@@ -85,6 +86,7 @@ def summarize(args: argparse.Namespace, spec, gains, watch: BusWatch, wall_s: fl
                    for e in watch.estops],
         "monitor_peak": st.peak if st else None,
         "monitor_violations": st.violations if st else None,
+        "collisions": collisions_summary(watch),
     }
     first = next((e for e in watch.estops if e.engaged), None)
     summary["stopped_by"] = None if first is None else {
@@ -166,6 +168,24 @@ def observed_failures(obs: dict) -> list[str]:
         last = "no plant state" if obs["last_s"] is None else f"plant states to t = {obs['last_s']:.3f} s"
         out.append(f"the run covered {obs['covered']:.1%} of its {obs['end_s']:.3f} s ({last})")
     return out
+
+
+def collisions_summary(watch: BusWatch) -> dict:
+    """Whether collisions were observed: the `sim/truth` samples seen (only a simulator knows the pose and the
+    obstacles) and what the monitor's last status said (`SafetyStatus.collisions`)."""
+    st = watch.safety
+    return {"truth_samples": len(watch.truths), "monitor": st.collisions if st else None}
+
+
+def collisions_line(s: dict) -> str:
+    """One line: where collisions were seen, or that they were not (no sim/truth: the real robot)."""
+    c = s.get("safety", {}).get("collisions") or {}
+    n, mon = c.get("truth_samples", 0), c.get("monitor")
+    if n and mon != "lost":
+        return f"  collisions        observed on sim/truth ({n} samples; monitor: {mon})"
+    if mon == "lost":
+        return f"  collisions        LOST: sim/truth stopped during the run ({n} samples): not observed since"
+    return "  collisions        NOT OBSERVED: no sim/truth (the robot's encoders know no obstacle)"
 
 
 def gains_summary(args: argparse.Namespace, preset, watch: BusWatch) -> dict:
@@ -266,6 +286,7 @@ def format_summary(s: dict) -> str:
         ]
     saf = s.get("safety")
     if saf:
+        lines.append(collisions_line(s))
         first = next((e for e in saf["estops"] if e["engaged"]), None)
         lines.append(f"  safety monitor    {saf['monitor']}: " + (
             f"E-STOP at t = {first['stamp_s']:.3f} s by {first['source']}: {first['reason']}" if first

@@ -32,6 +32,7 @@ from schemas import (
     SafetyStatus,
     SchemaError,
     ServiceStatus,
+    SimTruth,
     StateEstimate,
     codec,
     relative,
@@ -56,6 +57,7 @@ class BusWatch:
     counts: dict[str, int] = field(default_factory=dict)
     bad: dict[str, int] = field(default_factory=dict)
     states: dict[int, PlantState] = field(default_factory=dict)
+    truths: dict[int, SimTruth] = field(default_factory=dict)  # sim/truth: what only a simulator knows
     estimates: dict[int, StateEstimate] = field(default_factory=dict)
     refs: dict[int, Reference] = field(default_factory=dict)
     diags: dict[str, ServiceStatus] = field(default_factory=dict)
@@ -109,6 +111,8 @@ class BusWatch:
             with self.cond:
                 self.last_state_ns = max(self.last_state_ns, msg.stamp_ns)
                 self.cond.notify_all()
+        elif isinstance(msg, SimTruth):
+            self.truths[msg.stamp_ns] = msg
         elif isinstance(msg, StateEstimate):
             self.estimates[msg.stamp_ns] = msg
         elif isinstance(msg, Reference):

@@ -19,7 +19,7 @@ from services.common.limits import A_SAFE, REST_SPEED
 from services.common.reference import RefSample, reference_at, wrap_angle
 
 if TYPE_CHECKING:
-    from schemas import PlantState, Reference
+    from schemas import PlantState, Reference, SimTruth
 
 
 class RunMetrics:
@@ -160,12 +160,23 @@ class WorldMetrics:
         if mode == "arrived":
             self.planner_arrived = True
 
-    def add_state(self, t_s: float, X, Xdot, clearance: float | None, collision: bool) -> bool:
-        """Add one state; True once the robot has arrived (the run may end here)."""
+    def add_state(self, t_s: float, X, Xdot, clearance: float | None = None, collision: bool = False) -> bool:
+        """Add one state; True once the robot has arrived (the run may end here). clearance and collision: the
+        truth at this state where the caller knows it (in-process runs); a distributed run feeds `add_truth`."""
         x, y = float(X[0]), float(X[1])
         if self._last_xy is not None:
             self.path_length_m += math.hypot(x - self._last_xy[0], y - self._last_xy[1])
         self._last_xy = (x, y)
+        self.add_truth(clearance, collision)
+        d = math.hypot(x - self.goal[0], y - self.goal[1])
+        self.final_goal_distance_m = d
+        if (self.arrival_t_s is None and self.planner_arrived and d <= self.tol
+                and math.hypot(float(Xdot[0]), float(Xdot[1])) < self.rest):
+            self.arrival_t_s = float(t_s)
+        return self.arrival_t_s is not None
+
+    def add_truth(self, clearance: float | None, collision: bool) -> None:
+        """Add one truth sample (`sim/truth`: footprint clearance in m, collision); collision ticks count these."""
         if clearance is not None:
             c = float(clearance)
             self.min_clearance_m = c if self.min_clearance_m is None else min(self.min_clearance_m, c)
@@ -174,12 +185,6 @@ class WorldMetrics:
             if not self._in_collision:
                 self.collision_events += 1
         self._in_collision = bool(collision)
-        d = math.hypot(x - self.goal[0], y - self.goal[1])
-        self.final_goal_distance_m = d
-        if (self.arrival_t_s is None and self.planner_arrived and d <= self.tol
-                and math.hypot(float(Xdot[0]), float(Xdot[1])) < self.rest):
-            self.arrival_t_s = float(t_s)
-        return self.arrival_t_s is not None
 
     def result(self) -> dict:
         return {
@@ -196,13 +201,17 @@ class WorldMetrics:
 
 
 def metrics_from(states: Mapping[int, PlantState], refs: Mapping[int, Reference], a: float,
-                 scenario=None) -> tuple[dict, dict | None]:
+                 scenario=None, truths: Mapping[int, SimTruth] | None = None) -> tuple[dict, dict | None]:
     """Tracking (and, for a world `scenario`, navigation) metrics from recorded plant states and references,
     each keyed by its stamp (ns); a in rad/s. The run summary and `cushion report` both use it.
 
     Order-independent: each state is paired with the newest reference stamped at or before
     it, as the controller paired them. A world run is cut at the first arrival, so how long
     the twin ran on before the supervisor stopped it does not change the result.
+    Collisions and clearance come from `truths` (`sim/truth` by stamp, up to the arrival): the
+    plant's states carry only what the hardware knows (with `truths` None, recordings made before
+    the split: the deprecated PlantState fields). Without truth samples (the real robot) the
+    navigation's `collisions_observed` is False, its clearance None and its collision counts 0.
     """
     m = RunMetrics(a)
     w = WorldMetrics(scenario.goal, scenario.goal_tolerance, REST_SPEED) if scenario is not None else None
@@ -222,6 +231,20 @@ def metrics_from(states: Mapping[int, PlantState], refs: Mapping[int, Reference]
                                               np.array(r.Xd_ddot), r.next_ns, r.mode), t)
         m.add((t - t0) / 1e9, np.array(s.X), np.array(s.Xdot), Xd, saturated=s.saturated, cmd_stale=s.cmd_stale,
               u=np.array(s.u_applied))
-        if w is not None and w.add_state((t - t0) / 1e9, s.X, s.Xdot, s.clearance, s.collision):
+        old = truths is None  # a recording from before the split: the truth rode on the state
+        if w is not None and w.add_state((t - t0) / 1e9, s.X, s.Xdot, s.clearance if old else None,
+                                         s.collision if old else False):
+            arrived_ns = t
             break
-    return m.result(), (w.result() if w is not None else None)
+    else:
+        arrived_ns = None
+    if w is None:
+        return m.result(), None
+    for t in sorted(truths or ()):
+        if arrived_ns is not None and t > arrived_ns:
+            break
+        w.add_truth(truths[t].clearance, truths[t].collision)
+    nav = w.result()
+    nav["collisions_observed"] = bool(truths) if truths is not None else any(s.clearance is not None
+                                                                             for s in states.values())
+    return m.result(), nav

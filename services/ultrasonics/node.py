@@ -2,10 +2,16 @@
 
 Two sources behind the same output, chosen by `--source`:
 
-- `twin`: ray casts against the scenario's world (twin/ultrasonic.py) at the
-  pose of `state/plant`, on the plant's clock: a reading at every tick on
-  the 50 ms grid, so in sim lockstep it is repeatable. Noise is drawn from
-  one generator seeded by the scenario, in reading order.
+- `twin`: ray casts against the scenario's world (twin/ultrasonic.py) from the
+  *true* pose, `sim/truth` (what a real ranger sees is the world, not the
+  odometry in `state/plant`), on the plant's clock: a reading at every
+  `state/plant` tick on the 50 ms grid, stamped as that state, cast from the
+  newest truth at most `TRUTH_MAX_AGE_S` older than it. The twin publishes the
+  truth of each tick just before its state, so on the twin the pose is the
+  state's own and sim lockstep runs stay repeatable; the simulated ODrive's
+  truth (100 Hz) is at most ~10 ms older. No fresh truth: no reading (counted,
+  `no_truth`), so the planner's ranges go stale and it stops the robot. Noise is
+  drawn from one generator seeded by the scenario, in reading order.
 - `serial`: the robot's sensor board over a serial line (CRNG protocol,
   services/ultrasonics/serial_protocol.py), stamped on the wall clock; bad
   lines are counted as rejected, a lost port is a fault in the diagnostics.
@@ -18,29 +24,51 @@ import time
 
 import numpy as np
 
-from schemas import PlantState, Ranges
+from schemas import PlantState, Ranges, SimTruth
 from services.common.ticks import TickGrid
 
 SERVICE = "ultrasonics"
+TRUTH_MAX_AGE_S = 0.1
+"""The newest `sim/truth` may be this much older than the state a reading answers (s, the run's clock): ten of the
+simulated ODrive's periods; at 0.6 m/s the robot moves 6 cm in it."""
 
 
 class TwinRangers:
-    """Sim/wall twin source: one reading per tick on the ranger grid, at the plant's pose."""
+    """Sim/wall twin source: one reading per tick on the ranger grid, cast from the true pose (`sim/truth`)."""
 
     def __init__(self, node, world, rangers, seed: int, period_s: float):
         self.node, self.world, self.rangers = node, world, rangers
         self.rng = np.random.default_rng(seed)
         self.grid = TickGrid.every(period_s)
         self.lock = threading.Lock()
+        self.truth: SimTruth | None = None
+        self.no_truth = 0
+        self.max_age_ns = round(TRUTH_MAX_AGE_S * 1e9)
         self.pub = node.publisher("sense/ranges")
+        node.subscribe("sim/truth", self.on_truth)
         node.subscribe("state/plant", self.on_state)
+
+    def on_truth(self, msg: SimTruth) -> None:
+        with self.lock:
+            if self.truth is None or msg.stamp_ns > self.truth.stamp_ns:
+                self.truth = msg
 
     def on_state(self, st: PlantState) -> None:
         with self.lock:
             t = st.stamp_ns
             if not self.grid.offer(t):
                 return  # between grid ticks, or a re-sent state already answered
-            x, y, th = st.X
+            truth = self.truth
+            if truth is None or t - truth.stamp_ns > self.max_age_ns:
+                self.no_truth += 1
+                self.node.extra["no_truth"] = float(self.no_truth)
+                if self.no_truth <= 3 or self.no_truth % 100 == 0:
+                    age = "none yet" if truth is None else f"newest {(t - truth.stamp_ns) / 1e9:.3f} s older"
+                    self.node.event(f"no reading #{self.no_truth} at t={t / 1e9:.3f} s: no sim/truth within "
+                                    f"{TRUTH_MAX_AGE_S:g} s of the state ({age}); the twin source casts from the "
+                                    "true pose only")
+                return
+            x, y, th = truth.X
             r = self.rangers.measure(self.world, x, y, th, self.rng)
             self.pub.put(Ranges(stamp_ns=t, d_left=r.d_left, d_front=r.d_front, d_right=r.d_right,
                                 max_range=r.max_range, dropouts=r.dropouts))
@@ -93,7 +121,8 @@ def main(argv: list[str]) -> int:
     p = service_parser("cushion ultrasonics", "Ultrasonic rangers: twin ray casts or the robot's serial board.")
     p.add_argument("--source", choices=["twin", "serial"], default="twin")
     p.add_argument("--scenario", default="paper-sim", help="twin source: the world to sense")
-    p.add_argument("--clock", choices=["sim", "wall"], default="sim", help="(the twin source follows the plant)")
+    p.add_argument("--clock", choices=["sim", "wall"],
+                   help="the run's clock (the twin source follows the plant's; the serial source is wall only)")
     p.add_argument("--rate", type=float, default=20.0, help="readings per second (Hz), default 20")
     p.add_argument("--port", help="serial source: device or pyserial URL, e.g. /dev/ttyUSB0")
     p.add_argument("--baud", type=int, default=115200)
@@ -102,6 +131,10 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"--rate must be in (0, 200] Hz, got {args.rate:g}")
     world = rangers = None
     seed = 0
+    if args.source == "serial" and args.clock == "sim":
+        raise ConfigError("--source serial stamps readings on the wall clock: it cannot serve a --clock sim run")
+    if args.source == "twin" and args.port:
+        raise ConfigError("--port is for --source serial; the twin source casts rays in --scenario's world")
     if args.source == "twin":
         try:
             spec = resolve(args.scenario)

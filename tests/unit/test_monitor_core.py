@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from schemas import EStop, PlantState, Reference, SafetyStatus, StateEstimate, WheelForces, codec
+from schemas import EStop, PlantState, Reference, SafetyStatus, SimTruth, StateEstimate, WheelForces, codec
 from services.common.limits import A_SAFE
 from services.monitor import core
 from services.monitor.core import (
@@ -38,9 +38,13 @@ MS = 1_000_000
 DT = 5 * MS  # 200 Hz control
 
 
-def ps(t_ms: float, thd: float = 0.0, *, collision: bool = False, estop: bool = False, clearance=None):
-    return PlantState(stamp_ns=round(t_ms * MS), X=(0.0, 0.0, 0.0), Xdot=(0.0, 0.0, thd), collision=collision,
-                      estop=estop, clearance=clearance)
+def ps(t_ms: float, thd: float = 0.0, *, estop: bool = False):
+    return PlantState(stamp_ns=round(t_ms * MS), X=(0.0, 0.0, 0.0), Xdot=(0.0, 0.0, thd), estop=estop)
+
+
+def truth(t_ms: float, *, collision: bool = False, clearance=None) -> SimTruth:
+    return SimTruth(stamp_ns=round(t_ms * MS), X=(0.0, 0.0, 0.0), Xdot=(0.0, 0.0, 0.0), collision=collision,
+                    clearance=clearance, source="twin")
 
 
 def cmd(t_ms: float) -> WheelForces:
@@ -79,8 +83,12 @@ class Feed:
         self.events.extend(out.events)
         return out
 
-    def state(self, t_ms, thd=0.0, wall_ms=None, **kw):
-        return self.ev(Sample("state/plant", ps(t_ms, thd, **kw), wall(t_ms if wall_ms is None else wall_ms)))
+    def state(self, t_ms, thd=0.0, wall_ms=None, *, collision=None, clearance=None, **kw):
+        """The plant's state; with collision/clearance given, the tick's sim/truth first (as the twin sends them)."""
+        w = wall(t_ms if wall_ms is None else wall_ms)
+        if collision is not None or clearance is not None:
+            self.ev(Sample("sim/truth", truth(t_ms, collision=bool(collision), clearance=clearance), w))
+        return self.ev(Sample("state/plant", ps(t_ms, thd, **kw), w))
 
     def loop(self, t_ms, thd=0.0, wall_ms=None, **kw):
         """One lockstep tick: the plant's state, then the controller's command for it."""
@@ -309,9 +317,57 @@ def test_plant_that_ignores_the_estop_gets_it_again():
 def test_collision_latches_with_its_stamp_and_clearance():
     f = Feed().up()
     f.loop(0)
-    out = f.loop(5, collision=True, clearance=-0.01)
+    f.loop(5, collision=True, clearance=-0.01)
+    out = f.estops[-1:]  # latched on the tick's sim/truth, before its state arrives (the verdict on it engages)
+    assert len(out) == 1
+    out = core.Outputs(estop=out[0])
     assert out.estop.engaged and out.estop.reason.startswith("collision") and "stamp_ns=5000000" in out.estop.reason
     assert "-0.010 m" in out.estop.reason and f.st.collisions == 1
+    assert f.statuses[-1].collisions == "observed"
+
+
+def test_the_deprecated_plant_state_collision_is_not_a_source():
+    """Only sim/truth says collision: a PlantState claiming one (an old recording replayed) is not judged."""
+    f = Feed().up()
+    f.loop(0)
+    out = f.ev(Sample("state/plant", PlantState(stamp_ns=5 * MS, X=(0.0, 0.0, 0.0), Xdot=(0.0, 0.0, 0.0),
+                                                collision=True, clearance=-0.01), wall(5)))
+    assert out.estop is None and not f.st.latched and f.st.collisions == 0
+
+
+def _truthless(collisions: str, ticks: int = 200, truth_until_ms: float | None = None) -> Feed:
+    """A clean run of `ticks` 5 ms ticks (wall = run clock) with sim/truth only up to truth_until_ms."""
+    f = Feed(collisions=collisions).up()
+    for k in range(ticks):
+        t = k * 5
+        f.loop(t, clearance=0.5 if truth_until_ms is not None and t <= truth_until_ms else None)
+    return f
+
+
+def test_without_truth_the_status_says_collisions_are_not_observed():
+    """The real robot (--collisions none): no sim/truth, the status says "unobserved", nothing stops; a stray
+    sim/truth claiming a collision is ignored (nothing on the robot's bus can know)."""
+    f = _truthless("none")
+    assert f.statuses[-1].collisions == "unobserved" and "sim/truth:lost" not in f.statuses[-1].degraded
+    out = f.ev(Sample("sim/truth", truth(1000, collision=True, clearance=-0.1), wall(1000)))
+    assert out.estop is None and not f.st.latched and f.st.truths == 0
+    auto = _truthless("auto")  # a standalone monitor that never saw the truth: unobserved, not lost
+    assert auto.statuses[-1].collisions == "unobserved" and not auto.st.latched
+
+
+def test_a_run_that_expects_truth_and_gets_none_says_so():
+    """--collisions truth (a simulated plant): no sim/truth for over truth_timeout_s (0.5 s) of the plant's states
+    is reported, DEGRADED (no e-stop: the robot is not less safe for it); the truth coming back clears it."""
+    f = _truthless("truth")  # 1 s of states, no truth at all
+    last = f.statuses[-1]
+    assert last.collisions == "lost" and "sim/truth:lost" in last.degraded and not f.st.latched
+    assert "collisions not observed" in last.reason
+    f.loop(1000, clearance=0.5)
+    assert f.statuses[-1].collisions == "observed" and "sim/truth:lost" not in f.statuses[-1].degraded
+    g = _truthless("auto", truth_until_ms=200)  # auto: seen, then lapsed for 0.8 s
+    assert g.statuses[-1].collisions == "lost" and "sim/truth:lost" in g.statuses[-1].degraded
+    h = _truthless("truth", truth_until_ms=10_000)  # every tick's truth: observed throughout
+    assert all(s.collisions == "observed" for s in h.statuses[1:]) and not h.st.latched
 
 
 # -- staleness -------------------------------------------------------------------------------

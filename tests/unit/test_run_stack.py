@@ -212,7 +212,7 @@ CASES = [
 
 
 #: Arguments added after the capture, checked on their own (test_the_key_and_the_monitor_watch_go_to_...).
-SAFETY_ARGS = ("--auth-key", "--monitor-timeout")
+SAFETY_ARGS = ("--auth-key", "--monitor-timeout", "--collisions")
 
 
 def without_safety_args(argv: list[str]) -> list[str]:
@@ -254,6 +254,8 @@ def test_the_key_and_the_monitor_watch_go_to_the_monitor_the_controller_and_the_
             want["--auth-key"] = str(out / "auth.key")
         if name in ("controller", "twin") and enforce:
             want["--monitor-timeout"] = "0.3"
+        if name == "monitor":  # every plant cushion run starts is simulated: collisions are seen on sim/truth
+            want["--collisions"] = "truth"
         assert pairs == want, (name, args)
 
 
@@ -367,7 +369,7 @@ def test_plant_robot_starts_the_simulated_odrive_and_the_bridge_last(tmp_path):
     key = str(tmp_path / "OUT" / "auth.key")
     assert got == [
         ["monitor", "--mode", "enforce", "--clock", "wall", "--critical", "controller,bridge", "--feedback", "state",
-         "--auth-key", key],
+         "--auth-key", key, "--collisions", "truth"],
         ["controller", "--gains", "paper-safe", "--clock", "wall", "--auth-key", key, "--monitor-timeout", "0.3"],
         ["reference", "--scenario", "eq28", "--clock", "wall"],
         ["odrive", "--can", can, "--scenario", "eq28", "--load-kg", "60.0"],
