@@ -79,6 +79,8 @@ def test_the_bridge_tracks_eq28_through_the_simulated_odrive(run_args):
     states = seen["watch"].states
     assert {st.source for st in states.values()} == {"robot"}
     assert all(st.clearance is None and st.collision is False for st in states.values())
+    # Collisions are seen on the simulated ODrive's sim/truth (eq28 has no obstacles: observed, none).
+    assert s["safety"]["collisions"] == {"truth_samples": s["messages"]["sim/truth"], "monitor": "observed"}
     # The odometry against the truth: the last state and the truth sample nearest its stamp (both wall ns; truth
     # every 10 ms, so up to 5 ms apart at 0.5 m/s: 2.5 mm), within 1 cm.
     last = states[max(states)]

@@ -68,6 +68,12 @@ def test_distributed_and_in_process_runs_agree(run_args, planner):
     assert nav["path_length_m"] == pytest.approx(m["path_length_m"], abs=1e-3)
     assert s["max_abs_theta_dot"] == pytest.approx(m["max_abs_theta_dot"], abs=1e-6)
     assert s["max_abs_theta_dot"] <= A_SAFE
+    # The twin's sim/truth: one per tick, stamped as its state, the same pose; the summary's clearance is the
+    # truth's (the states carry none), as the in-process run's; the monitor saw the collisions it judged.
+    assert set(watch.truths) >= set(stamps) and all(watch.truths[t].X == watch.states[t].X for t in stamps)
+    assert all(st.clearance is None for st in watch.states.values())
+    assert nav["collisions_observed"] and nav["min_clearance_m"] == pytest.approx(m["min_clearance_m"], abs=2e-3)
+    assert s["safety"]["collisions"]["monitor"] == "observed"
 
 
 def test_bad_scenario_file_is_one_line_and_exit_2(tmp_path):
