@@ -177,16 +177,16 @@ class TwinNode:
 
     # -- main loop -----------------------------------------------------------------------
     def publish_state(self) -> None:
-        """The tick's `sim/truth` (what only a simulator knows), then its `state/plant` (what the hardware knows),
-        both stamped t: a subscriber that needs the truth of a state has it when the state arrives."""
+        """In a world, the tick's `sim/truth` (what only a simulator knows), then its `state/plant` (what the
+        hardware knows), both stamped t: a subscriber that needs the truth of a state has it when the state
+        arrives. On a fixed path there is no world, so nothing the state does not say: no truth (it would cost
+        a message per tick on every subscriber of the loop; eq28 on the sim clock ran ~40% longer with it)."""
         c, rep = self.core, self.report
-        clearance, collision = None, False
+        X, Xdot = tuple(map(float, c.X)), tuple(map(float, c.Xdot))
         if self.world is not None:
             clearance = float(self.world.clearance(float(c.X[0]), float(c.X[1])))
-            collision = clearance <= 0.0
-        X, Xdot = tuple(map(float, c.X)), tuple(map(float, c.Xdot))
-        self.truth_pub.put(SimTruth(stamp_ns=c.t_ns, X=X, Xdot=Xdot, clearance=clearance, collision=collision,
-                                    source="twin"))
+            self.truth_pub.put(SimTruth(stamp_ns=c.t_ns, X=X, Xdot=Xdot, clearance=clearance,
+                                        collision=clearance <= 0.0, source="twin"))
         self.pub.put(PlantState(
             stamp_ns=c.t_ns, X=X, Xdot=Xdot,
             u_applied=tuple(map(float, rep.u_applied)) if rep else (0.0, 0.0, 0.0),

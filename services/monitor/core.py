@@ -1001,7 +1001,9 @@ def on_key(st: MonitorState, rel: str, stamp_ns: int, p: MonitorParams, wall_s: 
 def on_truth(st: MonitorState, msg: SimTruth, p: MonitorParams, wall_s: float,
              run_ns: int | None = None) -> tuple[MonitorState, Outputs]:
     """`sim/truth`: what only a simulator knows; its collision flag is the collision rule's input. Ignored with
-    `collisions = "none"` (the real robot: nothing on the bus can know). Stamps as any key (`on_key`)."""
+    `collisions = "none"` (the real robot: nothing on the bus can know). A stamp beyond the horizon of the run's
+    clock is rejected, as on any key (`on_key`). Evaluated only when the collision flag changes or the truth
+    appears or returns: the next input's evaluation sees the rest, so 200 Hz of truth costs no rule pass."""
     st = _advance(st, wall_s, run_ns)
     if p.collisions == "none":
         return st, Outputs()

@@ -185,7 +185,8 @@ def collisions_line(s: dict) -> str:
         return f"  collisions        observed on sim/truth ({n} samples; monitor: {mon})"
     if mon == "lost":
         return f"  collisions        LOST: sim/truth stopped during the run ({n} samples): not observed since"
-    return "  collisions        NOT OBSERVED: no sim/truth (the robot's encoders know no obstacle)"
+    return ("  collisions        NOT OBSERVED: no sim/truth (a fixed path has no world; on the robot the encoders "
+            "know no obstacle)")
 
 
 def gains_summary(args: argparse.Namespace, preset, watch: BusWatch) -> dict:

@@ -5,13 +5,12 @@ Two sources behind the same output, chosen by `--source`:
 - `twin`: ray casts against the scenario's world (twin/ultrasonic.py) from the
   *true* pose, `sim/truth` (what a real ranger sees is the world, not the
   odometry in `state/plant`), on the plant's clock: a reading at every
-  `state/plant` tick on the 50 ms grid, stamped as that state, cast from the
-  newest truth at most `TRUTH_MAX_AGE_S` older than it. The twin publishes the
-  truth of each tick just before its state, so on the twin the pose is the
-  state's own and sim lockstep runs stay repeatable; the simulated ODrive's
-  truth (100 Hz) is at most ~10 ms older. No fresh truth: no reading (counted,
-  `no_truth`), so the planner's ranges go stale and it stops the robot. Noise is
-  drawn from one generator seeded by the scenario, in reading order.
+  `state/plant` tick on the 50 ms grid, stamped as that state, cast from its
+  truth: the twin's of the same stamp (so sim lockstep runs stay repeatable),
+  or the simulated ODrive's newest within `TRUTH_MAX_AGE_S` (100 Hz: ~10 ms
+  apart). No truth for a tick: no reading (counted, `no_truth`), so the
+  planner's ranges go stale and it stops the robot. Noise is drawn from one
+  generator seeded by the scenario, in reading order.
 - `serial`: the robot's sensor board over a serial line (CRNG protocol,
   services/ultrasonics/serial_protocol.py), stamped on the wall clock; bad
   lines are counted as rejected, a lost port is a fault in the diagnostics.
@@ -34,14 +33,23 @@ simulated ODrive's periods; at 0.6 m/s the robot moves 6 cm in it."""
 
 
 class TwinRangers:
-    """Sim/wall twin source: one reading per tick on the ranger grid, cast from the true pose (`sim/truth`)."""
+    """Sim/wall twin source: one reading per tick on the ranger grid, cast from the true pose (`sim/truth`).
+
+    A grid tick's state and its truth may arrive in either order (two subscriptions, two callback threads), so
+    a tick waits, pending, for its truth: from the twin (source "twin", one per tick) the truth stamped as the
+    state, so a sim lockstep run casts from the same pose whatever the arrival order; from the simulated ODrive
+    (its own 100 Hz clock) the newest truth within TRUTH_MAX_AGE_S of the state. A tick still pending when the
+    next one comes got no truth: no reading, counted (`no_truth`).
+    """
 
     def __init__(self, node, world, rangers, seed: int, period_s: float):
         self.node, self.world, self.rangers = node, world, rangers
         self.rng = np.random.default_rng(seed)
         self.grid = TickGrid.every(period_s)
         self.lock = threading.Lock()
-        self.truth: SimTruth | None = None
+        self.truth: SimTruth | None = None  # the newest
+        self.by_stamp: dict[int, SimTruth] = {}  # the twin's, per tick (bounded)
+        self.pending: int | None = None  # a grid tick's stamp waiting for its truth
         self.no_truth = 0
         self.max_age_ns = round(TRUTH_MAX_AGE_S * 1e9)
         self.pub = node.publisher("sense/ranges")
@@ -52,26 +60,53 @@ class TwinRangers:
         with self.lock:
             if self.truth is None or msg.stamp_ns > self.truth.stamp_ns:
                 self.truth = msg
+            if msg.source == "twin":
+                self.by_stamp[msg.stamp_ns] = msg
+                if len(self.by_stamp) > 64:
+                    for k in sorted(self.by_stamp)[:-32]:
+                        del self.by_stamp[k]
+            self._answer()
 
     def on_state(self, st: PlantState) -> None:
         with self.lock:
             t = st.stamp_ns
             if not self.grid.offer(t):
                 return  # between grid ticks, or a re-sent state already answered
-            truth = self.truth
-            if truth is None or t - truth.stamp_ns > self.max_age_ns:
-                self.no_truth += 1
-                self.node.extra["no_truth"] = float(self.no_truth)
-                if self.no_truth <= 3 or self.no_truth % 100 == 0:
-                    age = "none yet" if truth is None else f"newest {(t - truth.stamp_ns) / 1e9:.3f} s older"
-                    self.node.event(f"no reading #{self.no_truth} at t={t / 1e9:.3f} s: no sim/truth within "
-                                    f"{TRUTH_MAX_AGE_S:g} s of the state ({age}); the twin source casts from the "
-                                    "true pose only")
-                return
-            x, y, th = truth.X
-            r = self.rangers.measure(self.world, x, y, th, self.rng)
-            self.pub.put(Ranges(stamp_ns=t, d_left=r.d_left, d_front=r.d_front, d_right=r.d_right,
-                                max_range=r.max_range, dropouts=r.dropouts))
+            if self.pending is not None:
+                self._missed(self.pending)
+            self.pending = t
+            self._answer()
+
+    def _truth_for(self, t: int) -> SimTruth | None:
+        exact = self.by_stamp.get(t)
+        if exact is not None:
+            return exact
+        tr = self.truth
+        if tr is None or tr.source == "twin":
+            return None  # the twin's truth of this tick is still on its way (or lost: the next tick counts it)
+        return tr if abs(t - tr.stamp_ns) <= self.max_age_ns else None
+
+    def _missed(self, t: int) -> None:
+        self.no_truth += 1
+        self.node.extra["no_truth"] = float(self.no_truth)
+        if self.no_truth <= 3 or self.no_truth % 100 == 0:
+            tr = self.truth
+            age = "none yet" if tr is None else f"newest stamped {(t - tr.stamp_ns) / 1e9:+.3f} s before it"
+            self.node.event(f"no reading #{self.no_truth} at t={t / 1e9:.3f} s: no sim/truth for that state "
+                            f"({age}; limit {TRUTH_MAX_AGE_S:g} s); the twin source casts from the true pose only")
+
+    def _answer(self) -> None:
+        t = self.pending
+        if t is None:
+            return
+        truth = self._truth_for(t)
+        if truth is None:
+            return
+        self.pending = None
+        x, y, th = truth.X
+        r = self.rangers.measure(self.world, x, y, th, self.rng)
+        self.pub.put(Ranges(stamp_ns=t, d_left=r.d_left, d_front=r.d_front, d_right=r.d_right,
+                            max_range=r.max_range, dropouts=r.dropouts))
 
 
 def serial_loop(node, port: str, baud: int, stop: threading.Event) -> int:

@@ -254,8 +254,9 @@ def test_the_key_and_the_monitor_watch_go_to_the_monitor_the_controller_and_the_
             want["--auth-key"] = str(out / "auth.key")
         if name in ("controller", "twin") and enforce:
             want["--monitor-timeout"] = "0.3"
-        if name == "monitor":  # every plant cushion run starts is simulated: collisions are seen on sim/truth
-            want["--collisions"] = "truth"
+        if name == "monitor":  # a world's plant is simulated: collisions are seen on sim/truth (a path has none)
+            world = any(w in argv for w in ("paper-sim", "corridor", "clutter"))
+            want["--collisions"] = "truth" if world else "auto"
         assert pairs == want, (name, args)
 
 
@@ -369,7 +370,7 @@ def test_plant_robot_starts_the_simulated_odrive_and_the_bridge_last(tmp_path):
     key = str(tmp_path / "OUT" / "auth.key")
     assert got == [
         ["monitor", "--mode", "enforce", "--clock", "wall", "--critical", "controller,bridge", "--feedback", "state",
-         "--auth-key", key, "--collisions", "truth"],
+         "--auth-key", key, "--collisions", "auto"],
         ["controller", "--gains", "paper-safe", "--clock", "wall", "--auth-key", key, "--monitor-timeout", "0.3"],
         ["reference", "--scenario", "eq28", "--clock", "wall"],
         ["odrive", "--can", can, "--scenario", "eq28", "--load-kg", "60.0"],
