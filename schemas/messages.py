@@ -288,8 +288,8 @@ class PlantState(Message, frozen=True, kw_only=True, forbid_unknown_fields=True)
 
 
 class SimTruth(Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """What only a simulator knows (`sim/truth`; never on the real robot): from the twin (every tick, published
-    just before its `state/plant` of the same stamp) and from the simulated ODrive (100 Hz, wall clock).
+    """What only a simulator knows (`sim/truth`; never on the real robot): from the twin in a world (every tick,
+    published just before its `state/plant` of the same stamp) and from the simulated ODrive (100 Hz, wall clock).
 
     X [m, m, rad], Xdot [m/s, m/s, rad/s]: the true state (the robot's odometry estimates it); in a world
     scenario clearance [m] is the distance from the footprint to the nearest obstacle or wall (negative:

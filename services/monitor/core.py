@@ -12,8 +12,9 @@ wins:
   flagged on the very sample whose |θ̇| exceeds a + tol. Running peak,
   violation count (samples over a + tol), worst event (stamp of the peak)
   and the stamp of the crossing that started each episode.
-- CollisionRule: `SimTruth.collision` (`sim/truth`, what only a simulator knows: the twin's every tick,
-  just before its state; the simulated ODrive's at 100 Hz). The robot's encoders know no obstacle, so
+- CollisionRule: `SimTruth.collision` (`sim/truth`, what only a simulator knows: the twin's in a world,
+  every tick just before its state, so a collision latches by the verdict on that state or the next; the
+  simulated ODrive's at 100 Hz). The robot's encoders know no obstacle, so
   without `sim/truth` collisions are not observed, and the status says so (`SafetyStatus.collisions`,
   "unobserved"): `MonitorParams.collisions` "none" (the real robot) ignores `sim/truth`; "truth" (a
   simulated plant) expects it and reports "lost" (DEGRADED, tag `sim/truth:lost`) when the plant's states
