@@ -1,4 +1,4 @@
-"""The plant twin node: subscribes `cmd/wheels` and `safety/estop`, publishes `state/plant`.
+"""The plant twin node: subscribes `cmd/wheels` and `safety/estop`, publishes `state/plant` and `sim/truth`.
 
 It presents the plant contract that the motor bridge presents too, so
 nothing upstream knows which one it drives. Clocks (see the README, "Clocks"):
@@ -40,7 +40,7 @@ import time
 
 import numpy as np
 
-from schemas import EStop, PlantState, Verdict, WheelForces
+from schemas import EStop, PlantState, SimTruth, Verdict, WheelForces
 from services.common import auth
 from services.runtime.lockstep import LockstepWait
 from services.runtime.monitor_watch import MonitorWatch
@@ -79,6 +79,7 @@ class TwinNode:
             node.subscribe("safety/verdict", self.on_verdict)
             node.watch_alive(self._on_judge_alive)
         self.pub = node.publisher("state/plant")
+        self.truth_pub = node.publisher("sim/truth")
         node.subscribe("cmd/wheels", self.on_cmd)
         node.subscribe("safety/estop", self.on_estop)
         node.watch_alive(self.on_alive)
@@ -182,18 +183,22 @@ class TwinNode:
 
     # -- main loop -----------------------------------------------------------------------
     def publish_state(self) -> None:
+        """In a world, the tick's `sim/truth` (what only a simulator knows), then its `state/plant` (what the
+        hardware knows), both stamped t: a subscriber that needs the truth of a state has it when the state
+        arrives. On a fixed path there is no world, so nothing the state does not say: no truth (it would cost
+        a message per tick on every subscriber of the loop; eq28 on the sim clock ran ~40% longer with it)."""
         c, rep = self.core, self.report
-        clearance, collision = None, False
+        X, Xdot = tuple(map(float, c.X)), tuple(map(float, c.Xdot))
         if self.world is not None:
             clearance = float(self.world.clearance(float(c.X[0]), float(c.X[1])))
-            collision = clearance <= 0.0
+            self.truth_pub.put(SimTruth(stamp_ns=c.t_ns, X=X, Xdot=Xdot, clearance=clearance,
+                                        collision=clearance <= 0.0, source="twin"))
         self.last_state = self.pub.put(PlantState(
-            stamp_ns=c.t_ns, X=tuple(map(float, c.X)), Xdot=tuple(map(float, c.Xdot)),
+            stamp_ns=c.t_ns, X=X, Xdot=Xdot,
             u_applied=tuple(map(float, rep.u_applied)) if rep else (0.0, 0.0, 0.0),
             saturated=bool(rep.saturated) if rep else False,
             cmd_stale=bool(rep.cmd_stale) if rep else False,
-            estop=c.estop_since_ns is not None, collision=collision, clearance=clearance,
-            wheel_speeds=tuple(map(float, c.wheel_speeds())), source="twin"))
+            estop=c.estop_since_ns is not None, wheel_speeds=tuple(map(float, c.wheel_speeds())), source="twin"))
         self.published_ns = c.t_ns
 
     # -- handover (--role) -------------------------------------------------------------------

@@ -2,8 +2,9 @@
 
 Subscribes `cmd/wheels` and `safety/estop`, publishes `state/plant` (source "robot") at the control rate on the
 wall clock, like the twin on `--clock wall`: X from the encoder odometry, Ẋ and `wheel_speeds` from the
-encoder rim speeds, `u_applied` the forces whose torques went to the motors. What only a simulator knows is
-left out: `clearance` None, `collision` False. The core (`services.bridge.core`) arms the axes, runs the plant
+encoder rim speeds, `u_applied` the forces whose torques went to the motors. What only a simulator knows (the
+true pose, clearance, collision: `sim/truth`) the robot cannot measure; the deprecated PlantState fields
+`clearance` and `collision` stay None / False. The core (`services.bridge.core`) arms the axes, runs the plant
 gate and judges the axes; a fault it finds is published as an engaged `safety/estop` (source "bridge") with
 its reason, so the controller stops under control and the monitor sees why. A dead bridge stops feeding the
 axis watchdogs (every Set_Input_Torque feeds them), and the ODrives disarm by themselves.

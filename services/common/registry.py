@@ -36,7 +36,7 @@ ENTRIES: tuple[Entry, ...] = (
     Entry("router", "services.runtime.router", "run a zenoh router (Python session in router mode)",
           service="router"),
     Entry("twin", "twin.node", "the plant twin service", service="twin",
-          publishes=("state/plant", "safety/estop", "plant/active", "plant/handover")),
+          publishes=("state/plant", "sim/truth", "safety/estop", "plant/active", "plant/handover")),
     Entry("controller", "services.controller.node", "the computed-torque controller service",
           service="controller", publishes=("cmd/wheels",)),
     Entry("reference", "services.reference.node", "the fixed reference path source",
