@@ -4,7 +4,10 @@ It opens the CAN link first (`--can cushion_loopback:127.0.0.1:PORT`: it hosts t
 starts before the bridge), runs the axes and the physics on the wall clock in 1 ms steps, and publishes what
 only a simulator knows on `sim/truth` (100 Hz: the true X, Ẋ, the world's clearance and collision, the axis
 states, the watchdog expiries). Its diagnostics (`diag/odrive`) carry the watchdog's trips: for each axis
-`watchdog_trip_after_s_<i>`, how long after the axis's last fed frame the watchdog disarmed it.
+`watchdog_trip_after_s_<i>`, how long after the axis's last fed frame the watchdog disarmed it; they are stamped
+on the wall clock (ns, as the bridge's states), and an injected fault is published the moment it fires, as an
+event naming it (`fault injected: KIND on axis N`; `faults_fired` counts them), so its stamp times the bridge's
+reaction. Like an ODrive configured for 11-bit ids it ignores extended-id frames.
 """
 
 from __future__ import annotations
@@ -56,9 +59,10 @@ class ODriveNode:
         t0 = time.monotonic()
         next_truth = 0.0
         last_fed_ns = [0, 0, 0]
+        fired = 0
         while not stop.is_set():
             while (m := self.bus.recv(0.0)) is not None:
-                if m.is_error_frame:
+                if m.is_error_frame or m.is_extended_id:
                     continue
                 self._send(s.on_frame(m.arbitration_id, bytes(m.data), m.is_remote_frame))
             now = time.monotonic() - t0
@@ -66,6 +70,13 @@ class ODriveNode:
             frames, errors = s.advance(round(now * 1e9))
             self._send(errors, error=True)
             self._send(frames)
+            while fired < len(s.fired):  # stamped on the wall clock within a step (1 ms) of the fault
+                f, _ = s.fired[fired]
+                fired += 1
+                self.node.extra["faults_fired"] = float(fired)
+                self.node.event(f"fault injected: {f.kind}" + ("" if f.kind in ("bus-off", "drop") else
+                                                              f" on axis {f.axis}"))
+                self.node.publish_status()
             for i, a in enumerate(s.axes):
                 if a.watchdog_trip_ns is not None and a.watchdog_trip_ns > last_fed_ns[i]:
                     after = (a.watchdog_trip_ns - fed[i]) / 1e9
@@ -97,7 +108,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--load-kg", type=float, help="true user load m (kg)")
     p.add_argument("--watchdog-timeout", type=float, help="the axes' watchdog_timeout (s)")
     p.add_argument("--fault", action="append", default=[],
-                   help="inject a fault: axis-error:AXIS:T, encoder-loss:AXIS:T, frozen:AXIS:T, bus-off:T, drop:RATE")
+                   help="inject a fault T s after the robot was let go: KIND:AXIS:T (axis-error, encoder-loss, "
+                        "encoder-stuck, heartbeat-loss, frozen), bus-off:T, drop:RATE")
     args = p.parse_args(argv)
     try:
         scenario = resolve(args.scenario)
@@ -116,6 +128,7 @@ def main(argv: list[str]) -> int:
     try:
         sim = ODriveSim(params, np.asarray(scenario.X0), np.asarray(scenario.Xdot0), faults)
         with Node(SERVICE, args.robot, zenoh_config(args), log) as node:
+            node.clock = time.time_ns  # its diagnostics are stamped on the wall clock (the fault times)
             world = scenario.source.world() if scenario.kind == "world" else None
             odrive = ODriveNode(node, sim, bus, world)
             node.ready()

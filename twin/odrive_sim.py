@@ -19,9 +19,11 @@ twin starts only when its services are up.
 
 Injectable faults (`Fault`), each from a time t_s on (s after the robot was let go, so a fault hits the driven
 robot however long the services took to start): `axis-error` (the axis reports
-DRV_FAULT and disarms), `encoder-loss` (its encoder estimates stop), `frozen` (the axis stops talking and
-ignores frames; its watchdog still disarms it), `bus-off` (an error frame with CAN_ERR_BUSOFF, then the bus is
-silent both ways), `drop` (each frame the ODrive sends is lost with probability `rate`, seeded).
+DRV_FAULT and disarms), `encoder-loss` (its encoder estimates stop), `encoder-stuck` (its encoder estimates keep
+coming, every one the last value before the fault), `heartbeat-loss` (its heartbeats stop; it still sends its
+estimates and obeys frames), `frozen` (the axis stops talking and ignores frames; its watchdog still disarms
+it), `bus-off` (an error frame with CAN_ERR_BUSOFF, then the bus is silent both ways), `drop` (each frame the
+ODrive sends is lost with probability `rate`, seeded). `fired` lists each fault with the time (ns) it fired.
 """
 
 from __future__ import annotations
@@ -34,7 +36,8 @@ import numpy as np
 from services.common import cansimple as cs
 from services.common.model import PHYSICS_HZ, PlantParams, integrate, wheel_speeds
 
-FAULT_KINDS = ("axis-error", "encoder-loss", "frozen", "bus-off", "drop")
+AXIS_FAULTS = ("axis-error", "encoder-loss", "encoder-stuck", "heartbeat-loss", "frozen")
+FAULT_KINDS = (*AXIS_FAULTS, "bus-off", "drop")
 DRV_FAULT = 0x00000020
 CAN_ERR_BUSOFF = 0x40
 
@@ -50,11 +53,11 @@ class Fault:
 
     @staticmethod
     def parse(text: str) -> Fault:
-        """`KIND:AXIS:T` (axis-error, encoder-loss, frozen), `bus-off:T`, `drop:RATE`; ValueError otherwise."""
+        """`KIND:AXIS:T` (the AXIS_FAULTS), `bus-off:T`, `drop:RATE`; ValueError otherwise."""
         kind, _, rest = text.partition(":")
         parts = rest.split(":") if rest else []
         try:
-            if kind in ("axis-error", "encoder-loss", "frozen") and len(parts) == 2:
+            if kind in AXIS_FAULTS and len(parts) == 2:
                 f = Fault(kind, int(parts[0]), float(parts[1]))
             elif kind == "bus-off" and len(parts) == 1:
                 f = Fault(kind, 1, float(parts[0]))
@@ -63,7 +66,7 @@ class Fault:
             else:
                 raise ValueError
         except ValueError:
-            raise ValueError(f"--fault expects KIND:AXIS:T (axis-error, encoder-loss, frozen), bus-off:T or "
+            raise ValueError(f"--fault expects KIND:AXIS:T ({', '.join(AXIS_FAULTS)}), bus-off:T or "
                              f"drop:RATE, got {text!r}") from None
         if not (1 <= f.axis <= 3 and math.isfinite(f.t_s) and f.t_s >= 0 and 0 <= f.rate <= 1):
             raise ValueError(f"--fault {text!r}: axis 1-3, T >= 0 s, RATE in [0, 1]")
@@ -129,6 +132,8 @@ class SimAxis:
     vel_rev_s: float = 0.0
     frozen: bool = False
     encoder_lost: bool = False
+    encoder_stuck: tuple[float, float] | None = None  # the (pos, vel) its encoder keeps reporting
+    heartbeat_lost: bool = False
 
     def disarm(self, error: int) -> None:
         self.state = cs.AXIS_STATE_IDLE
@@ -149,6 +154,7 @@ class ODriveSim:
     bus_off: bool = False
     counters: dict[str, int] = field(default_factory=dict)
     axes: list[SimAxis] = field(init=False)
+    fired: list[tuple[Fault, int]] = field(init=False, default_factory=list)  # (fault, t_ns it fired)
 
     def __post_init__(self) -> None:
         p = self.params.validate()
@@ -246,7 +252,7 @@ class ODriveSim:
             return cs.heartbeat(a.node_id, a.error, a.state)
         if cmd == cs.GET_ERROR:
             return cs.error_status(a.node_id, a.error, a.disarm_reason)
-        return cs.encoder_estimates(a.node_id, a.pos_rev, a.vel_rev_s)
+        return cs.encoder_estimates(a.node_id, *(a.encoder_stuck or (a.pos_rev, a.vel_rev_s)))
 
     def _out(self, frames: list[cs.Frame]) -> list[cs.Frame]:
         kept = []
@@ -267,11 +273,16 @@ class ODriveSim:
             if f in self._fired or f.kind == "drop" or self.t_ns - self._start_ns < f.t_s * 1e9:
                 continue
             self._fired.add(f)
+            self.fired.append((f, self.t_ns))
             a = self.axes[f.axis - 1]
             if f.kind == "axis-error":
                 a.disarm(DRV_FAULT)
             elif f.kind == "encoder-loss":
                 a.encoder_lost = True
+            elif f.kind == "encoder-stuck":
+                a.encoder_stuck = (a.pos_rev, a.vel_rev_s)
+            elif f.kind == "heartbeat-loss":
+                a.heartbeat_lost = True
             elif f.kind == "frozen":
                 a.frozen = True
             elif f.kind == "bus-off":
@@ -303,9 +314,10 @@ class ODriveSim:
                 continue
             if self.t_ns >= self._next_enc:
                 self._next_enc += round(p.encoder_period_s * 1e9)
-                frames += [cs.encoder_estimates(a.node_id, a.pos_rev, a.vel_rev_s) for a in self.axes
-                           if not (a.frozen or a.encoder_lost)]
+                frames += [cs.encoder_estimates(a.node_id, *(a.encoder_stuck or (a.pos_rev, a.vel_rev_s)))
+                           for a in self.axes if not (a.frozen or a.encoder_lost)]
             if self.t_ns >= self._next_hb:
                 self._next_hb += round(p.heartbeat_period_s * 1e9)
-                frames += [cs.heartbeat(a.node_id, a.error, a.state) for a in self.axes if not a.frozen]
+                frames += [cs.heartbeat(a.node_id, a.error, a.state) for a in self.axes
+                           if not (a.frozen or a.heartbeat_lost)]
         return self._out(frames), errors

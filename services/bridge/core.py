@@ -10,11 +10,16 @@ sends the frames the core returns. The core holds
   the heading and integrated into the pose X (m, m, rad); Ẋ from the rim speeds w;
 - the lifecycle of the robot and of each axis: *unarmed* → *arming* (Clear_Errors, Set_Input_Torque 0,
   Set_Axis_State CLOSED_LOOP_CONTROL, Set_Controller_Mode torque/passthrough, Set_Limits; then wait until every
-  heartbeat shows CLOSED_LOOP_CONTROL without error) → *armed* → *estop* (the bus e-stop) or *fault* (the
-  bridge's own e-stop: an axis error, an axis leaving closed loop, a heartbeat missing for more than
-  `heartbeat_timeout_s`, encoder estimates missing for `encoder_timeout_s`, bus-off, a malformed frame from an
-  axis, arming that does not finish within `arm_timeout_s`). Forces commanded while not armed are refused and
-  counted;
+  heartbeat shows CLOSED_LOOP_CONTROL without error) → *armed* → *estop* (the bus e-stop, or a lost safety
+  monitor: `monitor_lost`) or *fault* (the bridge's own e-stop: an axis error, an axis leaving closed loop, a
+  heartbeat missing for more than `heartbeat_timeout_s`, encoder estimates missing for `encoder_timeout_s`,
+  encoder estimates frozen: bit-identical for `encoder_stuck_s` while they report the wheel turning at
+  ≥ `stuck_min_vel_rev_s`, which no turning encoder does; bus-off, a malformed frame of a kind the axis sends
+  (Heartbeat, Get_Error, Get_Encoder_Estimates), arming that does not finish within `arm_timeout_s`). Forces
+  commanded while not armed are refused and counted;
+- frames that are not the axes' own are counted, never judged: other nodes' frames, other hosts' commands and
+  requests, command ids outside the subset (an ODrive's other cyclic messages, replies to another host's
+  request), malformed frames of those (`rejected_frames`), extended-id frames (`foreign_frames`);
 - the plant gate (`services.common.gate.PlantGate`, the same as the twin's), asked every period with the
   encoder rim speeds as its w: stale command → zero torque, then the hold brake; under the bus e-stop only
   braking torques for `estop_stop_s`, then every axis is sent IDLE. A fault is the bridge's own e-stop, and it
@@ -37,6 +42,8 @@ from services.common.gate import Command, GateParams, GateReport, PlantGate
 from services.common.model import DEFAULT_F_MAX, B_inv, PlantParams
 
 AXES = 3
+#: The frames an axis itself sends (not as an RTR): a malformed one on an axis's id is that axis's fault.
+AXIS_SENDS = frozenset({cs.HEARTBEAT, cs.GET_ERROR, cs.GET_ENCODER_ESTIMATES})
 
 
 @dataclass(frozen=True)
@@ -51,9 +58,11 @@ class BridgeParams:
     outlast several control periods: a dead bridge disarms the motors after it); heartbeat_period_s: the
     ODrives' heartbeat period; heartbeat_timeout_s: no heartbeat for this long is a fault (default 3
     periods); encoder_timeout_s: no encoder estimate for this long is a fault (default 5 of their 10 ms
-    periods); arm_timeout_s: bound on arming; control_hz: the state/torque rate (Hz, wall clock); l: the
-    centre-to-wheel distance (m) of the odometry. The gate's parameters (f_max, cmd_timeout_s, estop_stop_s,
-    hold_after_s, brake_c) are the twin's (`services.common.gate.GateParams`).
+    periods); encoder_stuck_s, stuck_min_vel_rev_s: estimates that stay bit-identical this long while they report
+    at least this motor speed (rev/s) are frozen, a fault (0.1 s at 0.5 rev/s is 0.05 rev the position did not
+    move, over 6 f32 steps even at 10⁵ rev); arm_timeout_s: bound on arming; control_hz: the state/torque rate
+    (Hz, wall clock); l: the centre-to-wheel distance (m) of the odometry. The gate's parameters (f_max,
+    cmd_timeout_s, estop_stop_s, hold_after_s, brake_c) are the twin's (`services.common.gate.GateParams`).
     """
 
     node_ids: tuple[int, int, int] = (0, 1, 2)
@@ -67,6 +76,8 @@ class BridgeParams:
     heartbeat_period_s: float = 0.1
     heartbeat_timeout_s: float = 0.3
     encoder_timeout_s: float = 0.05
+    encoder_stuck_s: float = 0.1
+    stuck_min_vel_rev_s: float = 0.5
     arm_timeout_s: float = 2.0
     control_hz: float = 200.0
     l: float = PlantParams.l
@@ -85,7 +96,7 @@ class BridgeParams:
             raise ValueError(f"axis_signs must each be 1 or -1, got {self.axis_signs}")
         for name in ("wheel_radius_m", "gear_ratio", "torque_constant_nm_a", "current_limit_a", "vel_limit_rev_s",
                      "watchdog_timeout_s", "heartbeat_period_s", "heartbeat_timeout_s", "encoder_timeout_s",
-                     "arm_timeout_s", "control_hz", "l"):
+                     "encoder_stuck_s", "stuck_min_vel_rev_s", "arm_timeout_s", "control_hz", "l"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v}")
@@ -166,6 +177,7 @@ class Axis:
     axis_error: int = 0
     heartbeat_ns: int | None = None  # when the newest heartbeat arrived (run clock)
     encoder_ns: int | None = None
+    changed_ns: int | None = None  # when its encoder estimate last changed (run clock)
     pos_rev: float | None = None
     vel_rev_s: float = 0.0
     faulted: bool = False  # sent Estop: no torque goes to it any more
@@ -206,7 +218,7 @@ class BridgeCore:
         self._by_node = {a.node_id: a for a in self.axes}
         self.gate = PlantGate(p.gate())
         for k in ("refused_forces", "rejected_frames", "foreign_frames", "error_frames", "faults", "heartbeats",
-                  "encoder_frames", "saturated_steps", "stale_steps", "hold_steps"):
+                  "encoder_frames", "saturated_steps", "stale_steps", "hold_steps", "monitor_losses"):
             self.counters.setdefault(k, 0)
 
     def _count(self, key: str, n: int = 1) -> None:
@@ -222,12 +234,16 @@ class BridgeCore:
 
     # -- frames in -------------------------------------------------------------------------
     def on_frame(self, t_ns: int, arbitration_id: int, data: bytes, rtr: bool = False,
-                 error_frame: bool = False) -> None:
-        """One frame from the bus. Malformed frames from our axes are a fault; others' frames are counted."""
+                 error_frame: bool = False, extended: bool = False) -> None:
+        """One frame from the bus. A malformed frame of a kind our axes send, on an axis's id, is a fault; every
+        other frame that is not an axis's own is counted, not judged (see the module docstring)."""
         if error_frame:
             self._count("error_frames")
             if arbitration_id & 0x40:  # CAN_ERR_BUSOFF (linux/can/error.h)
                 self.fault(t_ns, "CAN bus-off (error frame)")
+            return
+        if extended:  # the axes speak 11-bit ids: a 29-bit id is another device's, whatever its low bits say
+            self._count("foreign_frames")
             return
         node = arbitration_id >> 5
         axis = self._by_node.get(node)
@@ -235,7 +251,7 @@ class BridgeCore:
             msg = cs.decode(arbitration_id, data, rtr)
         except cs.FrameError as exc:
             self._count("rejected_frames")
-            if axis is not None:
+            if axis is not None and not rtr and (arbitration_id & 0x1F) in AXIS_SENDS:
                 self.fault(t_ns, f"{axis.name}: malformed frame ({exc})")
             return
         if axis is None or not isinstance(msg, cs.Heartbeat | cs.EncoderEstimates | cs.ErrorStatus):
@@ -246,6 +262,8 @@ class BridgeCore:
             axis.heartbeat_ns, axis.axis_state, axis.axis_error = t_ns, msg.axis_state, msg.axis_error
         elif isinstance(msg, cs.EncoderEstimates):
             self._count("encoder_frames")
+            if axis.changed_ns is None or (msg.pos_rev, msg.vel_rev_s) != (axis.pos_rev, axis.vel_rev_s):
+                axis.changed_ns = t_ns
             axis.encoder_ns, axis.pos_rev, axis.vel_rev_s = t_ns, msg.pos_rev, msg.vel_rev_s
         else:
             axis.axis_error = msg.active_errors or axis.axis_error
@@ -273,6 +291,16 @@ class BridgeCore:
         if obeyed and engaged and self.state in ("unarmed", "arming", "armed"):
             self.state, self.reason = "estop", f"e-stop by {source}"
         return obeyed
+
+    def monitor_lost(self, t_ns: int, why: str) -> None:
+        """The safety monitor is lost (`services.runtime.monitor_watch`): the bridge's e-stop, as the bus's (a
+        controlled stop: braking torques only for `estop_stop_s`, then IDLE), latched, reason "monitor lost: ..."
+        for the node to publish; a fault or an e-stop already in force keeps its reason."""
+        self._count("monitor_losses")
+        self.estop_since_ns, _ = self.gate.estop(t_ns, self.estop_since_ns, True, "bridge", False)
+        if self.state in ("unarmed", "arming", "armed"):
+            self.state, self.reason = "estop", f"monitor lost: {why}"
+            self.pending_estop = self.reason
 
     def fault(self, t_ns: int, reason: str) -> None:
         """The bridge's own e-stop: latch it, remember why (the first reason wins), count."""
@@ -330,6 +358,10 @@ class BridgeCore:
             elif enc_age is None or enc_age > p.encoder_timeout_s:
                 since = "never" if enc_age is None else f"for {enc_age:.3f} s"
                 self._fault_axis(t_ns, a, f"{a.name}: encoder estimates missing ({since})")
+            elif (abs(a.vel_rev_s) >= p.stuck_min_vel_rev_s and a.changed_ns is not None
+                  and t_ns - a.changed_ns > p.encoder_stuck_s * 1e9):
+                self._fault_axis(t_ns, a, f"{a.name}: encoder estimates frozen (unchanged for "
+                                          f"{(t_ns - a.changed_ns) / 1e9:.3f} s at {a.vel_rev_s:.3g} rev/s)")
             elif a.axis_state != cs.AXIS_STATE_CLOSED_LOOP_CONTROL:
                 self._fault_axis(t_ns, a, f"{a.name}: left CLOSED_LOOP_CONTROL (axis state {a.axis_state})")
 

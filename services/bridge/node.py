@@ -6,7 +6,10 @@ encoder rim speeds, `u_applied` the forces whose torques went to the motors. Wha
 left out: `clearance` None, `collision` False. The core (`services.bridge.core`) arms the axes, runs the plant
 gate and judges the axes; a fault it finds is published as an engaged `safety/estop` (source "bridge") with
 its reason, so the controller stops under control and the monitor sees why. A dead bridge stops feeding the
-axis watchdogs (every Set_Input_Torque feeds them), and the ODrives disarm by themselves.
+axis watchdogs (every Set_Input_Torque feeds them), and the ODrives disarm by themselves. With
+`--monitor-timeout S` (enforcing stacks) it watches the safety monitor as the controller does
+(`services.runtime.monitor_watch`, wall clock): its token gone, or no `safety/status` for S s, is the bridge's
+e-stop (latched, reason "monitor lost: ..."), a controlled stop through the gate, then IDLE.
 
 `--can INTERFACE:CHANNEL`: `socketcan:can0` on the robot, `cushion_loopback:127.0.0.1:PORT` against the
 simulated ODrive (`twin/odrive_node.py`).
@@ -21,6 +24,7 @@ import numpy as np
 
 from schemas import EStop, PlantState, WheelForces
 from services.common import auth
+from services.runtime.monitor_watch import MonitorWatch
 
 from .core import BridgeCore, BridgeParams
 
@@ -39,6 +43,16 @@ class BridgeNode:
         node.subscribe("cmd/wheels", self.on_cmd)
         node.subscribe("safety/estop", self.on_estop)
         self._state = core.state
+        self.watch: MonitorWatch | None = None
+
+    def watch_monitor(self, bound_s: float) -> None:
+        """Treat a lost safety monitor as an e-stop (judged every period once the run starts)."""
+        self.watch = MonitorWatch(self.node, bound_s, "wall", self.on_monitor_lost)
+
+    def on_monitor_lost(self, why: str) -> None:
+        with self.lock:
+            self.core.monitor_lost(self.t_ns, why)  # published by the next period (pending_estop)
+        self.node.extra["monitor_losses"] = float(self.watch.losses if self.watch else 1)
 
     # -- callbacks (zenoh threads): hand over to the core under the lock ------------------
     def on_cmd(self, msg: WheelForces) -> None:
@@ -58,6 +72,8 @@ class BridgeNode:
             obeyed = self.core.set_estop(self.t_ns, msg.engaged, msg.source, why is None)
             if obeyed and not msg.engaged and self.core.state in ("estop", "fault"):
                 self.rearm = True
+            if obeyed and not msg.engaged and self.watch is not None:
+                self.watch.rearm()
         if not obeyed:
             allowed = sorted(self.core.gate.params.reset_sources)
             self.node.reject("safety/estop", f"reset from {msg.source!r} refused ({why or f'allowed: {allowed}'})")
@@ -92,12 +108,15 @@ class BridgeNode:
             if m is None:
                 return
             with self.lock:
-                self.core.on_frame(self.t_ns, m.arbitration_id, bytes(m.data), m.is_remote_frame, m.is_error_frame)
+                self.core.on_frame(self.t_ns, m.arbitration_id, bytes(m.data), m.is_remote_frame, m.is_error_frame,
+                                   m.is_extended_id)
 
     # -- the loop --------------------------------------------------------------------------
     def step(self) -> None:
-        """One period: frames in, the core's step, torques out, state out, faults reported."""
+        """One period: frames in, the monitor judged, the core's step, torques out, state out, faults reported."""
         self.drain()
+        if self.watch is not None:
+            self.watch.check(None)
         with self.lock:
             if self.rearm:
                 self.rearm = False
@@ -114,7 +133,7 @@ class BridgeNode:
             u_applied=tuple(map(float, rep.u_applied)), saturated=bool(rep.saturated), cmd_stale=bool(rep.cmd_stale),
             estop=estop, collision=False, clearance=None, wheel_speeds=tuple(map(float, w)), source="robot"))
         if pending is not None:
-            self.node.event(f"fault, e-stop: {pending}")
+            self.node.event(f"{'fault, ' if c.state == 'fault' else ''}e-stop: {pending}")
             self.node.latch("safety/estop", EStop(stamp_ns=self.t_ns, engaged=True, reason=pending[:512],
                                                   source=SERVICE))
         if c.state != self._state:
@@ -132,6 +151,8 @@ class BridgeNode:
         period = self.core.params.dt_ns / 1e9
         self.t_ns = time.time_ns()
         t_end = self.t_ns + self.t_end_ns
+        if self.watch is not None:
+            self.watch.arm()
         with self.lock:
             if self.core.estop_since_ns is None:
                 self.send(self.core.arm(self.t_ns))
@@ -169,6 +190,7 @@ def main(argv: list[str]) -> int:
     from services.runtime.canlink import open_bus
     from services.runtime.config import auth_key, load_params, service_parser, setup_logging, stop_event, zenoh_config
     from services.runtime.errors import ConfigError
+    from services.runtime.monitor_watch import check_bound
     from twin.catalog import UnknownScenario, resolve
 
     p = service_parser("cushion bridge", "The motor bridge: three ODrive axes (CANSimple, firmware 0.6.10) "
@@ -180,7 +202,14 @@ def main(argv: list[str]) -> int:
     p.add_argument("--duration", type=float, help="run length (s, wall); default: the scenario's")
     p.add_argument("--wait-for", default="controller", help="comma-separated services that must be alive first")
     p.add_argument("--start-timeout", type=float, default=60.0, help="bound on waiting for --wait-for (s)")
+    p.add_argument("--monitor-timeout", type=float, default=0.0, metavar="S",
+                   help="a lost safety monitor (token gone, or no safety/status for S s of wall time) is an e-stop "
+                        "(0: do not watch; enforcing stacks)")
     args = p.parse_args(argv)
+    try:
+        check_bound(args.monitor_timeout)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     try:
         scenario = resolve(args.scenario)
     except UnknownScenario as exc:
@@ -197,6 +226,8 @@ def main(argv: list[str]) -> int:
         core = BridgeCore(params, np.asarray(scenario.X0, dtype=float))
         with Node(SERVICE, args.robot, zenoh_config(args), log, auth_key=key) as node:
             bridge = BridgeNode(node, core, bus, round(duration * 1e9))
+            if args.monitor_timeout > 0:
+                bridge.watch_monitor(args.monitor_timeout)
             for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
                 bridge.on_estop(e)
             node.ready()

@@ -128,7 +128,7 @@ def feed(core: BridgeCore, t_ns: int, vel=(0.0, 0.0, 0.0), error: int = 0, skip=
     for i, n in enumerate(P.node_ids):
         if i not in skip:
             core.on_frame(t_ns, *cs.heartbeat(n, error if i == 1 else 0, 8)[:2])
-            core.on_frame(t_ns, *cs.encoder_estimates(n, 0.0, vel[i])[:2])
+            core.on_frame(t_ns, *cs.encoder_estimates(n, vel[i] * t_ns / 1e9, vel[i])[:2])  # constant speed
 
 
 def test_armed_forces_become_one_torque_frame_per_axis():
@@ -264,6 +264,8 @@ def test_the_odometry_follows_the_simulated_robot():
     ("encoder-loss:1:1", "axis 1 (node 0): encoder estimates missing", None),
     ("frozen:3:1", "axis 3 (node 2): ", None),
     ("bus-off:1", "CAN bus-off (error frame)", [1, 1, 1]),  # the silent bus starves every watchdog
+    ("heartbeat-loss:2:1", "axis 2 (node 1): heartbeat missing (for 0.3", None),
+    ("encoder-stuck:1:1", "axis 1 (node 0): encoder estimates frozen (unchanged for 0.1", None),
 ])
 def test_each_simulated_fault_ends_in_an_estop(fault, needle, sim_states):
     core, sim = couple([fault], seconds=1.5)
@@ -278,3 +280,63 @@ def test_dropped_frames_at_five_percent_do_not_stop_the_robot():
     core, sim = couple(["drop:0.05"], seconds=2.0)
     assert sim.counters["dropped_frames"] > 0
     assert core.state == "armed" and core.counters["faults"] == 0
+
+
+def test_frozen_encoder_estimates_are_a_fault_only_when_they_claim_a_turning_wheel():
+    core = _armed()
+    t = 0
+    for k in range(1, 40):  # axis 1 reports 2 rev/s, but the same position, every 10 ms: frozen
+        t = k * 10 * MS
+        for i, n in enumerate(P.node_ids):
+            core.on_frame(t, *cs.heartbeat(n, 0, 8)[:2])
+            pos, vel = ((1.0, 2.0) if i == 0 else (0.0, 0.0))  # axes 2 and 3 at rest, unchanged: not judged
+            core.on_frame(t, *cs.encoder_estimates(n, pos, vel)[:2])
+        core.step(t)
+        if core.state == "fault":
+            break
+    assert core.reason.startswith("axis 1 (node 0): encoder estimates frozen (unchanged for 0.1"), core.reason
+    assert 0.1 < t / 1e9 <= 0.1 + 0.02  # within two estimate periods of the bound
+
+
+def test_frames_that_are_not_an_axis_own_are_counted_not_judged():
+    core = _armed()
+    before = dict(core.counters)
+    garbage = [
+        (0x017, bytes(8), False, False),  # node 0, cmd 0x17 (Get_Bus_Voltage_Current): outside the subset
+        (0x02E, bytes(3), False, False),  # node 1, Set_Input_Torque with DLC 3 (another host's, malformed)
+        (0x047, bytes(2), True, False),  # node 2, RTR for Set_Axis_State (not a Get_*)
+        (0x009, cs.encoder_estimates(0, 1e4, 1e3).data, False, True),  # a 29-bit id whose low bits are axis 1's
+        (0x7E9, bytes(5), False, False),  # node 63: not ours, malformed
+    ]
+    for arb, data, rtr, ext in garbage:
+        core.on_frame(MS, arb, data, rtr, extended=ext)
+    frames, _ = core.step(2 * MS)
+    assert core.state == "armed" and core.counters["faults"] == 0
+    assert core.counters["rejected_frames"] - before["rejected_frames"] == 4
+    assert core.counters["foreign_frames"] - before["foreign_frames"] == 1
+    assert core.axes[0].pos_rev == 0.0  # the extended frame did not move the odometry
+    core.on_frame(3 * MS, 0x029, bytes(7))  # axis 2's own Get_Encoder_Estimates id, malformed: its fault
+    core.step(4 * MS)
+    assert core.state == "fault" and core.reason.startswith("axis 2 (node 1): malformed frame (node 1: "
+                                                            "Get_Encoder_Estimates needs DLC 8, got 7)")
+
+
+def test_a_lost_monitor_is_a_controlled_stop_then_idle():
+    core = _armed()
+    vel = (10.0, -10.0, 0.0)
+    feed(core, MS, vel)
+    core.command(MS, [5.0, 5.0, 0.0])
+    core.monitor_lost(2 * MS, "no safety/status for 0.301 s (bound 0.3 s)")
+    assert core.state == "estop" and core.pending_estop == "monitor lost: no safety/status for 0.301 s (bound 0.3 s)"
+    assert core.counters["monitor_losses"] == 1 and core.estop_since_ns == 2 * MS
+    frames, rep = core.step(3 * MS)
+    assert rep.estop and not rep.u_applied.any()  # the tracking command is not obeyed any more
+    core.command(4 * MS, [-5.0, 5.0, 0.0], STOP_MODE)  # the controller's controlled stop: both wheels brake
+    frames, rep = core.step(5 * MS)
+    assert rep.u_applied == pytest.approx([-5.0, 5.0, 0.0]) and not core.disarmed
+    core.monitor_lost(6 * MS, "again")
+    assert core.reason.startswith("monitor lost: no safety/status") and core.estop_since_ns == 2 * MS  # latched
+    t = 2 * MS + round(P.estop_stop_s * 1e9) + 5 * MS
+    feed(core, t, vel)
+    frames, _ = core.step(t)
+    assert frames == [cs.set_axis_state(n, cs.AXIS_STATE_IDLE) for n in P.node_ids] and core.disarmed

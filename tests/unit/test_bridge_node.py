@@ -1,11 +1,13 @@
 """The bridge node with a fake bus and a fake zenoh node: frames in and out, the state it publishes, its own
 e-stop on a fault, a reset that re-arms, IDLE at the end."""
 
+import time
+
 import can
 import msgspec
 import numpy as np
 
-from schemas import EStop, WheelForces
+from schemas import EStop, SafetyStatus, WheelForces
 from services.bridge.core import BridgeCore, BridgeParams
 from services.bridge.node import BridgeNode
 from services.common import auth
@@ -50,8 +52,11 @@ class FakeNode:
     def publisher(self, rel):
         return self.pubs.setdefault(rel, FakePub())
 
-    def subscribe(self, rel, cb):
+    def subscribe(self, rel, cb, tp=None):
         self.subs[rel] = cb
+
+    def watch_alive(self, cb):
+        self.subs["alive"] = cb
 
     def event(self, text, level=30):
         self.events.append(text)
@@ -119,3 +124,24 @@ def test_a_send_error_is_a_bus_off_fault():
     bus.send = refuse
     bridge.send([cs.estop(0)])
     assert bridge.core.state == "fault" and bridge.core.reason == "CAN bus-off: send failed: Network is down"
+
+
+def test_a_silent_monitor_is_the_bridges_estop_and_a_vanished_one_too():
+    node, bus, bridge = make()
+    bridge.watch_monitor(0.3)
+    bridge.watch.arm()
+    node.subs["alive"]("monitor", True)
+    node.subs["safety/status"](SafetyStatus(stamp_ns=bridge.t_ns, theta_dot=0.0, a=0.5236, margin=0.5236, peak=0.0))
+    bridge.send(bridge.core.arm(bridge.t_ns))
+    tick(bridge, bus, state=1)
+    tick(bridge, bus)
+    assert bridge.core.state == "armed" and not node.latched
+    bridge.watch.status_wall = time.monotonic() - 0.4  # no status for 0.4 s of wall time
+    tick(bridge, bus)
+    rel, e = node.latched[-1]
+    assert rel == "safety/estop" and e.engaged and e.source == "bridge"
+    assert e.reason.startswith("monitor lost: no safety/status for 0.4"), e.reason
+    assert bridge.core.state == "estop" and node.pubs["state/plant"].msgs[-1].estop
+    assert node.extra["monitor_losses"] == 1.0 and any(ev.startswith("e-stop: monitor lost") for ev in node.events)
+    node.subs["alive"]("monitor", False)  # lost already: reported once per loss
+    assert bridge.watch.losses == 1 and len(node.latched) == 1

@@ -372,7 +372,8 @@ def test_plant_robot_starts_the_simulated_odrive_and_the_bridge_last(tmp_path):
         ["reference", "--scenario", "eq28", "--clock", "wall"],
         ["odrive", "--can", can, "--scenario", "eq28", "--load-kg", "60.0"],
         ["bridge", "--can", can, "--scenario", "eq28", "--wait-for", "monitor,controller,reference,odrive",
-         "--auth-key", key, "--duration", "5.0", "--params", str(DEPLOY_DIR / "params" / "bridge.toml")],
+         "--auth-key", key, "--monitor-timeout", "0.3", "--duration", "5.0",
+         "--params", str(DEPLOY_DIR / "params" / "bridge.toml")],
     ]
 
 
