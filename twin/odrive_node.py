@@ -61,11 +61,11 @@ class ODriveNode:
         last_fed_ns = [0, 0, 0]
         fired = 0
         while not stop.is_set():
+            now = time.monotonic() - t0
             while (m := self.bus.recv(0.0)) is not None:
                 if m.is_error_frame or m.is_extended_id:
                     continue
-                self._send(s.on_frame(m.arbitration_id, bytes(m.data), m.is_remote_frame))
-            now = time.monotonic() - t0
+                self._send(s.on_frame(m.arbitration_id, bytes(m.data), m.is_remote_frame, round(now * 1e9)))
             fed = [a.fed_ns for a in s.axes]
             frames, errors = s.advance(round(now * 1e9))
             self._send(errors, error=True)

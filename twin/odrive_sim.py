@@ -213,15 +213,20 @@ class ODriveSim:
         return f
 
     # -- frames in ----------------------------------------------------------------------
-    def on_frame(self, arbitration_id: int, data: bytes, rtr: bool = False) -> list[cs.Frame]:
-        """One frame from the host at the current time; the replies (to RTR requests)."""
+    def on_frame(self, arbitration_id: int, data: bytes, rtr: bool = False,
+                 at_ns: int | None = None) -> list[cs.Frame]:
+        """One frame from the host at the current time, or arrived by at_ns (ns, ≥ now: the node hands over what
+        came while its process was not scheduled, to be advanced to at_ns next); the replies (to RTR requests)."""
         if self.bus_off:
             return []
         a = self._by_node.get(arbitration_id >> 5)
         if a is None or a.frozen:
             return []
         self.counters["frames_in"] += 1
-        a.fed_ns = self.t_ns  # every frame addressed to the axis feeds its watchdog
+        # Every frame addressed to the axis feeds its watchdog. Frames that queued while the simulator's process
+        # stalled count as arrived when it looks (at_ns): the stall is the host machine's, not the bus's, and a
+        # trip it caused would be an artefact (measured on a loaded 2-core machine: a false WATCHDOG_TIMER_EXPIRED).
+        a.fed_ns = self.t_ns if at_ns is None else max(self.t_ns, at_ns)
         try:
             msg = cs.decode(arbitration_id, data, rtr)
         except cs.FrameError:
@@ -236,7 +241,7 @@ class ODriveSim:
         elif isinstance(msg, cs.SetAxisState):
             if msg.state == cs.AXIS_STATE_CLOSED_LOOP_CONTROL:
                 if a.error == 0:  # an axis with an active error refuses to arm
-                    a.state, a.fed_ns = cs.AXIS_STATE_CLOSED_LOOP_CONTROL, self.t_ns
+                    a.state = cs.AXIS_STATE_CLOSED_LOOP_CONTROL
             elif msg.state == cs.AXIS_STATE_IDLE:
                 a.state = cs.AXIS_STATE_IDLE
         elif isinstance(msg, cs.SetControllerMode):

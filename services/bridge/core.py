@@ -295,10 +295,12 @@ class BridgeCore:
     def monitor_lost(self, t_ns: int, why: str) -> None:
         """The safety monitor is lost (`services.runtime.monitor_watch`): the bridge's e-stop, as the bus's (a
         controlled stop: braking torques only for `estop_stop_s`, then IDLE), latched, reason "monitor lost: ..."
-        for the node to publish; a fault or an e-stop already in force keeps its reason."""
+        for the node to publish, also when another's e-stop (the controller's, which watches the monitor too) came
+        first; the latch keeps its first time, a fault keeps its reason, and a second loss while stopped for the
+        first is only counted."""
         self._count("monitor_losses")
         self.estop_since_ns, _ = self.gate.estop(t_ns, self.estop_since_ns, True, "bridge", False)
-        if self.state in ("unarmed", "arming", "armed"):
+        if self.state != "fault" and not self.reason.startswith("monitor lost"):
             self.state, self.reason = "estop", f"monitor lost: {why}"
             self.pending_estop = self.reason
 
@@ -359,9 +361,9 @@ class BridgeCore:
                 since = "never" if enc_age is None else f"for {enc_age:.3f} s"
                 self._fault_axis(t_ns, a, f"{a.name}: encoder estimates missing ({since})")
             elif (abs(a.vel_rev_s) >= p.stuck_min_vel_rev_s and a.changed_ns is not None
-                  and t_ns - a.changed_ns > p.encoder_stuck_s * 1e9):
+                  and a.encoder_ns - a.changed_ns > p.encoder_stuck_s * 1e9):  # estimates that kept arriving
                 self._fault_axis(t_ns, a, f"{a.name}: encoder estimates frozen (unchanged for "
-                                          f"{(t_ns - a.changed_ns) / 1e9:.3f} s at {a.vel_rev_s:.3g} rev/s)")
+                                          f"{(a.encoder_ns - a.changed_ns) / 1e9:.3f} s at {a.vel_rev_s:.3g} rev/s)")
             elif a.axis_state != cs.AXIS_STATE_CLOSED_LOOP_CONTROL:
                 self._fault_axis(t_ns, a, f"{a.name}: left CLOSED_LOOP_CONTROL (axis state {a.axis_state})")
 

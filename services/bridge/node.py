@@ -226,6 +226,9 @@ def main(argv: list[str]) -> int:
         core = BridgeCore(params, np.asarray(scenario.X0, dtype=float))
         with Node(SERVICE, args.robot, zenoh_config(args), log, auth_key=key) as node:
             bridge = BridgeNode(node, core, bus, round(duration * 1e9))
+            # Its diagnostics carry its clock: the monitor honours a "done" only stamped near the run's clock
+            # (stamped 0, the end of every enforcing run was an e-stop "critical service bridge lost").
+            node.clock = lambda: bridge.t_ns
             if args.monitor_timeout > 0:
                 bridge.watch_monitor(args.monitor_timeout)
             for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
