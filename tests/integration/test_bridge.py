@@ -1,6 +1,7 @@
 """The motor bridge against the simulated ODrive, both real processes, over the loopback CAN link and a real
 router: `cushion run --plant robot` tracks eq. (28) as the twin does; a killed bridge leaves the motors to their
-watchdog, which disarms them within its timeout, and the robot comes to rest; an axis fault is an e-stop."""
+watchdog, which disarms them within its timeout, the robot comes to rest and the monitor's e-stop names the bridge;
+an axis fault is an e-stop."""
 
 import math
 import signal
@@ -113,12 +114,14 @@ def test_a_killed_bridge_is_disarmed_by_the_axis_watchdogs_and_the_robot_comes_t
             time.sleep(0.05)  # the simulated ODrive publishes its diagnostics at each trip
         seen["diag"] = watch.diags["odrive"]
 
-    args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--plant", "robot", "--monitor", "observe",
-                    name="kill")
+    args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--plant", "robot", name="kill")
     args.duration = 60.0
     code, s = run(args, on_started=hook)
     seen["truth"].session.close()
     assert code == 1 and any("bridge exited with code -9" in f for f in s["failures"]), s["failures"]
+    # The bridge is critical in the robot stack: the enforcing monitor stops the run naming it.
+    first = s["stopped_by"]
+    assert first["source"] == "monitor" and "critical service bridge lost" in first["reason"], s["safety"]["estops"]
     extra = seen["diag"].extra
     trips = [extra[f"watchdog_trip_after_s_{i}"] for i in (1, 2, 3)]
     print(f"watchdog trips after the last frame: {trips} s; kill -> all IDLE on sim/truth "
