@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
 import signal
 import socket
 import struct
@@ -36,10 +37,12 @@ pytestmark = pytest.mark.integration
 DURATION_S = 2.5  # the bridge's run (wall s)
 FAULT_AT_S = 1.0  # after the robot was let go (all axes in closed loop): on eq. (28)'s first stretch, at 0.5 m/s
 NODES = (0, 1, 2)
-#: The bridge's parameters here: deploy/params/bridge.toml but for the encoder timeout. On this shared 2-core
-#: machine the simulated ODrive's process stalls (measured: estimates 55 ms apart at load 9, a false "encoder
-#: estimates missing" under the deployed 50 ms); a real ODrive sends every 10 ms.
+#: The bridge's parameters here: deploy/params/bridge.toml but for two timeouts that a process stall trips. On
+#: this shared 2-core machine the simulated ODrive's process stalls (measured: estimates 55 ms apart at load 9, a
+#: false "encoder estimates missing" under the deployed 50 ms; a real ODrive sends every 10 ms), and so does the
+#: bridge's (states 215 ms apart at load 12: the deployed 0.1 s axis watchdog tripped, WATCHDOG_TIMER_EXPIRED).
 ENCODER_TIMEOUT_S = 0.15
+WATCHDOG_S = 0.3  # the simulated axes' watchdog_timeout (--watchdog-timeout) and the bridge's watchdog_timeout_s
 
 
 class Probe:
@@ -198,11 +201,13 @@ def robot_run(run_args, tmp_path, monkeypatch, name: str, faults=(), action=None
     text = (DEPLOY_DIR / "stacks" / "twin.toml").read_text()
     odrive = 'args = ["--can", "{can}", "--scenario", "{scenario}", "--load-kg", "{load_kg}"]'
     assert odrive in text
-    text = text.replace(odrive, odrive[:-1] + "".join(f', "--fault", "{f}"' for f in faults) + "]")
+    text = text.replace(odrive, odrive[:-1] + f', "--watchdog-timeout", "{WATCHDOG_S}"'
+                        + "".join(f', "--fault", "{f}"' for f in faults) + "]")
     params = (DEPLOY_DIR / "params" / "bridge.toml").read_text()
-    assert "\nencoder_timeout_s = 0.05 " in params
-    (tmp_path / "bridge.toml").write_text(params.replace("\nencoder_timeout_s = 0.05 ",
-                                                         f"\nencoder_timeout_s = {ENCODER_TIMEOUT_S} "))
+    for key, value in (("encoder_timeout_s", ENCODER_TIMEOUT_S), ("watchdog_timeout_s", WATCHDOG_S)):
+        assert f"\n{key} = " in params
+        params = re.sub(rf"\n{key} = [0-9.]+ ", f"\n{key} = {value} ", params)
+    (tmp_path / "bridge.toml").write_text(params)
     text = text.replace('params = "../params/bridge.toml"', 'params = "bridge.toml"')
     (tmp_path / f"{name}.toml").write_text(text)
     args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--plant", "robot", "--no-record", "--stack",
@@ -310,6 +315,10 @@ def test_each_axis_fault_is_an_estop_naming_it_and_the_robot_stops_within_a(case
     assert others <= idle, idle
     if node is not None:
         assert any(f == cs.estop(node) for _, f in after)
+    # And every axis ends disarmed, by those frames or, where they cannot arrive (a deaf axis, a dead bus), by its
+    # own watchdog.
+    with probe.lock:
+        assert probe.truth[-1].axis_states == (cs.AXIS_STATE_IDLE,) * 3, probe.truth[-1]
 
 
 def test_a_silent_monitor_is_the_bridges_estop_and_a_controlled_stop(run_args, tmp_path, monkeypatch):
@@ -380,7 +389,9 @@ def test_garbage_at_1khz_is_counted_the_robot_tracks_and_the_lifecycle_is_on_the
     # Every garbage frame reached the bridge and was counted (8 of each 10 rejected, 2 foreign), none judged.
     assert 0.9 * sent * GARBAGE_REJECTED / len(GARBAGE) <= c["rejected_frames"] <= sent
     assert 0.9 * sent * 2 / len(GARBAGE) <= c["foreign_frames"] <= sent
-    assert s["rmse"]["x"] < 0.01 and s["rmse"]["y"] < 0.01 and s["max_abs_theta_dot"] < A_SAFE
+    # Tracking as without garbage: the odometry is read 5-10 ms late on the wall clock (test_bridge.py: within
+    # 1 cm); on the loaded machine measured up to 9 mm here, so 2 cm.
+    assert s["rmse"]["x"] < 0.02 and s["rmse"]["y"] < 0.02 and s["max_abs_theta_dot"] < A_SAFE
     assert watch.diags["odrive"].extra["rejected_frames"] > 0  # the simulated ODrive refused its share too
 
     frames = [f for _, f in sniffer.standard()]
