@@ -68,15 +68,15 @@ class ODriveNode:
                 self._send(s.on_frame(m.arbitration_id, bytes(m.data), m.is_remote_frame, round(now * 1e9)))
             fed = [a.fed_ns for a in s.axes]
             frames, errors = s.advance(round(now * 1e9))
-            self._send(errors, error=True)
-            self._send(frames)
-            while fired < len(s.fired):  # stamped on the wall clock within a step (1 ms) of the fault
+            while fired < len(s.fired):  # stamped (wall clock) before the frames that show it go out
                 f, _ = s.fired[fired]
                 fired += 1
                 self.node.extra["faults_fired"] = float(fired)
                 self.node.event(f"fault injected: {f.kind}" + ("" if f.kind in ("bus-off", "drop") else
                                                               f" on axis {f.axis}"))
                 self.node.publish_status()
+            self._send(errors, error=True)
+            self._send(frames)
             for i, a in enumerate(s.axes):
                 if a.watchdog_trip_ns is not None and a.watchdog_trip_ns > last_fed_ns[i]:
                     after = (a.watchdog_trip_ns - fed[i]) / 1e9

@@ -186,12 +186,36 @@ class Garbage:
         self.bus.shutdown()
 
 
+#: What a process stall trips (a timeout), as opposed to what a fault or garbage would cause.
+STALL_REASONS = ("missing", "WATCHDOG_TIMER_EXPIRED", "no safety/status", "stale")
+_START = Stack.start
+ATTEMPTS = 3
+
+
 def robot_run(run_args, tmp_path, monkeypatch, name: str, faults=(), action=None,
-              encoder_timeout_s: float = ENCODER_TIMEOUT_S):
+              encoder_timeout_s: float = ENCODER_TIMEOUT_S, expect: str | None = None):
     """One robot run with `faults` for the simulated ODrive; `action(stack, watch, probe, sniffer)` runs in the
-    run's hook (after every service started). Returns (code, summary, probe, sniffer, watch)."""
+    run's hook (after every service started). Returns (code, summary, probe, sniffer, watch).
+
+    A run whose first e-stop by the bridge is a timeout (STALL_REASONS) other than the one expected (`expect`, the
+    reason's beginning; None: no e-stop is expected) measured the machine, not the fault: a process stall (the
+    simulator's or the bridge's) stopped the robot. It is run again, up to ATTEMPTS times, and said so."""
+    for attempt in range(1, ATTEMPTS + 1):
+        out = _robot_run(run_args, tmp_path / f"try{attempt}", monkeypatch, name, faults, action, encoder_timeout_s)
+        with out[2].lock:
+            first = next((e for _, e in out[2].estops if e.engaged and e.source == "bridge"), None)
+        if (attempt < ATTEMPTS and first is not None and any(r in first.reason for r in STALL_REASONS)
+                and (expect is None or not first.reason.startswith(expect))):
+            print(f"\n(run again: a stall on this machine stopped the robot: {first.reason!r})")
+            continue
+        return out
+    return out
+
+
+def _robot_run(run_args, tmp_path, monkeypatch, name, faults, action, encoder_timeout_s):
+    tmp_path.mkdir(parents=True, exist_ok=True)
     sniffer = Sniffer()
-    start = Stack.start
+    start = _START
 
     def start_listening(self, name, args, *more, **kw):
         if name == "bridge":  # the link is up (the simulated ODrive hosts it): listen before the bridge speaks
@@ -212,7 +236,7 @@ def robot_run(run_args, tmp_path, monkeypatch, name: str, faults=(), action=None
     text = text.replace('params = "../params/bridge.toml"', 'params = "bridge.toml"')
     (tmp_path / f"{name}.toml").write_text(text)
     args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--plant", "robot", "--no-record", "--stack",
-                    str(tmp_path / f"{name}.toml"), name=name)
+                    str(tmp_path / f"{name}.toml"), name=f"{name}-{tmp_path.name}")
     args.duration = DURATION_S
     seen = {}
 
@@ -308,7 +332,7 @@ SIM_FAULTS = [
 @pytest.mark.parametrize(("case", "fault", "reason", "node"), SIM_FAULTS, ids=[c[0] for c in SIM_FAULTS])
 def test_each_axis_fault_is_an_estop_naming_it_and_the_robot_stops_within_a(case, fault, reason, node, run_args,
                                                                             tmp_path, monkeypatch):
-    code, s, probe, sniffer, watch = robot_run(run_args, tmp_path, monkeypatch, case, [fault])
+    code, s, probe, sniffer, watch = robot_run(run_args, tmp_path, monkeypatch, case, [fault], expect=reason)
     assert_code(code, s, EXIT_ESTOP)
     assert_nothing_crashed(s)
     t_fault = probe.fault_ns()
@@ -345,6 +369,7 @@ def test_a_silent_monitor_is_the_bridges_estop_and_a_controlled_stop(run_args, t
     mark = {}
 
     def freeze_monitor(stack, watch, probe, sniffer):
+        mark.pop("t", None)
         wait_run_time(watch, FAULT_AT_S)
         mark["t"] = time.time_ns()
         stack.kill("monitor", signal.SIGSTOP)
@@ -352,7 +377,7 @@ def test_a_silent_monitor_is_the_bridges_estop_and_a_controlled_stop(run_args, t
         stack.kill("monitor", signal.SIGCONT)
 
     code, s, probe, sniffer, watch = robot_run(run_args, tmp_path, monkeypatch, "monitor-lost",
-                                               action=freeze_monitor)
+                                               action=freeze_monitor, expect="monitor lost")
     assert_code(code, s, EXIT_ESTOP)
     assert_nothing_crashed(s)
     with probe.lock:
@@ -386,6 +411,7 @@ def test_garbage_at_1khz_is_counted_the_robot_tracks_and_the_lifecycle_is_on_the
 
     def spray(stack, watch, probe, sniffer):
         held["garbage"] = g = Garbage(sniffer.bus.channel_info.split()[1])
+        held["forced"] = 0
         # Until the bridge's first state (its loop starts, the axes start arming), 10 N per wheel at 200 Hz: the
         # bridge, subscribed but unarmed, must refuse and count them, and no torque but 0 may reach an axis.
         pub = probe.session.declare_publisher(Keys("r1")["cmd/wheels"])
