@@ -19,6 +19,23 @@ from services.runtime.config import DEPLOY_DIR
 pytestmark = pytest.mark.integration
 
 WATCHDOG_S = 0.1  # deploy/params/bridge.toml and the simulated ODrive's default
+ENCODER_TIMEOUT_S = 0.15  # not the deployed 0.05 s: the simulator's process stalls on a loaded machine (55 ms measured)
+
+
+def stack_file(tmp_path, odrive_args: str = "") -> str:
+    """The default stack with the bridge's parameters but the encoder timeout (as in test_bridge_faults.py) and
+    `odrive_args` (`, "--fault", "..."`) added to the simulated ODrive's."""
+    params = (DEPLOY_DIR / "params" / "bridge.toml").read_text()
+    assert "\nencoder_timeout_s = 0.05 " in params
+    (tmp_path / "bridge.toml").write_text(params.replace("\nencoder_timeout_s = 0.05 ",
+                                                         f"\nencoder_timeout_s = {ENCODER_TIMEOUT_S} "))
+    text = (DEPLOY_DIR / "stacks" / "twin.toml").read_text()
+    odrive = 'args = ["--can", "{can}", "--scenario", "{scenario}", "--load-kg", "{load_kg}"]'
+    assert odrive in text and 'params = "../params/bridge.toml"' in text
+    text = text.replace(odrive, odrive[:-1] + odrive_args + "]").replace('params = "../params/bridge.toml"',
+                                                                         'params = "bridge.toml"')
+    (tmp_path / "robot.toml").write_text(text)
+    return str(tmp_path / "robot.toml")
 
 
 class Truth:
@@ -57,13 +74,14 @@ class Truth:
         return found[0] if found else None
 
 
-def test_the_bridge_tracks_eq28_through_the_simulated_odrive(run_args):
+def test_the_bridge_tracks_eq28_through_the_simulated_odrive(run_args, tmp_path):
     seen = {}
 
     def hook(stack, watch):
         seen["truth"], seen["watch"] = Truth(stack.endpoint), watch
 
-    args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--plant", "robot", name="robot")
+    args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--plant", "robot", "--stack", stack_file(tmp_path),
+                    name="robot")
     args.duration = 5.0
     code, s = run(args, on_started=hook)
     truth = seen["truth"]
@@ -89,7 +107,7 @@ def test_the_bridge_tracks_eq28_through_the_simulated_odrive(run_args):
     assert abs(last.X[2] - near.X[2]) < 0.01
 
 
-def test_a_killed_bridge_is_disarmed_by_the_axis_watchdogs_and_the_robot_comes_to_rest(run_args):
+def test_a_killed_bridge_is_disarmed_by_the_axis_watchdogs_and_the_robot_comes_to_rest(run_args, tmp_path):
     seen = {}
 
     def hook(stack, watch):
@@ -114,7 +132,8 @@ def test_a_killed_bridge_is_disarmed_by_the_axis_watchdogs_and_the_robot_comes_t
             time.sleep(0.05)  # the simulated ODrive publishes its diagnostics at each trip
         seen["diag"] = watch.diags["odrive"]
 
-    args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--plant", "robot", name="kill")
+    args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--plant", "robot", "--stack", stack_file(tmp_path),
+                    name="kill")
     args.duration = 60.0
     code, s = run(args, on_started=hook)
     seen["truth"].session.close()
@@ -136,15 +155,8 @@ def test_a_killed_bridge_is_disarmed_by_the_axis_watchdogs_and_the_robot_comes_t
 
 
 def test_an_axis_fault_is_an_estop_naming_the_axis_and_the_robot_stops(run_args, tmp_path):
-    text = (DEPLOY_DIR / "stacks" / "twin.toml").read_text()
-    text = text.replace('args = ["--can", "{can}", "--scenario", "{scenario}", "--load-kg", "{load_kg}"]',
-                        'args = ["--can", "{can}", "--scenario", "{scenario}", "--load-kg", "{load_kg}", '
-                        '"--fault", "axis-error:2:2.5"]')
-    text = text.replace('params = "../params/bridge.toml"', f'params = "{DEPLOY_DIR / "params" / "bridge.toml"}"')
-    assert "axis-error:2:2.5" in text
-    (tmp_path / "fault.toml").write_text(text)
     args = run_args("--scenario", "eq28", "--gains", "paper-safe", "--plant", "robot", "--stack",
-                    str(tmp_path / "fault.toml"), name="fault")
+                    stack_file(tmp_path, ', "--fault", "axis-error:2:2.5"'), name="fault")
     args.duration = 8.0
     seen = {}
     code, s = run(args, on_started=lambda stack, watch: seen.update(watch=watch))
