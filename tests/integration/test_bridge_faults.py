@@ -347,7 +347,7 @@ def test_each_axis_fault_is_an_estop_naming_it_and_the_robot_stops_within_a(case
     print(f"\n[bridge fault] {case:15s} fault -> e-stop {latency * 1e3:6.1f} ms  peak |theta_dot| after "
           f"{peak:.4f} rad/s (a {A_SAFE:.4f})  speed at fault {v0:.2f} m/s  reason {e.reason!r}  counters {c}")
     assert v0 > 0.1, "the fault must hit a moving robot"
-    assert 0 <= latency < 1.5  # measured in the report; bounded loosely for a loaded machine
+    assert 0 <= latency < 1.5  # the figure is printed; the bound is loose for a loaded machine
     assert peak <= A_SAFE
     assert c["faults"] >= 1
     # The reaction on the bus: after the e-stop no torque but zero goes out, the faulted axis gets Estop and the
