@@ -17,17 +17,18 @@ The scenario's initial state is where the robot is put: the physics holds it the
 moment it is let go; the encoders see it standing) until all three axes have entered closed loop once, as the
 twin starts only when its services are up.
 
-Injectable faults (`Fault`), each from a time t_s on (s after the robot was let go, so a fault hits the driven
-robot however long the services took to start): `axis-error` (the axis reports
-DRV_FAULT and disarms), `encoder-loss` (its encoder estimates stop), `frozen` (the axis stops talking and
-ignores frames; its watchdog still disarms it: a communication fault, the wheel still turns), `bus-off` (an error
-frame with CAN_ERR_BUSOFF, then the bus is silent both ways), `drop` (each frame the ODrive sends is lost with
-probability `rate`, seeded), `stall` (the wheel is mechanically jammed: a resisting rim force of up to `force_n` N
-opposes its rim motion, Coulomb-like, and holds it at rest while the other forces on it stay below that; math.inf,
-the default, blocks it outright, rim speed 0. The firmware notices nothing: the axis stays in closed loop and its
-encoder reports the jammed wheel's true speed). The jam acts on the rim along the wheel's rolling direction, as a
-constraint force b_i λ of eq. (1) (b_i the wheel's column of B(θ)): each physics step the impulse λ that would stop
-the rim (in the inertia metric, λ = b_iᵀẊ / b_iᵀM0⁻¹b_i) is applied, clipped to ±force_n·dt.
+Injectable faults (`Fault`), each from a time t_s on (s after the robot was let go, so a fault hits the driven robot
+however long the services took to start): `axis-error` (the axis reports DRV_FAULT and disarms), `encoder-loss` (its
+encoder estimates stop), `encoder-stuck` (its encoder estimates keep coming, every one the last value before the
+fault), `heartbeat-loss` (its heartbeats stop; it still sends its estimates and obeys frames), `frozen` (the axis
+stops talking and ignores frames; its watchdog still disarms it), `bus-off` (an error frame with CAN_ERR_BUSOFF, then
+the bus is silent both ways), `drop` (each frame the ODrive sends is lost with probability `rate`, seeded), `stall`
+(the wheel is mechanically jammed: a resisting rim force of up to `force_n` N opposes its rim motion, Coulomb-like,
+and holds it at rest while the other forces on it stay below that; math.inf, the default, blocks it outright, rim
+speed 0. The firmware notices nothing: the axis stays in closed loop and its encoder reports the jammed wheel's true
+speed). The jam acts on the rim along the wheel's rolling direction, as a constraint force b_i λ of eq. (1) (b_i the
+wheel's column of B(θ)): each physics step the impulse λ that would stop the rim (in the inertia metric, λ = b_iᵀẊ /
+b_iᵀM0⁻¹b_i) is applied, clipped to ±force_n·dt. `fired` lists each fault with the time (ns) it fired.
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ import numpy as np
 from services.common import cansimple as cs
 from services.common.model import PHYSICS_HZ, B, PlantParams, integrate, wheel_speeds
 
-FAULT_KINDS = ("axis-error", "encoder-loss", "frozen", "bus-off", "drop", "stall")
+AXIS_FAULTS = ("axis-error", "encoder-loss", "encoder-stuck", "heartbeat-loss", "frozen", "stall")
+FAULT_KINDS = (*AXIS_FAULTS, "bus-off", "drop")
 DRV_FAULT = 0x00000020
 CAN_ERR_BUSOFF = 0x40
 
@@ -58,12 +60,11 @@ class Fault:
 
     @staticmethod
     def parse(text: str) -> Fault:
-        """`KIND:AXIS:T` (axis-error, encoder-loss, frozen, stall), `stall:AXIS:T:N`, `bus-off:T`, `drop:RATE`;
-        ValueError otherwise."""
+        """`KIND:AXIS:T` (the AXIS_FAULTS), `stall:AXIS:T:N`, `bus-off:T`, `drop:RATE`; ValueError otherwise."""
         kind, _, rest = text.partition(":")
         parts = rest.split(":") if rest else []
         try:
-            if kind in ("axis-error", "encoder-loss", "frozen", "stall") and len(parts) == 2:
+            if kind in AXIS_FAULTS and len(parts) == 2:
                 f = Fault(kind, int(parts[0]), float(parts[1]))
             elif kind == "stall" and len(parts) == 3:
                 f = Fault(kind, int(parts[0]), float(parts[1]), 0.0, float(parts[2]))
@@ -74,7 +75,7 @@ class Fault:
             else:
                 raise ValueError
         except ValueError:
-            raise ValueError(f"--fault expects KIND:AXIS:T (axis-error, encoder-loss, frozen, stall), stall:AXIS:T:N, "
+            raise ValueError(f"--fault expects KIND:AXIS:T ({', '.join(AXIS_FAULTS)}), stall:AXIS:T:N, "
                              f"bus-off:T or drop:RATE, got {text!r}") from None
         if not (1 <= f.axis <= 3 and math.isfinite(f.t_s) and f.t_s >= 0 and 0 <= f.rate <= 1 and f.force_n > 0):
             raise ValueError(f"--fault {text!r}: axis 1-3, T >= 0 s, RATE in [0, 1], N > 0")
@@ -140,6 +141,8 @@ class SimAxis:
     vel_rev_s: float = 0.0
     frozen: bool = False
     encoder_lost: bool = False
+    encoder_stuck: tuple[float, float] | None = None  # the (pos, vel) its encoder keeps reporting
+    heartbeat_lost: bool = False
 
     def disarm(self, error: int) -> None:
         self.state = cs.AXIS_STATE_IDLE
@@ -160,6 +163,7 @@ class ODriveSim:
     bus_off: bool = False
     counters: dict[str, int] = field(default_factory=dict)
     axes: list[SimAxis] = field(init=False)
+    fired: list[tuple[Fault, int]] = field(init=False, default_factory=list)  # (fault, t_ns it fired)
 
     def __post_init__(self) -> None:
         p = self.params.validate()
@@ -227,15 +231,20 @@ class ODriveSim:
             self.Xdot = self.Xdot - inv_m * b * min(max(lam, -f_max * dt), f_max * dt)
 
     # -- frames in ----------------------------------------------------------------------
-    def on_frame(self, arbitration_id: int, data: bytes, rtr: bool = False) -> list[cs.Frame]:
-        """One frame from the host at the current time; the replies (to RTR requests)."""
+    def on_frame(self, arbitration_id: int, data: bytes, rtr: bool = False,
+                 at_ns: int | None = None) -> list[cs.Frame]:
+        """One frame from the host at the current time, or arrived by at_ns (ns, ≥ now: the node hands over what
+        came while its process was not scheduled, to be advanced to at_ns next); the replies (to RTR requests)."""
         if self.bus_off:
             return []
         a = self._by_node.get(arbitration_id >> 5)
         if a is None or a.frozen:
             return []
         self.counters["frames_in"] += 1
-        a.fed_ns = self.t_ns  # every frame addressed to the axis feeds its watchdog
+        # Every frame addressed to the axis feeds its watchdog. Frames that queued while the simulator's process
+        # stalled count as arrived when it looks (at_ns): the stall is the host machine's, not the bus's, and a
+        # trip it caused would be an artefact (measured on a loaded 2-core machine: a false WATCHDOG_TIMER_EXPIRED).
+        a.fed_ns = self.t_ns if at_ns is None else max(self.t_ns, at_ns)
         try:
             msg = cs.decode(arbitration_id, data, rtr)
         except cs.FrameError:
@@ -250,7 +259,7 @@ class ODriveSim:
         elif isinstance(msg, cs.SetAxisState):
             if msg.state == cs.AXIS_STATE_CLOSED_LOOP_CONTROL:
                 if a.error == 0:  # an axis with an active error refuses to arm
-                    a.state, a.fed_ns = cs.AXIS_STATE_CLOSED_LOOP_CONTROL, self.t_ns
+                    a.state = cs.AXIS_STATE_CLOSED_LOOP_CONTROL
             elif msg.state == cs.AXIS_STATE_IDLE:
                 a.state = cs.AXIS_STATE_IDLE
         elif isinstance(msg, cs.SetControllerMode):
@@ -266,7 +275,7 @@ class ODriveSim:
             return cs.heartbeat(a.node_id, a.error, a.state)
         if cmd == cs.GET_ERROR:
             return cs.error_status(a.node_id, a.error, a.disarm_reason)
-        return cs.encoder_estimates(a.node_id, a.pos_rev, a.vel_rev_s)
+        return cs.encoder_estimates(a.node_id, *(a.encoder_stuck or (a.pos_rev, a.vel_rev_s)))
 
     def _out(self, frames: list[cs.Frame]) -> list[cs.Frame]:
         kept = []
@@ -287,11 +296,16 @@ class ODriveSim:
             if f in self._fired or f.kind == "drop" or self.t_ns - self._start_ns < f.t_s * 1e9:
                 continue
             self._fired.add(f)
+            self.fired.append((f, self.t_ns))
             a = self.axes[f.axis - 1]
             if f.kind == "axis-error":
                 a.disarm(DRV_FAULT)
             elif f.kind == "encoder-loss":
                 a.encoder_lost = True
+            elif f.kind == "encoder-stuck":
+                a.encoder_stuck = (a.pos_rev, a.vel_rev_s)
+            elif f.kind == "heartbeat-loss":
+                a.heartbeat_lost = True
             elif f.kind == "frozen":
                 a.frozen = True
             elif f.kind == "stall":
@@ -327,9 +341,10 @@ class ODriveSim:
                 continue
             if self.t_ns >= self._next_enc:
                 self._next_enc += round(p.encoder_period_s * 1e9)
-                frames += [cs.encoder_estimates(a.node_id, a.pos_rev, a.vel_rev_s) for a in self.axes
-                           if not (a.frozen or a.encoder_lost)]
+                frames += [cs.encoder_estimates(a.node_id, *(a.encoder_stuck or (a.pos_rev, a.vel_rev_s)))
+                           for a in self.axes if not (a.frozen or a.encoder_lost)]
             if self.t_ns >= self._next_hb:
                 self._next_hb += round(p.heartbeat_period_s * 1e9)
-                frames += [cs.heartbeat(a.node_id, a.error, a.state) for a in self.axes if not a.frozen]
+                frames += [cs.heartbeat(a.node_id, a.error, a.state) for a in self.axes
+                           if not (a.frozen or a.heartbeat_lost)]
         return self._out(frames), errors

@@ -7,7 +7,10 @@ true pose, clearance, collision: `sim/truth`) the robot cannot measure; the depr
 `clearance` and `collision` stay None / False. The core (`services.bridge.core`) arms the axes, runs the plant
 gate and judges the axes; a fault it finds is published as an engaged `safety/estop` (source "bridge") with
 its reason, so the controller stops under control and the monitor sees why. A dead bridge stops feeding the
-axis watchdogs (every Set_Input_Torque feeds them), and the ODrives disarm by themselves.
+axis watchdogs (every Set_Input_Torque feeds them), and the ODrives disarm by themselves. With
+`--monitor-timeout S` (enforcing stacks) it watches the safety monitor as the controller does
+(`services.runtime.monitor_watch`, wall clock): its token gone, or no `safety/status` for S s, is the bridge's
+e-stop (latched, reason "monitor lost: ..."), a controlled stop through the gate, then IDLE.
 
 `--role active|standby` (`cushion run --standby`, `services.runtime.handover`): one of two plants of a run. On
 standby the bridge publishes no state, accepts no wheel force and sends no torque (the axes stay unarmed, IDLE),
@@ -27,6 +30,7 @@ import numpy as np
 
 from schemas import EStop, PlantState, WheelForces
 from services.common import auth
+from services.runtime.monitor_watch import MonitorWatch
 
 from .core import BridgeCore, BridgeParams
 
@@ -50,6 +54,16 @@ class BridgeNode:
         # The diagnostics' stamp is the newest state published, so a "done" names the last state the monitor can
         # have seen (the run's end), as the twin's does; stamped 0 the monitor refused it and latched on the exit.
         node.clock = lambda: self.last_state.stamp_ns if self.last_state is not None else 0
+        self.watch: MonitorWatch | None = None
+
+    def watch_monitor(self, bound_s: float) -> None:
+        """Treat a lost safety monitor as an e-stop (judged every period once the run starts)."""
+        self.watch = MonitorWatch(self.node, bound_s, "wall", self.on_monitor_lost)
+
+    def on_monitor_lost(self, why: str) -> None:
+        with self.lock:
+            self.core.monitor_lost(self.t_ns, why)  # published by the next period (pending_estop)
+        self.node.extra["monitor_losses"] = float(self.watch.losses if self.watch else 1)
 
     # -- callbacks (zenoh threads): hand over to the core under the lock ------------------
     def on_cmd(self, msg: WheelForces) -> None:
@@ -69,6 +83,8 @@ class BridgeNode:
             obeyed = self.core.set_estop(self.t_ns, msg.engaged, msg.source, why is None)
             if obeyed and not msg.engaged and self.core.state in ("estop", "fault") and not self.core.standby:
                 self.rearm = True
+            if obeyed and not msg.engaged and self.watch is not None:
+                self.watch.rearm()
         if not obeyed:
             allowed = sorted(self.core.gate.params.reset_sources)
             self.node.reject("safety/estop", f"reset from {msg.source!r} refused ({why or f'allowed: {allowed}'})")
@@ -103,7 +119,8 @@ class BridgeNode:
             if m is None:
                 return
             with self.lock:
-                self.core.on_frame(self.t_ns, m.arbitration_id, bytes(m.data), m.is_remote_frame, m.is_error_frame)
+                self.core.on_frame(self.t_ns, m.arbitration_id, bytes(m.data), m.is_remote_frame, m.is_error_frame,
+                                   m.is_extended_id)
 
     # -- handover (--role) -------------------------------------------------------------------
     def enable_handover(self, active: bool) -> None:
@@ -132,9 +149,11 @@ class BridgeNode:
 
     # -- the loop --------------------------------------------------------------------------
     def step(self) -> None:
-        """One period: frames in, the core's step, torques out, state out, faults reported."""
+        """One period: frames in, the monitor judged, the core's step, torques out, state out, faults reported."""
         publish = self.handover is None or self.handover.tick()
         self.drain()
+        if self.watch is not None:
+            self.watch.check(None)
         with self.lock:
             if self.rearm:
                 self.rearm = False
@@ -153,7 +172,7 @@ class BridgeNode:
                 cmd_stale=bool(rep.cmd_stale), estop=estop, collision=False, clearance=None,
                 wheel_speeds=tuple(map(float, w)), source="robot"))
         if pending is not None:
-            self.node.event(f"fault, e-stop: {pending}")
+            self.node.event(f"{'fault, ' if c.state == 'fault' else ''}e-stop: {pending}")
             self.node.latch("safety/estop", EStop(stamp_ns=self.t_ns, engaged=True, reason=pending[:512],
                                                   source=SERVICE))
         if c.state != self._state:
@@ -173,6 +192,8 @@ class BridgeNode:
         t_end = self.t_ns + self.t_end_ns
         if self.handover is not None:
             self.handover.start()
+        if self.watch is not None:
+            self.watch.arm()
         with self.lock:
             if self.core.standby:
                 self.node.event("standby: the axes stay unarmed until this plant takes over", 20)
@@ -212,6 +233,7 @@ def main(argv: list[str]) -> int:
     from services.runtime.canlink import open_bus
     from services.runtime.config import auth_key, load_params, service_parser, setup_logging, stop_event, zenoh_config
     from services.runtime.errors import ConfigError
+    from services.runtime.monitor_watch import check_bound
     from twin.catalog import UnknownScenario, resolve
 
     p = service_parser("cushion bridge", "The motor bridge: three ODrive axes (CANSimple, firmware 0.6.10) "
@@ -226,7 +248,14 @@ def main(argv: list[str]) -> int:
     p.add_argument("--role", choices=["active", "standby"],
                    help="one of two plants of a run (`cushion switch` hands over): active publishes state/plant, "
                         "standby publishes none and keeps the axes unarmed until it takes over")
+    p.add_argument("--monitor-timeout", type=float, default=0.0, metavar="S",
+                   help="a lost safety monitor (token gone, or no safety/status for S s of wall time) is an e-stop "
+                        "(0: do not watch; enforcing stacks)")
     args = p.parse_args(argv)
+    try:
+        check_bound(args.monitor_timeout)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     try:
         scenario = resolve(args.scenario)
     except UnknownScenario as exc:
@@ -245,6 +274,8 @@ def main(argv: list[str]) -> int:
             bridge = BridgeNode(node, core, bus, round(duration * 1e9))
             if args.role is not None:
                 bridge.enable_handover(args.role == "active")
+            if args.monitor_timeout > 0:
+                bridge.watch_monitor(args.monitor_timeout)
             for e in node.get("safety/estop", timeout=0.5):  # an e-stop engaged before we started still holds
                 bridge.on_estop(e)
             node.ready()
