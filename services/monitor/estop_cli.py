@@ -98,29 +98,12 @@ def _same(a: EStop, b: EStop) -> bool:
 
 
 def from_run_dir(args) -> None:
-    """Fill --zenoh-auth, --connect and --auth-key from a run directory (ConfigError, naming what is missing)."""
-    from pathlib import Path
-
-    from services.runtime.errors import ConfigError
+    """Fill --zenoh-auth, --connect and --auth-key from a run directory, as the operator (ConfigError, naming what
+    is missing)."""
+    from services.runtime.config import from_run_dir as fill
     from services.runtime.security import OPERATOR
 
-    d = Path(args.run_dir)
-    if not d.is_dir():
-        raise ConfigError(f"--run-dir: {d} is not a directory")
-    if args.zenoh_auth is None:
-        creds = d / "zenoh" / f"{OPERATOR}.json"
-        if creds.is_file():
-            args.zenoh_auth = str(creds)
-        elif (d / "zenoh").exists() or not (d / "endpoint").exists():  # neither a secured nor an --insecure run
-            raise ConfigError(f"--run-dir: no operator credentials in {d} ({creds} not found; cushion run makes "
-                              "them unless --insecure)")
-    if not args.connect:
-        endpoint = d / "endpoint"
-        if not endpoint.is_file():
-            raise ConfigError(f"--run-dir: no router endpoint in {d} ({endpoint}); give --connect")
-        args.connect = [endpoint.read_text().strip()]
-    if args.auth_key is None and (d / "auth.key").is_file():
-        args.auth_key = str(d / "auth.key")
+    fill(args, OPERATOR)
 
 
 def main(argv: list[str]) -> int:

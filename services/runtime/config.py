@@ -236,3 +236,29 @@ def service_main(body: Callable[[list[str]], int], argv: list[str] | None = None
         print(f"error: {exc}", file=sys.stderr)
         code = 1
     sys.exit(code)
+
+
+def from_run_dir(args: argparse.Namespace, principal: str) -> None:
+    """Fill --zenoh-auth, --connect and --auth-key from `args.run_dir`, a `cushion run` directory: the
+    principal's credentials (DIR/zenoh/<principal>.json), the router's endpoint (DIR/endpoint) and the
+    deployment key (DIR/auth.key); what was given explicitly is kept. ConfigError, naming what is missing.
+    An `--insecure` run (an endpoint, no zenoh/ directory) needs no credentials."""
+    from pathlib import Path
+
+    d = Path(args.run_dir)
+    if not d.is_dir():
+        raise ConfigError(f"--run-dir: {d} is not a directory")
+    if args.zenoh_auth is None:
+        creds = d / "zenoh" / f"{principal}.json"
+        if creds.is_file():
+            args.zenoh_auth = str(creds)
+        elif (d / "zenoh").exists() or not (d / "endpoint").exists():  # neither a secured nor an --insecure run
+            raise ConfigError(f"--run-dir: no {principal} credentials in {d} ({creds} not found; cushion run makes "
+                              "them unless --insecure)")
+    if not args.connect:
+        endpoint = d / "endpoint"
+        if not endpoint.is_file():
+            raise ConfigError(f"--run-dir: no router endpoint in {d} ({endpoint}); give --connect")
+        args.connect = [endpoint.read_text().strip()]
+    if args.auth_key is None and (d / "auth.key").is_file():
+        args.auth_key = str(d / "auth.key")

@@ -48,7 +48,7 @@ from .errors import ConfigError
 
 MODES = ("usrpwd", "mtls")
 ROUTER = "router"  # the router's own principal: relays what other routers' clients publish
-OPERATOR = "operator"  # `cushion estop` (and a person at the console): engages / resets the e-stop
+OPERATOR = "operator"  # a person at the console: `cushion estop` (the e-stop) and `cushion switch` (the plant)
 SUPERVISOR = "run"  # `cushion run`'s own session: watches everything, reports control/load
 USERS_FILE = "users.txt"
 CA_CERT, CA_KEY = "ca.pem", "ca.key"
@@ -61,8 +61,11 @@ READ = ("declare_subscriber", "query", "declare_liveliness_subscriber", "livelin
 
 #: Principals that are not services in the registry: (puts, serves) relative keys.
 TOOLS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    # cushion estop: the e-stop it latches, and the diagnostics of its two sessions (estop, estop_probe).
-    OPERATOR: (("safety/estop", "diag/estop", "diag/estop_probe"), ("safety/estop", "diag/estop", "diag/estop_probe")),
+    # The person at the console: cushion estop (the e-stop it latches) and cushion switch (its handover requests,
+    # which it only publishes: the plants obey them only signed with the deployment key, at standstill under the
+    # latched e-stop), and the diagnostics of their sessions (estop, estop_probe, switch).
+    OPERATOR: (("safety/estop", "plant/switch", "diag/estop", "diag/estop_probe", "diag/switch"),
+               ("safety/estop", "diag/estop", "diag/estop_probe", "diag/switch")),
     # the run's supervisor: the user's load report (--load-change) and its own diagnostics.
     SUPERVISOR: (("control/load", "diag/run"), ("control/load", "diag/run")),
 }

@@ -1,7 +1,11 @@
 """`cushion switch twin|robot`: hand the run's plant over to the twin or to the robot (the thin part).
 
-Needs a run with both plants up (`cushion run --plant twin --standby robot`, or the other way round) and the
-run's deployment key (`--auth-key runs/<name>/auth.key`). It reads the active plant (`plant/active`) and
+Needs a run with both plants up (`cushion run --plant twin --standby robot`, or the other way round), the run's
+deployment key and, against the run's router with access control, the operator's zenoh credentials (the ACL lets
+only the operator put `plant/switch`): `--run-dir runs/<name>` takes the credentials (`zenoh/operator.json`), the
+router's endpoint and the key (`auth.key`) from the run directory; or give `--zenoh-auth`, `--connect` and
+`--auth-key` yourself. A request from any other principal is dropped at the router: the plants never see it,
+and the first step times out. It reads the active plant (`plant/active`) and
 listens to its states for `--window` s; then, only at standstill and with the e-stop latched, stands the active
 plant down and lets the other take over from its last state (`services.switch.core`,
 `services.common.handover`). Each step waits for the plant's signed answer, bounded by `--timeout`.
@@ -58,8 +62,9 @@ def main(argv: list[str]) -> int:
     import sys
 
     from services.runtime.bus import Node
-    from services.runtime.config import auth_key, service_parser, zenoh_config
+    from services.runtime.config import auth_key, from_run_dir, service_parser, zenoh_config
     from services.runtime.errors import ConfigError
+    from services.runtime.security import OPERATOR
 
     p = service_parser("cushion switch", "Hand the plant over to the twin or to the robot, at standstill under "
                                          "the latched e-stop (a run with a standby plant).")
@@ -67,14 +72,20 @@ def main(argv: list[str]) -> int:
     p.add_argument("--timeout", type=float, default=2.0, help="bound on each step's answer (s, wall)")
     p.add_argument("--window", type=float, default=0.2,
                    help="standstill is judged on the active plant's states of this last stretch (s)")
+    p.add_argument("--run-dir", metavar="DIR", help="a cushion run's directory: the operator's zenoh credentials "
+                   "(DIR/zenoh/operator.json), the router's endpoint (DIR/endpoint) and the deployment key "
+                   "(DIR/auth.key), unless given by --zenoh-auth, --connect or --auth-key")
     args = p.parse_args(argv)
+    if args.run_dir is not None:
+        from_run_dir(args, OPERATOR)
     if not (0 < args.timeout <= 60):
         raise ConfigError(f"--timeout must be in (0, 60] s, got {args.timeout:g}")
     if not (0 < args.window <= 5):
         raise ConfigError(f"--window must be in (0, 5] s, got {args.window:g}")
     key = auth_key(args)
     if key is None:
-        raise ConfigError("cushion switch needs the run's deployment key: --auth-key runs/<name>/auth.key")
+        raise ConfigError("cushion switch needs the run's deployment key: --run-dir runs/<name> (or --auth-key "
+                          "runs/<name>/auth.key)")
     head = f"cushion switch {args.target}"
 
     def fail(text: str) -> int:
@@ -112,7 +123,8 @@ def main(argv: list[str]) -> int:
             return _handover(node, pub, ear, key, args, h, head)
     except ConnectionError as exc:
         where = ", ".join(args.connect) or "the configured router"
-        return fail(f"cannot reach the zenoh router at {where}: {str(exc).split('  at ')[0]}")
+        return fail(f"cannot reach the zenoh router at {where}: {str(exc).split('  at ')[0]}"
+                    + ("" if args.zenoh_auth else "; for a cushion run: --run-dir runs/<name>"))
 
 
 def _newest_epoch(node, active: PlantActive) -> int:
@@ -183,7 +195,14 @@ def _handover(node, pub, ear: _Ear, key: bytes, args, h: Handover, head: str) ->
         took[action.step] = time.monotonic() - t_step
         action = nxt
     if not action.ok:
-        print(f"{head}: {action.message}", file=sys.stderr)
+        hint = ""
+        if action.failed_step == "stand_down" and h.seed is None and not any(a.plant == h.old for a in ear.answers):
+            with ear.cond:  # the old plant's states after the last request: it never stood down
+                still = " and still publishes its states" if any(
+                    s.source == h.old for t, s in ear.states if t > t_step) else ""
+            hint = (f" (the {h.old} answered nothing{still}: a request from a principal other than the operator is "
+                    "dropped at the router; --run-dir runs/<name> uses the operator's credentials)")
+        print(f"{head}: {action.message}{hint}", file=sys.stderr)
         return 1
     total = time.monotonic() - t0
     gap = _gap(ear, h.old, h.new)
@@ -191,7 +210,7 @@ def _handover(node, pub, ear: _Ear, key: bytes, args, h: Handover, head: str) ->
           f"{1e3 * took['stand_down']:.0f} ms, take-over {1e3 * took['take_over']:.0f} ms)"
           + ("" if gap is None else f"; {h.old}'s last state -> {h.new}'s first state here: {1e3 * gap:.0f} ms")
           + f"; the {h.new} starts at X = ({', '.join(f'{v:.3f}' for v in h.seed.X)}) under the latched e-stop: "
-            "reset it (cushion estop --reset --auth-key ...) to move")
+            "reset it (cushion estop --reset --run-dir ...) to move")
     return 0
 
 

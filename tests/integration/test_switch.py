@@ -4,8 +4,13 @@ One run (module fixture), both plants up: the twin active, the motor bridge (dri
 the loopback CAN link) on standby. A subscriber of the test's own records (arrival time, source) of every
 `state/plant` sample. In order: a switch while the robot moves without an e-stop is refused; at rest without
 the e-stop (the reference source SIGSTOPped: the controller stops the robot) refused; with the e-stop but the
-wrong key refused by the twin; then twin -> robot, an authenticated reset that moves the robot through the
-bridge, an e-stop, and robot -> twin. Each refusal changes nothing (plant/active, the source of the states).
+wrong key refused by the twin; from a session with the supervisor's credentials (the right key, a principal the
+ACL does not let put plant/switch) the plants never see the request; then twin -> robot, an authenticated reset
+that moves the robot through the bridge, an e-stop, and robot -> twin. Each refusal changes nothing (plant/active,
+the source of the states).
+
+The run is secured (user/password + ACL, `cushion run`'s default): the test's sessions and `cushion switch` use the
+credentials of the run directory, as an operator would (`--run-dir`).
 """
 
 from __future__ import annotations
@@ -18,24 +23,35 @@ import threading
 import time
 
 import pytest
+import zenoh
 
-from schemas import EStop, PlantActive, PlantState, SafetyStatus, ServiceStatus
+from schemas import EStop, Keys, PlantActive, PlantState, SafetyStatus, ServiceStatus, encode
 from services.common.auth import create_key, load_key
 from services.common.handover import ESTOP_REFUSAL
 from services.run.cli import parser, run
 from services.runtime.bus import Node, build_config, wait_alive
 from services.runtime.errors import ConfigError
+from services.runtime.security import OPERATOR, SUPERVISOR
 
 pytestmark = pytest.mark.integration
 
 S = 1_000_000_000
 
 
-class Ear:
-    """The test's own session: every plant state (arrival, message), every safety status, and an e-stop button."""
+def creds(run_dir, principal: str):
+    """A principal's `--zenoh-auth` file in a run directory (what `cushion run` wrote)."""
+    return run_dir / "zenoh" / f"{principal}.json"
 
-    def __init__(self, endpoint: str, key: bytes):
-        self.node = Node("switch_test", "r1", build_config(connect=[endpoint]), auth_key=key)
+
+class Ear:
+    """The test's own session: every plant state (arrival, message), every safety status, and an e-stop button.
+
+    The operator's console: its credentials (it may put safety/estop) and the name of its e-stop session, whose
+    diagnostics the ACL lets the operator serve."""
+
+    def __init__(self, run_dir, key: bytes):
+        conf = build_config(connect=[(run_dir / "endpoint").read_text().strip()], auth=creds(run_dir, OPERATOR))
+        self.node = Node("estop", "r1", conf, auth_key=key)
         self.node.open()
         self.cond = threading.Condition()
         self.states: list[tuple[float, PlantState]] = []
@@ -85,10 +101,12 @@ class Ear:
             return {m.source for t, m in self.states if t >= t0}
 
 
-def switch(endpoint: str, target: str, key: str, timeout: float = 3.0) -> tuple[subprocess.CompletedProcess, float]:
+def switch(run_dir, target: str, *extra: str, timeout: float = 3.0) -> tuple[subprocess.CompletedProcess, float]:
+    """`cushion switch target --run-dir run_dir` (the operator's credentials, the endpoint and the key), `extra`
+    overriding what the run directory gives."""
     t = time.monotonic()
-    p = subprocess.run([sys.executable, "-m", "services.switch.cli", target, "--connect", endpoint, "--auth-key",
-                        key, "--timeout", str(timeout)], capture_output=True, text=True, timeout=60)
+    p = subprocess.run([sys.executable, "-m", "services.switch.cli", target, "--run-dir", str(run_dir), "--timeout",
+                        str(timeout), *extra], capture_output=True, text=True, timeout=60)
     return p, time.monotonic() - t
 
 
@@ -110,11 +128,10 @@ def switched(tmp_path_factory):
     create_key(wrong)
 
     def hook(stack, watch):
-        key = str(tmp / "run" / "auth.key")
-        ear = Ear(stack.endpoint, load_key(key))
+        rd = tmp / "run"
+        ear = Ear(rd, load_key(rd / "auth.key"))
         out["ear"] = ear
         try:
-            ep = stack.endpoint
             assert not wait_alive(ear.node, ["bridge", "twin", "monitor"], timeout=30), stack.procs["bridge"].tail()
             assert ear.wait(lambda s: any(m.source == "twin" and math.hypot(*m.Xdot[:2]) > 0.3 for _, m in s), 30)
             out["active_at_start"] = ear.active()
@@ -125,24 +142,31 @@ def switched(tmp_path_factory):
             wait_until(bridge_reads_the_axes, 10, step=0.2)
             # 1. Moving, no e-stop.
             t = time.monotonic()
-            out["moving"] = switch(ep, "robot", key)[0]
+            out["moving"] = switch(rd, "robot")[0]
             out["moving_after"] = (ear.active(), ear.sources_since(t))
             # 2. At rest without the e-stop: the reference stops, the controller brings the robot to rest.
             stack.kill("reference", signal.SIGSTOP)
             assert wait_until(lambda: ear.at_rest("twin", estop=False), 20), "the twin did not come to rest"
             t = time.monotonic()
-            out["no_estop"] = switch(ep, "robot", key)[0]
+            out["no_estop"] = switch(rd, "robot")[0]
             out["no_estop_after"] = (ear.active(), ear.sources_since(t))
             # 3. The e-stop, and the wrong key.
             ear.estop(True)
             assert wait_until(lambda: ear.at_rest("twin", estop=True), 10), "the twin never showed the e-stop"
             t = time.monotonic()
-            out["wrong_key"] = switch(ep, "robot", str(wrong))[0]
+            out["wrong_key"] = switch(rd, "robot", "--auth-key", str(wrong))[0]
             out["wrong_key_after"] = (ear.active(), ear.sources_since(t))
             out["twin_diag"] = ear.node.get("diag/twin", ServiceStatus, timeout=2.0)[0]
+            out["bridge_diag"] = ear.node.get("diag/bridge", ServiceStatus, timeout=2.0)[0]
+            # 3b. The right key, at rest under the e-stop, but the supervisor's principal: dropped at the router.
+            t = time.monotonic()
+            out["wrong_principal"] = switch(rd, "robot", "--zenoh-auth", str(creds(rd, SUPERVISOR)), timeout=0.5)[0]
+            out["wrong_principal_after"] = (ear.active(), ear.sources_since(t))
+            out["wrong_principal_diag"] = [ear.node.get(f"diag/{p}", ServiceStatus, timeout=2.0)[0]
+                                           for p in ("twin", "bridge")]
             # 4. twin -> robot.
             t = time.monotonic()
-            out["to_robot"], out["to_robot_s"] = switch(ep, "robot", key)
+            out["to_robot"], out["to_robot_s"] = switch(rd, "robot")
             out["to_robot_at"] = t
             out["robot_status"] = ear.status_plant(t, "robot")
             out["active_robot"] = ear.active()
@@ -159,7 +183,7 @@ def switched(tmp_path_factory):
             assert wait_until(lambda: ear.at_rest("robot", estop=True), 15), "the robot did not stop"
             # 6. robot -> twin.
             t = time.monotonic()
-            out["to_twin"], out["to_twin_s"] = switch(ep, "twin", key)
+            out["to_twin"], out["to_twin_s"] = switch(rd, "twin")
             out["twin_status"] = ear.status_plant(t, "twin")
             out["active_twin"] = ear.active()
             assert ear.wait(lambda s: s[-1][1].source == "twin" and s[-1][0] > t + 0.3, 5)
@@ -169,24 +193,21 @@ def switched(tmp_path_factory):
             # time out, nothing publishes; `cushion switch twin` then resumes the twin.
             stack.kill("bridge", signal.SIGKILL)
             stack.wait("bridge", 5.0)
-            out["timeout"], out["timeout_s"] = switch(ep, "robot", key, timeout=0.5)
+            out["timeout"], out["timeout_s"] = switch(rd, "robot", timeout=0.5)
             t = time.monotonic()
             out["silent"] = not ear.wait(lambda s: s[-1][0] > t + 0.5, 1.0)  # no state for a second
-            out["recover"] = switch(ep, "twin", key)[0]
+            out["recover"] = switch(rd, "twin")[0]
             out["recovered"] = ear.wait(lambda s: s[-1][0] > t + 1.0 and s[-1][1].source == "twin", 5)
             out["active_recovered"] = ear.active()
-            # 8. A stranger's state naming the standby plant: the monitor rejects and counts it.
-            stranger = Node("stranger", "r1", build_config(connect=[ep]))
-            stranger.open()
-            try:
-                pub = stranger.publisher("state/plant")
-                stranger.alive_services(timeout=1.0)
+            # 8. A state naming the standby plant from a session with the twin's credentials (the only other
+            # principal that may put state/plant is the bridge's): the monitor rejects and counts it.
+            with zenoh.open(build_config(connect=[stack.endpoint], auth=creds(rd, "twin"))) as stranger:
                 with ear.cond:
                     last = ear.states[-1][1]
                 for i in range(3):
-                    pub.put(PlantState(stamp_ns=last.stamp_ns + i, X=last.X, Xdot=last.Xdot, source="robot"))
-            finally:
-                stranger.close()
+                    stranger.put(Keys("r1")["state/plant"], encode(PlantState(
+                        stamp_ns=last.stamp_ns + i, X=last.X, Xdot=last.Xdot, source="robot")),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(0.5)
             out["monitor_diag"] = ear.node.get("diag/monitor", ServiceStatus, timeout=2.0)[0]
             out["statuses"] = list(ear.statuses)
@@ -231,7 +252,7 @@ def test_refusals_name_their_reason_and_change_nothing(switched):
     assert n.returncode == 1 and ESTOP_REFUSAL in n.stderr and "moving" not in n.stderr, n.stderr
     w = switched["wrong_key"]
     assert w.returncode == 1 and "refused by the twin: bad authenticator" in w.stderr, w.stderr
-    for case in ("moving_after", "no_estop_after", "wrong_key_after"):
+    for case in ("moving_after", "no_estop_after", "wrong_key_after", "wrong_principal_after"):
         active, sources = switched[case]
         assert active == start and sources == {"twin"}, (case, active, sources)
     assert switched["twin_diag"].extra["handover_refused"] >= 1
@@ -282,3 +303,19 @@ def test_a_take_over_nobody_answers_times_out_naming_the_step_and_leaves_no_plan
     assert r.returncode == 0 and "the twin resumed (epoch 4)" in r.stdout, (r.stdout, r.stderr)
     assert switched["recovered"] and switched["active_recovered"] == ("twin", 4)
     print(f"timed-out handover: {t.stderr.strip()} ({switched['timeout_s']:.2f} s)\n  recovery: {r.stdout.strip()}")
+
+
+def test_a_session_with_another_principal_cannot_switch_the_plants(switched):
+    """The right key, at rest under the e-stop (the very conditions of the switch that follows), but the supervisor's
+    credentials: the router drops plant/switch, no plant receives it, the first step times out and nothing changes."""
+    w = switched["wrong_principal"]
+    assert w.returncode == 1 and "step 1 (stand down the twin) timed out" in w.stderr, w.stderr
+    assert "the twin answered nothing and still publishes" in w.stderr and "--run-dir" in w.stderr, w.stderr
+    before = {"twin": switched["twin_diag"], "bridge": switched["bridge_diag"]}
+    for after in switched["wrong_principal_diag"]:
+        assert after.received.get("plant/switch", 0) == before[after.service].received.get("plant/switch", 0), \
+            (after.service, after.received)
+        assert after.extra["plant_epoch"] == before[after.service].extra["plant_epoch"] == 0
+    assert before["twin"].received.get("plant/switch", 0) >= 1  # the counter counts: the wrong-key request came
+    assert switched["active_robot"] == ("robot", 1)  # the epoch the rejected attempt would have used is still free
+    print(f"wrong principal: {w.stderr.strip()}")
