@@ -164,6 +164,12 @@ def acl(principals: Sequence[str], robot: str = "r1", by: str = "usernames") -> 
 def may_put(acl_section: Mapping, principal: str, key: str) -> bool:
     """Whether `acl_section` lets `principal` put the absolute `key` (exact keys and `/**` suffixes only:
     what `acl` writes). The ACL read back, for tests and for `cushion certs --show`-style checks."""
+    return may(acl_section, principal, "put", key)
+
+
+def may(acl_section: Mapping, principal: str, message: str, key: str) -> bool:
+    """Whether `acl_section` lets `principal` send `message` (one of MESSAGES, e.g. "declare_queryable") on the
+    absolute `key` towards the router (ingress), as `may_put` reads it."""
     subjects = {s["id"] for s in acl_section["subjects"]
                 if principal in s.get("usernames", s.get("cert_common_names", ()))}
     rules = {r["id"]: r for r in acl_section["rules"]}
@@ -172,7 +178,7 @@ def may_put(acl_section: Mapping, principal: str, key: str) -> bool:
             continue
         for rid in pol["rules"]:
             r = rules[rid]
-            if "put" in r["messages"] and "ingress" in r["flows"] and any(_matches(k, key) for k in r["key_exprs"]):
+            if message in r["messages"] and "ingress" in r["flows"] and any(_matches(k, key) for k in r["key_exprs"]):
                 return r["permission"] == "allow"
     return acl_section["default_permission"] == "allow"
 

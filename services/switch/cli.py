@@ -84,6 +84,8 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"--window must be in (0, 5] s, got {args.window:g}")
     key = auth_key(args)
     if key is None:
+        if args.run_dir is not None:
+            raise ConfigError(f"--run-dir: no deployment key in {args.run_dir} (auth.key); give --auth-key")
         raise ConfigError("cushion switch needs the run's deployment key: --run-dir runs/<name> (or --auth-key "
                           "runs/<name>/auth.key)")
     head = f"cushion switch {args.target}"

@@ -22,7 +22,7 @@ ALL = sec.known_principals()
 ACL = sec.acl(ALL, ROBOT)
 #: Every key anyone publishes, with every service's diagnostics: what a principal could try to put.
 CATALOGUE = sorted({k for e in SERVICES.values() for k in e.publishes}
-                   | {f"diag/{p}" for p in ALL} | {"plan/goal", "control/load"})
+                   | {f"diag/{p}" for p in ALL} | {"plan/goal", "control/load", "plant/switch", "diag/switch"})
 
 
 def test_every_service_may_put_what_it_publishes_and_its_own_diagnostics():
@@ -43,11 +43,43 @@ def test_no_service_may_put_another_services_keys():
     assert all(sec.may_put(ACL, sec.ROUTER, K[rel]) for rel in CATALOGUE)
 
 
-def test_the_operator_may_put_only_the_estop_and_its_own_diagnostics():
+def test_the_operator_may_put_only_the_estop_the_switch_requests_and_its_own_diagnostics():
     allowed = {rel for rel in CATALOGUE if sec.may_put(ACL, sec.OPERATOR, K[rel])}
-    assert allowed == {"safety/estop"}
-    # and the diagnostics of the two sessions of cushion estop
-    assert all(sec.may_put(ACL, sec.OPERATOR, K[f"diag/{n}"]) for n in ("estop", "estop_probe"))
+    assert allowed == {"safety/estop", "plant/switch", "diag/switch"}
+    # and the diagnostics of the two sessions of cushion estop and the one of cushion switch
+    assert all(sec.may_put(ACL, sec.OPERATOR, K[f"diag/{n}"]) for n in ("estop", "estop_probe", "switch"))
+    assert not any(sec.may_put(ACL, sec.OPERATOR, K[rel]) for rel in ("cmd/wheels", "plant/active", "plant/handover",
+                                                                      "state/plant", "control/load", "control/gains"))
+
+
+#: Who may put each key of the handover protocol and of the shadow twin (the router aside, which relays all).
+PUTTERS = {
+    "plant/switch": {sec.OPERATOR},  # cushion switch (the plants obey it only signed, at rest, e-stop latched)
+    "plant/active": {"twin", "bridge"},  # the plant announcing itself (latched)
+    "plant/handover": {"twin", "bridge"},  # the plants' answers
+    "state/plant": {"twin", "bridge"},
+    "state/shadow": {"shadow"},
+    "shadow/residual": {"shadow"},
+    "control/load": {"shadow", sec.SUPERVISOR},  # the shadow's estimate; the supervisor's --load-change
+    "diag/switch": {sec.OPERATOR},
+}
+#: Who may serve them (queryable + reply): the latched ones, to late joiners (the standby plant and cushion switch
+#: query plant/active; the gain manager and the controller control/load).
+SERVERS = {"plant/switch": set(), "plant/active": {"twin", "bridge"}, "control/load": {"shadow", sec.SUPERVISOR},
+           "diag/switch": {sec.OPERATOR}}
+
+
+@pytest.mark.parametrize("rel", sorted(PUTTERS))
+def test_each_key_of_the_switch_and_the_shadow_is_put_by_exactly_its_producers(rel):
+    others = [p for p in ALL if p != sec.ROUTER]
+    assert {p for p in others if sec.may_put(ACL, p, K[rel])} == PUTTERS[rel]
+    servers = {p for p in others if sec.may(ACL, p, "declare_queryable", K[rel])}
+    assert servers <= PUTTERS[rel]  # nobody answers queries for a key it may not put
+    if rel in SERVERS:
+        assert servers == SERVERS[rel]
+        assert servers == {p for p in others if sec.may(ACL, p, "reply", K[rel])}
+    # every principal reads it: the monitor, the recorder, the plants (plant/switch) and the tools
+    assert all(sec.may(ACL, p, "declare_subscriber", K[rel]) and sec.may(ACL, p, "query", K[rel]) for p in ALL)
 
 
 def test_the_acl_denies_by_default_and_names_full_keys_of_its_robot_only():
@@ -175,3 +207,33 @@ def test_cushion_estop_run_dir_without_operator_credentials_is_one_clear_line(tm
     args.run_dir = str(run_dir)
     from_run_dir(args)
     assert args.zenoh_auth == str(prep.file(sec.OPERATOR)) and args.connect == ["tcp/127.0.0.1:9"]
+
+
+def test_cushion_switch_run_dir_takes_the_operators_credentials_or_says_what_is_missing(tmp_path):
+    run_dir = tmp_path / "run"
+
+    def switch(*argv):
+        return subprocess.run([sys.executable, "-m", "services.cli", "switch", "robot", "--run-dir", str(run_dir),
+                               *argv], capture_output=True, text=True, timeout=60)
+
+    r = switch()
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "is not a directory" in r.stderr, r.stderr
+    (run_dir / "zenoh").mkdir(parents=True)
+    (run_dir / "endpoint").write_text("tcp/127.0.0.1:9\n")
+    r = switch()
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no operator credentials" in r.stderr, r.stderr
+    prep = sec.prepare(run_dir / "zenoh", sec.principals_for([]))
+    r = switch()
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no deployment key" in r.stderr, r.stderr
+    from services.common.auth import create_key
+    from services.runtime.config import from_run_dir, service_parser
+
+    create_key(run_dir / "auth.key")
+    args = service_parser("x", "x").parse_args([])
+    args.run_dir = str(run_dir)
+    from_run_dir(args, sec.OPERATOR)
+    assert args.zenoh_auth == str(prep.file(sec.OPERATOR)) and args.connect == ["tcp/127.0.0.1:9"]
+    assert args.auth_key == str(run_dir / "auth.key")
+    # With everything there, nothing listens on the endpoint: one line naming the router, exit 1.
+    r = switch("--timeout", "0.5")
+    assert r.returncode == 1 and "cannot reach the zenoh router at tcp/127.0.0.1:9" in r.stderr, r.stderr
