@@ -3,7 +3,10 @@ shuttle path with a true load of 15 kg while the controller assumes 60; the simu
 at 3.5 s. One run for every assertion: the residual shows the wrong load and the shadow explains it away, its load
 estimate comes within ±10 kg, it reports it on control/load, the gain manager re-solves for the narrower interval
 and the controller adopts the gains; |θ̇| ≤ a throughout; the jam is an e-stop by the monitor naming the residual,
-within 0.5 s of the jam (measured: the jam's first sim/truth sample to the e-stop's stamp, both wall clock)."""
+within 0.5 s of the jam (measured: the jam's first sim/truth sample to the e-stop's stamp, both wall clock).
+
+The run is secured (user/password + ACL, the default): the shadow's keys reach the recorder, and its load the gain
+manager, under its own principal; the test reads the recording, so it needs no session of its own."""
 
 import math
 
@@ -19,7 +22,7 @@ pytestmark = pytest.mark.integration
 
 JAM = "stall:2:3.5:20"  # wheel 2 resisted by up to 20 N from 3.5 s after the robot was let go
 TRUE_KG = 15.0
-KEYS = ("state/plant", "shadow/residual", "control/load", "control/gains", "sim/truth")
+KEYS = ("state/plant", "state/shadow", "shadow/residual", "control/load", "control/gains", "sim/truth")
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +57,8 @@ def shadow_run(tmp_path_factory):
 
 def test_the_shadow_learns_the_load_and_the_gains_are_re_solved(shadow_run):
     code, s, got, moving, jam = shadow_run
+    assert s["security"]["mode"] == "usrpwd" and "shadow" in s["security"]["principals"], s["security"]
+    assert got["state/shadow"] and s["rejected_by_service"].get("gains", 0) == 0
     res = [r for r in got["shadow/residual"] if r.stamp_ns < jam]
     assert len(res) > 50, len(got["shadow/residual"])
     # The residual through the assumed 60 kg shows the wrong load; a load in 0-75 kg explains it (the jam's bound is
