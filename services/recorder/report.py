@@ -103,6 +103,8 @@ def load_recording(path: Path) -> Recording:
             rec.undecodable[rel] = rec.undecodable.get(rel, 0) + 1
             continue
         if isinstance(msg, PlantState):
+            if rel != "state/plant":  # the shadow's prediction (state/shadow) is a PlantState too, not the plant's
+                continue
             rec.states[msg.stamp_ns] = msg  # a re-sent state has the same stamp: keep one
             rec.state_messages += 1
         elif isinstance(msg, Reference):

@@ -93,6 +93,8 @@ class BusWatch:
                 self.bad[rel] = self.bad.get(rel, 0) + 1
             return
         if isinstance(msg, PlantState):
+            if rel != "state/plant":  # the shadow's prediction (state/shadow) is a PlantState too, not the plant's
+                return
             # One state stamped far ahead of the newest kept is a lie, not the run's clock: the summary
             # (sim time, metrics) would take it. Counted as bad. (Run clocks start at 0 or at wall ns:
             # judged against the newest state, as on the sim clock.)
