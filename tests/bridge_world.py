@@ -23,9 +23,10 @@ KEYS = ("state/plant", "cmd/wheels", "sim/truth", "sense/ranges")
 def _sampler(stack, watch, robot: str, can: bool, window_s: float, got: dict) -> None:
     """Read the message counts (and, `can`, diag/bridge and diag/odrive) at both ends of the window; rates (Hz)
     into `got`."""
-    from services.runtime.bus import Node, build_config
+    from services.runtime.bus import Node
 
-    with Node("probe", robot, build_config(connect=[stack.endpoint])) as probe:
+    # The operator's credentials: it may read everything (its own diag/probe put is dropped by the ACL).
+    with Node("probe", robot, stack.client_config("operator")) as probe:
         if not watch.wait_state(0, timeout=120):
             return
         time.sleep(DELAY_S)

@@ -48,12 +48,8 @@ WATCHDOG_S = 0.3  # the simulated axes' watchdog_timeout (--watchdog-timeout) an
 class Probe:
     """A second session on the run's router: sim/truth, safety/estop and diag/odrive with their arrival (wall ns)."""
 
-    def __init__(self, endpoint: str, robot: str = "r1"):
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        self.session = zenoh.open(conf)
+    def __init__(self, stack, robot: str = "r1"):
+        self.session = zenoh.open(stack.client_config("operator"))  # every principal may read
         self.lock = threading.Lock()
         self.truth: list[SimTruth] = []
         self.estops: list[tuple[int, EStop]] = []
@@ -241,7 +237,7 @@ def _robot_run(run_args, tmp_path, monkeypatch, name, faults, action, encoder_ti
     seen = {}
 
     def hook(stack, watch):
-        seen["probe"], seen["watch"] = Probe(stack.endpoint), watch
+        seen["probe"], seen["watch"] = Probe(stack), watch
         if action is not None:
             action(stack, watch, seen["probe"], sniffer)
 
