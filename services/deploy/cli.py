@@ -4,6 +4,8 @@
     cushion launch deploy/lab.toml --host robot            this host's router and services, supervised
     cushion launch deploy/lab.toml --host robot --systemd DIR   the same as systemd units (see systemd.py)
     cushion launch deploy/lab.toml --new-key               create the deployment key (copy it to every host)
+    cushion launch deploy/lab.toml --make-credentials      the [security] material of every host (copy the
+                                                           directory to every host; keep ca.key off the robot)
 
 On a host the launcher starts the router (its links connect it to the other hosts' routers), then the
 host's services in the stack's order, each a client of this router with a generated zenoh config
@@ -61,9 +63,12 @@ def parser() -> _Parser:
     what.add_argument("--check", action="store_true", help="validate the whole manifest and exit (2 on errors)")
     what.add_argument("--host", help="run this host's router and services")
     what.add_argument("--new-key", action="store_true", help="create the manifest's deployment key file")
+    what.add_argument("--make-credentials", action="store_true",
+                      help="make the [security] credentials (usrpwd) or certificates (mtls) of every host")
     p.add_argument("--systemd", metavar="DIR", help="with --host: write systemd units for the host into DIR")
     p.add_argument("--out", help="this host's run directory (default runs/<deployment>-<host>)")
     p.add_argument("--auth-key", metavar="FILE", help="the deployment key (default: the manifest's auth_key)")
+    p.add_argument("--security-dir", metavar="DIR", help="the credentials directory (default: [security] dir)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a run value of the manifest ([run]: scenario, clock, duration, ...)")
     p.add_argument("--timeout", type=float, default=3600.0, help="wall bound on this host's run (s)")
@@ -89,6 +94,10 @@ def main(argv: list[str]) -> int:
         m = load_manifest(args.manifest, _sets(args.set))
         if args.auth_key:
             m = dataclasses.replace(m, auth_key=Path(args.auth_key).resolve())
+        if args.security_dir:
+            if m.security.mode == "none":
+                raise ConfigError(f"--security-dir: {m.path} has [security] mode none")
+            m = dataclasses.replace(m, security=dataclasses.replace(m.security, dir=Path(args.security_dir).resolve()))
         if args.new_key:
             from services.common.auth import create_key
 
@@ -96,8 +105,28 @@ def main(argv: list[str]) -> int:
             create_key(m.auth_key)
             print(f"deployment key written to {m.auth_key} (mode 0600): copy the same file to every host")
             return 0
-        if args.check:
+        if args.make_credentials:
+            from .credentials import make, principals
+
+            if m.security.mode == "none":
+                raise ConfigError(f"--make-credentials: {m.path} has [security] mode none")
             p = plan(m)
+            d = make(p)
+            what = "passwords (users.txt)" if m.security.mode == "usrpwd" else \
+                f"a CA, {len(m.hosts)} router certificates and client certificates"
+            print(f"{what} for {len(principals(p))} principals written to {d} (mode 0700): copy the directory "
+                  "to every host" + ("; keep ca.key off the robot" if m.security.mode == "mtls" else ""))
+            return 0
+        p = plan(m) if args.check else None
+        if p is not None or m.security.mode != "none":
+            from .credentials import problems
+
+            bad = problems(p or plan(m))
+            if bad:
+                for line in bad:
+                    print(f"error: {line}", file=sys.stderr)
+                return 2
+        if args.check:
             for w in p.warnings:
                 print(w, file=sys.stderr)
             print(summary_line(p))

@@ -20,7 +20,9 @@ where each service runs:
 
     [security]
     mode = "none"                  # none | usrpwd | mtls
-    # dir = "secrets/lab"          # usrpwd: credentials, mtls: certificates (relative to this file)
+    # dir = "secrets/lab"          # usrpwd: credentials, mtls: certificates (relative to this file);
+                                   # made by `cushion launch MANIFEST --make-credentials`; with mtls every
+                                   # router endpoint is tls/ (local defaults to tls/127.0.0.1:7447)
 
     [[host]]
     name = "robot"
@@ -262,7 +264,7 @@ def load_manifest(path: str | Path, sets: dict[str, str] | None = None) -> Manif
 
     run = _run_values(table(data, "run", frozenset(RUN_KEYS), "[run]"), sets or {}, err)
     security = _security(path, table(data, "security", SECURITY_KEYS, "[security]"), err)
-    hosts = _hosts(data.get("host"), err)
+    hosts = _hosts(data.get("host"), err, "tls" if security.mode == "mtls" else "tcp")
     links = _links(data.get("link", []), hosts, err)
     overrides = _overrides(path, data.get("service", {}), err)
 
@@ -332,7 +334,9 @@ def _security(path: Path, t: dict, err) -> Security:
     return Security(mode, (path.parent / d).resolve() if d else None)
 
 
-def _hosts(items, err) -> dict[str, Host]:
+def _hosts(items, err, proto: str = "tcp") -> dict[str, Host]:
+    """The [[host]] tables; `proto`: the protocol every router endpoint must use (tls under mtls: a tcp
+    listener would take sessions without a certificate)."""
     if not isinstance(items, list) or not items or not all(isinstance(h, dict) for h in items):
         err("needs one or more [[host]] tables")
         return {}
@@ -372,8 +376,13 @@ def _hosts(items, err) -> dict[str, Host]:
         if not isinstance(listen, list):
             err(f"{where}: router listen must be a list of endpoints")
             listen = []
-        local = router.get("local", LOCAL_DEFAULT)
+        local = router.get("local", LOCAL_DEFAULT.replace("tcp/", proto + "/"))
         lp = parse_endpoint(local)
+        for ep in (local, *listen):
+            pe = parse_endpoint(ep)
+            if pe is not None and pe[0] != proto:
+                err(f"{where}: router endpoint {ep} must be {proto}/ under [security] mode "
+                    f"{'mtls' if proto == 'tls' else 'none or usrpwd'}")
         if lp is None or not _is_loopback(lp[1]):
             err(f"{where}: router local must be a loopback endpoint (tcp/127.0.0.1:PORT), got {local!r}")
         mine: set[tuple[str, int]] = set()
@@ -591,10 +600,6 @@ def plan(m: Manifest, run_dirs: dict[str, Path | str] | None = None) -> Plan:
                 warnings.append(f"{m.path}: warning: {msg} (split_safety_loop = true)")
             else:
                 err(msg + "; keep it on the safety host or say split_safety_loop = true")
-    sec = m.security
-    if sec.dir is not None and not sec.dir.is_dir():
-        warnings.append(f"{m.path}: warning: [security] dir {sec.dir} does not exist yet: create the "
-                        f"{'credentials' if sec.mode == 'usrpwd' else 'certificates'} there before launching")
     if values["clock"] == "sim" and len({s.host for s in out.services}) > 1:
         warnings.append(f"{m.path}: note: sim clock across hosts: the plant owns the clock and waits for remote "
                         "services each tick, so the run goes at the pace of the slowest link")

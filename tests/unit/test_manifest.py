@@ -83,8 +83,15 @@ def test_there_are_manifests_to_check():
 
 
 @pytest.mark.parametrize("manifest", MANIFESTS, ids=lambda p: p.name)
-def test_every_shipped_manifest_passes_the_check(manifest, capsys):
-    assert main([str(manifest), "--check"]) == 0
+def test_every_shipped_manifest_passes_the_check(manifest, capsys, tmp_path):
+    """With its security material made by the one command (into a temporary directory)."""
+    d = ["--security-dir", str(tmp_path / "sec")] if 'mode = "none"' not in manifest.read_text() else []
+    if d:
+        assert main([str(manifest), "--check", *d]) == 2  # no material yet: one line, exit 2
+        assert capsys.readouterr().err.count("error: ") == 1
+        assert main([str(manifest), "--make-credentials", *d]) == 0
+        capsys.readouterr()
+    assert main([str(manifest), "--check", *d]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1 and ": ok: deployment" in out[0], out
 
@@ -182,14 +189,14 @@ def test_generated_zenoh_configs_are_zenohs_own_and_stay_off_the_wildcard(tmp_pa
     assert client["connect"]["retry"]["period_max_ms"] <= 500
 
 
-def test_security_hook_adds_nothing_for_none_and_refuses_what_is_not_wired(tmp_path):
+def test_security_hook_adds_nothing_for_none_and_needs_the_material_otherwise(tmp_path):
     p = check_manifest(_write(tmp_path))
     assert apply_security(p, "robot") == {}
     (tmp_path / "certs").mkdir()
-    text = BASE.format(split="").replace('mode = "none"', 'mode = "mtls"\ndir = "certs"')
+    text = BASE.format(split="").replace('mode = "none"', 'mode = "usrpwd"\ndir = "certs"')
     p = check_manifest(_write(tmp_path, text))
-    assert p.manifest.security.mode == "mtls" and p.manifest.security.dir == (tmp_path / "certs").resolve()
-    with pytest.raises(ConfigError, match="mode mtls is validated but not applied"):
+    assert p.manifest.security.mode == "usrpwd" and p.manifest.security.dir == (tmp_path / "certs").resolve()
+    with pytest.raises(ConfigError, match="no credentials"):
         apply_security(p, "robot")
 
 
