@@ -3,8 +3,10 @@
     python -m tests.integration.hop_probe echo --config CLIENT.json5 --name NAME
     python -m tests.integration.hop_probe ping --config CLIENT.json5 --name NAME [--name NAME2] [--count N] [--rate HZ]
 
-`echo` answers every ping on `r12probe/<name>/ping` on `r12probe/<name>/pong` (outside `cushion/**`, so no
-recorder keeps it); `ping` sends `count` pings at `rate` Hz to each named echo and prints one JSON line per
+`echo` answers every ping on `<prefix>/<name>/ping` on `<prefix>/<name>/pong` (`--prefix`, default
+`r12probe`: outside `cushion/**`, so no recorder keeps it; under an access control, which denies what is
+outside `cushion/<robot>/**`, a key under it and the credentials of a principal that may relay it);
+`ping` sends `count` pings at `rate` Hz to each named echo and prints one JSON line per
 echo: the one-way latency (half the round trip, µs) median and p99, and how many came back. Half the round
 trip needs no clock shared between the two ends.
 """
@@ -27,6 +29,7 @@ def main() -> int:
     p.add_argument("--name", required=True, action="append", help="echo: one name; ping: one or more")
     p.add_argument("--count", type=int, default=300)
     p.add_argument("--rate", type=float, default=100.0)
+    p.add_argument("--prefix", default="r12probe", help="key prefix of the pings and pongs")
     p.add_argument("--seconds", type=float, default=30.0, help="echo: how long to answer")
     a = p.parse_args()
     deadline = time.monotonic() + 10
@@ -41,10 +44,10 @@ def main() -> int:
     with session as s:
         if a.mode == "echo":
             name = a.name[0]
-            ping_key, pong_key = f"r12probe/{name}/ping", f"r12probe/{name}/pong"
+            ping_key, pong_key = f"{a.prefix}/{name}/ping", f"{a.prefix}/{name}/pong"
             pub = s.declare_publisher(pong_key, congestion_control=zenoh.CongestionControl.BLOCK)
             s.declare_subscriber(ping_key, lambda sample: pub.put(sample.payload.to_bytes()))
-            token = s.liveliness().declare_token(f"r12probe/{name}/echo")  # noqa: F841 - held while we answer
+            token = s.liveliness().declare_token(f"{a.prefix}/{name}/echo")  # noqa: F841 - held while we answer
             print("echo ready", flush=True)
             time.sleep(a.seconds)
             return 0
@@ -53,7 +56,7 @@ def main() -> int:
         lock = threading.Lock()
 
         def on_pong(sample) -> None:
-            name = str(sample.key_expr).split("/")[1]
+            name = str(sample.key_expr)[len(a.prefix) + 1:].split("/")[0]
             i, t = struct.unpack("<qq", sample.payload.to_bytes()[:16])
             with lock:
                 rtts[name][i] = time.monotonic_ns() - t
@@ -61,13 +64,13 @@ def main() -> int:
         pubs = {}
         deadline = time.monotonic() + 10
         for n in names:
-            s.declare_subscriber(f"r12probe/{n}/pong", on_pong)
-            while not list(s.liveliness().get(f"r12probe/{n}/echo", timeout=0.5)):
+            s.declare_subscriber(f"{a.prefix}/{n}/pong", on_pong)
+            while not list(s.liveliness().get(f"{a.prefix}/{n}/echo", timeout=0.5)):
                 if time.monotonic() > deadline:
                     print(json.dumps({"name": n, "received": 0, "sent": 0, "error": "no echo"}))
                     return 1
                 time.sleep(0.1)
-            pubs[n] = s.declare_publisher(f"r12probe/{n}/ping", congestion_control=zenoh.CongestionControl.BLOCK)
+            pubs[n] = s.declare_publisher(f"{a.prefix}/{n}/ping", congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.3)  # the subscriptions travel to the other end
         for i in range(a.count):
             for n in names:

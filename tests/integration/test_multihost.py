@@ -12,6 +12,14 @@ message between hosts crosses a router-to-router link over a veth. Two runs, one
    restored, the lab's router is killed (its launcher restarts it), the controller is killed (never
    restarted: the launcher engages the e-stop), the recorder is killed (restarted into a new file).
 
+Security is on, as the manifest says (mutual TLS on every link, router to router too, and each router's
+access control; the certificates made once by `cushion launch --make-credentials`), and strangers try
+their luck during the runs: in run 1 a session in the station namespace without a certificate (it cannot
+open), one there with the operator's certificate putting `cmd/wheels` (the twin receives exactly what the
+controller sent, the recording holds none of it) and one on the lab host with the planner's certificate
+putting `control/gains` (the controller receives only the gain manager's); in run 2 the operator's
+certificate on the station engages the e-stop (the plant latches it).
+
 Skipped where network namespaces cannot be created (not root, no `ip`, no netns support).
 """
 
@@ -30,7 +38,7 @@ from pathlib import Path
 
 import pytest
 
-from schemas import EStop, PlantState, Reference, WheelForces, codec, relative
+from schemas import EStop, PlantState, Reference, ServiceStatus, WheelForces, codec, relative
 from services.common.auth import create_key
 from services.common.limits import A_SAFE, REST_SPEED
 from services.recorder.mcap_writer import read_mcap
@@ -92,11 +100,34 @@ def namespaces():
         _delete_namespaces()
 
 
+@pytest.fixture(scope="module")
+def credentials(tmp_path_factory) -> Path:
+    """The deployment's certificates for every host, made by the one command a new user runs."""
+    d = tmp_path_factory.mktemp("secrets") / "netns-test"
+    t0 = time.monotonic()
+    r = subprocess.run([PY, "-m", "services.cli", "launch", str(MANIFEST), "--make-credentials", "--security-dir",
+                        str(d)], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    print(f"\n--make-credentials: {time.monotonic() - t0:.1f} s ({r.stdout.strip()})")
+    return d
+
+
+def _as_principal(conf: Path, secdir: Path, principal: str, dst: Path) -> Path:
+    """A copy of a generated client config with `principal`'s certificate instead (mode 0600)."""
+    c = json.loads("\n".join(x for x in conf.read_text().splitlines() if not x.startswith("//")))
+    tls = c["transport"]["link"]["tls"]
+    tls["connect_certificate"], tls["connect_private_key"] = str(secdir / f"{principal}.pem"), \
+        str(secdir / f"{principal}.key")
+    dst.write_text(json.dumps(c))
+    dst.chmod(0o600)
+    return dst
+
+
 class Deployment:
     """The three launchers of one run, each in its namespace."""
 
-    def __init__(self, d: Path, sets: tuple[str, ...] = ()):
-        self.d, self.sets = d, sets
+    def __init__(self, d: Path, secdir: Path, sets: tuple[str, ...] = ()):
+        self.d, self.secdir, self.sets = d, secdir, sets
         d.mkdir(parents=True, exist_ok=True)
         self.key = d / "auth.key"
         create_key(self.key)
@@ -109,7 +140,8 @@ class Deployment:
     def start(self, host: str) -> None:
         log = open(self.d / f"{host}.out", "wb")  # noqa: SIM115 - owned by the child
         cmd = ["ip", "netns", "exec", NS[host], PY, "-m", "services.cli", "launch", str(MANIFEST), "--host", host,
-               "--out", str(self.out(host)), "--auth-key", str(self.key), *[f"--set={s}" for s in self.sets]]
+               "--out", str(self.out(host)), "--auth-key", str(self.key), "--security-dir", str(self.secdir),
+               *[f"--set={s}" for s in self.sets]]
         self.procs[host] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
                                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
         log.close()
@@ -193,13 +225,17 @@ def _speed(st: PlantState) -> float:
 def _hops(dep: Deployment) -> dict[str, dict]:
     """Ping an echo on the robot host and one on the lab host from the robot host (tests/integration/hop_probe.py)
     through the running deployment's routers: name -> the probe's figures."""
-    probe = [PY, "-m", "tests.integration.hop_probe"]
+    # Under the access control only a relaying principal may put keys of its own choosing: the probe runs
+    # with the router's client certificate, on keys under cushion/r1/ (the recording keeps them).
+    probe = [PY, "-m", "tests.integration.hop_probe", "--prefix", "cushion/r1/probe"]
+    confs = {h: _as_principal(dep.out(h) / "zenoh" / "client.json5", dep.secdir, "router", dep.d / f"probe-{h}.json5")
+             for h in ("robot", "lab")}
     echoes = [subprocess.Popen(["ip", "netns", "exec", NS[h], *probe, "echo", "--config",
-                                str(dep.out(h) / "zenoh" / "client.json5"), "--name", name, "--seconds", "20"],
+                                str(confs[h]), "--name", name, "--seconds", "20"],
                                cwd=ROOT, stdout=open(dep.d / f"echo-{name}.log", "wb"), stderr=subprocess.STDOUT)
               for h, name in (("robot", "local"), ("lab", "remote"))]
     try:
-        r = dep.netns("robot", *probe, "ping", "--config", str(dep.out("robot") / "zenoh" / "client.json5"),
+        r = dep.netns("robot", *probe, "ping", "--config", str(confs["robot"]),
                       "--name", "local", "--name", "remote", "--count", "200", "--rate", "100")
     finally:
         for p in echoes:
@@ -210,15 +246,34 @@ def _hops(dep: Deployment) -> dict[str, dict]:
     return {d["name"]: d for d in map(json.loads, r.stdout.strip().splitlines())}
 
 
+def _stranger(dep: Deployment, host: str, conf: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen(["ip", "netns", "exec", NS[host], PY, "-m", "tests.integration.stranger", "--config",
+                             str(conf), *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _result(p: subprocess.Popen, timeout: float = 60) -> dict:
+    out, _ = p.communicate(timeout=timeout)
+    assert p.returncode == 0, out
+    return json.loads(out.strip().splitlines()[-1])
+
+
 @pytest.fixture(scope="module")
-def paper(namespaces, tmp_path_factory):
-    dep = Deployment(tmp_path_factory.mktemp("paper"))
+def paper(namespaces, credentials, tmp_path_factory):
+    dep = Deployment(tmp_path_factory.mktemp("paper"), credentials)
     t0 = time.monotonic()
     for h in ("station", "lab", "robot"):
         dep.start(h)
     try:
         assert dep.wait_log("robot", "twin", "start: clock=", 120), {h: dep.text(h)[-800:] for h in HOSTS}
+        # while the hop probe runs: a stranger without a certificate, then with the operator's, on the station;
+        # one with the planner's on the lab host
+        strangers = {
+            "station": _stranger(dep, "station", dep.out("station") / "zenoh" / "client.json5", "--bare",
+                                 "--key", "cmd/wheels", "--count", "20"),
+            "lab": _stranger(dep, "lab", dep.out("lab") / "zenoh" / "planner.json5", "--key", "control/gains",
+                             "--count", "5")}
         dep.hops = _hops(dep)
+        dep.strangers = {h: _result(p) for h, p in strangers.items()}
         robot_code = dep.wait("robot", 240)
         wall = time.monotonic() - t0
         codes = dep.stop_all()
@@ -263,6 +318,47 @@ def test_the_station_records_every_message_each_publisher_sent(paper):
     assert counts["state/plant"] == counts["cmd/wheels"] == counts["safety/verdict"]
 
 
+def _last_diag(path: Path, service: str) -> dict:
+    """The last diagnostics `service` published, from a recording (received/published/rejected counts)."""
+    last = None
+    for m in read_mcap(path):
+        if relative("r1", m.topic) == f"diag/{service}":
+            st = codec.decode(ServiceStatus, m.data)
+            if last is None or st.seq > last.seq:
+                last = st
+    assert last is not None, f"no diag/{service} in {path}"
+    return {"received": dict(last.received), "published": dict(last.published), "rejected": dict(last.rejected)}
+
+
+def _count(diag: dict, kind: str, key: str) -> int:
+    return diag.get(kind, {}).get(key, 0)
+
+
+def test_strangers_in_the_station_and_on_the_lab_host_reach_nothing(paper):
+    """No certificate: no session. The operator's certificate: its cmd/wheels reach no one (the twin received
+    exactly the commands the controller sent, and the station's recording, on the stranger's own router, holds
+    none of the forged ones). The planner's certificate on the lab host: its control/gains reach no one (the
+    controller received only the gain manager's)."""
+    dep = paper[0]
+    st, lab = dep.strangers["station"], dep.strangers["lab"]
+    print(f"\nstranger without a certificate: {st.get('bare_error', 'OPENED')}")
+    assert st["bare_opened"] is False
+    assert st["puts"] == 20 and lab["puts"] == 5
+    robot = dep.state("robot")["diags"]
+    ctl, gains = robot["controller"], robot["gains"]
+    twin = _last_diag(dep.out("station") / "run.mcap", "twin")  # the twin's last word (it ended on arrival)
+    sent = _count(ctl, "published", "cmd/wheels")
+    assert sent > 1000
+    assert _count(twin, "received", "cmd/wheels") + _count(twin, "rejected", "cmd/wheels") == sent, (twin, sent)
+    msgs = _messages([dep.out("station") / "run.mcap"])
+    assert not [m for _, m in msgs["cmd/wheels"] if m.stamp_ns == 1]
+    got = _count(ctl, "received", "control/gains") + _count(ctl, "rejected", "control/gains")
+    assert got == _count(gains, "published", "control/gains") >= 1, (ctl, gains)
+    print(f"stranger puts: 20 cmd/wheels (operator, station), 5 control/gains (planner, lab host): the twin received "
+          f"{_count(twin, 'received', 'cmd/wheels')} commands = the controller's {sent}; the controller received {got} "
+          f"gain sets = the gain manager's")
+
+
 def test_hop_latency_within_and_across_hosts(paper):
     """Half the round trip through the deployment's routers, measured while paper-sim runs: client → robot
     router → client (within a host) and client → robot router → lab router → client (across the veth).
@@ -279,11 +375,11 @@ def test_hop_latency_within_and_across_hosts(paper):
 # -- run 2: eq28 on the wall clock, with faults ---------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def faults(namespaces, tmp_path_factory):
+def faults(namespaces, credentials, tmp_path_factory):
     """eq28 (wall clock, 24 s, the paper-safe gains: no gain manager to wait for) with the reference on the lab
     host; the timeline of faults (wall ns)."""
     sets = ("scenario=eq28", "clock=wall", "duration=24", "gains=paper-safe")
-    dep = Deployment(tmp_path_factory.mktemp("faults"), sets)
+    dep = Deployment(tmp_path_factory.mktemp("faults"), credentials, sets)
     t: dict[str, int] = {}
     resets = {}
     try:
@@ -291,6 +387,9 @@ def faults(namespaces, tmp_path_factory):
             dep.start(h)
         assert dep.wait_log("robot", "twin", "start: clock=", 90), {h: dep.text(h)[-800:] for h in HOSTS}
         t["start"] = time.time_ns()
+        trigger = dep.d / "estop.go"  # the operator's e-stop from the station, opened now, put on the trigger
+        stranger = _stranger(dep, "station", dep.out("station") / "zenoh" / "client.json5", "--key",
+                             "safety/estop", "--count", "3", "--trigger", str(trigger))
         time.sleep(2.0)
         t["cut"] = time.time_ns()
         _ip("-n", NS["robot"], "link", "set", ROBOT_LAB_DEV, "down")
@@ -309,6 +408,9 @@ def faults(namespaces, tmp_path_factory):
         resets["after router"] = dep.reset()
         t["reset2_done"] = time.time_ns()
         time.sleep(2.0)
+        trigger.touch()
+        t["stranger_estop"] = time.time_ns()
+        time.sleep(1.5)
         t["controller_kill"] = time.time_ns()
         os.kill(dep.state("robot")["procs"]["controller"]["pid"], signal.SIGKILL)
         time.sleep(2.0)
@@ -321,6 +423,7 @@ def faults(namespaces, tmp_path_factory):
     finally:
         for h in dep.procs:
             dep.stop(h, 10)
+    dep.strangers = {"station": _result(stranger, 30)}
     station = dep.out("station")
     files = sorted(station.glob("run.*.mcap")) + [station / "run.mcap"]
     return dep, t, resets, codes, _messages([f for f in files if f.exists()])
@@ -397,6 +500,21 @@ def test_a_lost_controller_is_not_restarted_the_launcher_stops_the_robot(faults)
     assert by_launch and "controller" in by_launch[0].reason
     states = [m for _, m in msgs["state/plant"] if m.stamp_ns > t["controller_kill"]]
     assert states and max(abs(s.Xdot[2]) for s in states) <= A_SAFE
+
+
+def test_the_operators_certificate_on_the_station_engages_the_e_stop(faults):
+    """What the operator may do from the station, across the station-robot link: the plant latches its e-stop."""
+    dep, t, _, _, msgs = faults
+    put = dep.strangers["station"]["first_put_ns"]
+    ours = [(lt, m) for lt, m in msgs["safety/estop"] if m.source == "stranger"]
+    assert ours and ours[0][1].engaged
+    states = [m for _, m in msgs["state/plant"]]
+    before = [s for s in states if t["reset2_done"] + 500_000_000 <= s.stamp_ns < put]
+    after = [s for s in states if put + 300_000_000 <= s.stamp_ns <= t["controller_kill"]]
+    latched = next(s.stamp_ns for s in states if s.stamp_ns >= put and s.estop)
+    print(f"\noperator e-stop from the station: the plant latched it {(latched - put) / 1e6:.0f} ms after the put")
+    assert before and not any(s.estop for s in before)  # it was released and moving before
+    assert after and all(s.estop for s in after)
 
 
 def test_the_recorder_is_restarted_into_a_new_file(faults):
