@@ -12,6 +12,7 @@ and the launcher pass them by path only.
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 from pathlib import Path
 
@@ -33,6 +34,12 @@ def _nested(entries: dict[str, str]) -> dict:
     return out
 
 
+def router_zid(deployment: str, host: str) -> str:
+    """The zenoh id (32 hex digits, no leading 0: zenoh refuses one) of `host`'s router in `deployment`:
+    the same on every host and run."""
+    return "1" + hashlib.sha256(f"cushion/{deployment}/{host}".encode()).hexdigest()[:31]
+
+
 def apply_security(plan: Plan, host: str) -> dict[str, dict]:
     """The zenoh config overrides the manifest's [security] section adds on `host`: {"router": {...},
     "client": {...}, "<service>": {...}} deep-merged into the generated configs. Mode "none" adds nothing.
@@ -42,7 +49,8 @@ def apply_security(plan: Plan, host: str) -> dict[str, dict]:
     placed on any host, the operator and the router, whose rule relays what the linked routers' clients
     publish) and its credentials: usrpwd, its own user/password (a router that connects to another
     authenticates with them) and the dictionary; mtls, its listen certificate for this host, the CA and the
-    client certificate CN = router it presents to the routers it connects to. Each service is a client
+    client certificate CN = router it presents to the routers it connects to (and the other's listen
+    certificate, CN = router too, identifies that one to it). Each service is a client
     with its own principal's credentials; `client` (the launcher's session, `cushion estop`) is the
     operator. ConfigError (one line) when the material is missing."""
     from services.runtime import security as sec
@@ -54,8 +62,19 @@ def apply_security(plan: Plan, host: str) -> dict[str, dict]:
         return {}
     d = m.security.dir
     names = principals(plan)
-    out = {"router": _nested(sec.router_overrides(d, m.security.mode, m.robot, names, host)),
-           "client": _nested(sec.client_overrides(d, sec.OPERATOR, m.security.mode))}
+    router = _nested(sec.router_overrides(d, m.security.mode, m.robot, names, host))
+    peers = [lk.dst for lk in m.links if lk.src == host]
+    if m.security.mode == "usrpwd":
+        # A router that connects to another logs in with the router's user/password, so the other's access
+        # control knows it; it learns no user name of the router it connects to (user/password authenticates
+        # the connecting side only), and its own access control would deny everything across the link. It
+        # knows the other by the ZID the manifest gives every router (docs/libraries.md: not authenticated).
+        router["id"] = router_zid(m.name, host)
+        if peers:
+            acl = router["access_control"]
+            acl["subjects"].append({"id": "peer_routers", "zids": [router_zid(m.name, h) for h in peers]})
+            acl["policies"].append({"rules": ["read", "deliver", f"{sec.ROUTER}_relay"], "subjects": ["peer_routers"]})
+    out = {"router": router, "client": _nested(sec.client_overrides(d, sec.OPERATOR, m.security.mode))}
     for s in plan.on(host):
         out[s.name] = _nested(sec.client_overrides(d, sec.principal_of(s.name), m.security.mode))
     return out

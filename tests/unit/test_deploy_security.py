@@ -14,7 +14,7 @@ from services.deploy.cli import main
 from services.deploy.credentials import principals, problems
 from services.deploy.manifest import check_manifest
 from services.deploy.systemd import units
-from services.deploy.zconf import write_configs
+from services.deploy.zconf import router_zid, write_configs
 from services.runtime.security import may_put, read_users
 from tests.unit.test_manifest import BASE
 
@@ -65,6 +65,10 @@ def test_usrpwd_routers_get_the_dictionary_their_own_login_and_the_acl(tmp_path)
         assert may_put(acl, "operator", "cushion/r1/safety/estop")
         assert not may_put(acl, "planner", "cushion/r1/control/gains")
         assert may_put(acl, "router", "cushion/r1/cmd/wheels")  # relays the linked routers' clients
+        # a connecting router knows the router it connects to by that one's ZID (no user name reaches it)
+        peers = [x for x in acl["subjects"] if x["id"] == "peer_routers"]
+        assert r["id"] == router_zid("t", host)
+        assert peers == ([] if host == "robot" else [{"id": "peer_routers", "zids": [router_zid("t", "robot")]}])
         assert _conf(confs["client"])["transport"]["auth"]["usrpwd"]["user"] == "operator"
         for s in p.on(host):
             assert _conf(confs[s.name])["transport"]["auth"]["usrpwd"] == {"user": s.name, "password": users[s.name]}
