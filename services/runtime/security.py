@@ -24,8 +24,9 @@ Several hosts (a deployment manifest): `services.runtime.certs.write_tls(dir, {"
 "10.0.0.2"], ...}, principals, robot)` makes the certificates and the files; each host's router runs with
 `--zenoh-auth dir/router-<host>.json --listen tls/<address>:<port>`, each process with
 `--zenoh-auth dir/<principal>.json --connect tls/<host>:<port>`. A router that connects to another presents
-its client certificate CN = router, which the ACL lets relay everything (router-to-router links under the
-ACL are not exercised by this repository's tests yet).
+its client certificate CN = router, which the ACL lets relay everything. A deployment manifest does all of
+this per host (`cushion launch MANIFEST --make-credentials`, services/deploy/zconf.py `apply_security`),
+router-to-router links under the ACL included (tests/integration/test_multihost.py, test_router_links.py).
 
 Nothing here starts a process except `openssl`; nothing here knows of `cushion run`.
 """
