@@ -10,7 +10,9 @@
   and the sensors); a safety-loop unit that fails triggers the e-stop unit (`OnFailure=`);
 - `cushion-D-H-estop.service`: a oneshot `cushion estop` (engage) on this host's router.
 
-Every service unit stops with `KillSignal=SIGINT`, as zenoh's own `zenohd.service` (the services turn SIGINT
+With [security] on, each unit names its generated config (mode 0600: its principal's credentials or
+certificate paths, the router's ACL) by path: no secret is ever on a command line. Every service unit stops
+with `KillSignal=SIGINT`, as zenoh's own `zenohd.service` (the services turn SIGINT
 and SIGTERM into a clean close of their zenoh session). The recorder's unit moves its previous files aside
 before a restart (`ExecStartPre`), so a restart does not overwrite the recording. Unlike the launcher,
 systemd does not watch the run: the twin stops at its scenario's end (its time limit), not on arrival.
