@@ -24,6 +24,7 @@ def _comparable(summary: dict) -> dict:
     s = json.loads(json.dumps(summary))
     s.pop("wall_time_s")
     s.pop("run_dir")  # two runs, two directories
+    s["security"].pop("credentials", None)  # and two credential directories
     s["events"].pop("recorder", None)
     s["events"]["monitor"] = sorted(s["events"].get("monitor", []))
     rec = s.pop("recording")
