@@ -149,10 +149,36 @@ def main(argv: list[str]) -> int:
         units = write_units(p, args.host, Path(args.systemd), confs, out)
         print(f"{len(units)} units written to {args.systemd}: {', '.join(u.name for u in units)}")
         return 0
+    missing = foreign_addresses(m.hosts[args.host].addresses)
+    if missing:
+        raise ConfigError(f"--host {args.host}: this machine does not have {args.host}'s address"
+                          f"{'es' if len(missing) > 1 else ''} {', '.join(missing)}: started on the wrong host?")
     if not m.auth_key.is_file():
         raise ConfigError(f"deployment key {m.auth_key} not found: create it once with `cushion launch "
                           f"{args.manifest} --new-key` and copy it to every host")
     return HostLauncher(p, args.host, out, args.timeout, setup_logging(f"launch-{args.host}", args.log_level)).run()
+
+
+def foreign_addresses(addresses) -> list[str]:
+    """The addresses this machine cannot bind (not assigned to any of its interfaces): a launcher started on
+    the wrong host would otherwise run that host's services against a router that listens nowhere useful."""
+    import errno
+    import ipaddress
+    import socket
+
+    out = []
+    for addr in addresses:
+        try:
+            family = socket.AF_INET6 if ipaddress.ip_address(addr).version == 6 else socket.AF_INET
+        except ValueError:  # a name, not an address: let the router resolve it
+            continue
+        try:
+            with socket.socket(family, socket.SOCK_STREAM) as s:
+                s.bind((addr, 0))
+        except OSError as exc:
+            if exc.errno in (errno.EADDRNOTAVAIL, errno.EAFNOSUPPORT):  # not here (or no IPv6 here at all)
+                out.append(addr)
+    return out
 
 
 class HostLauncher:

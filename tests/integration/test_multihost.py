@@ -505,15 +505,18 @@ def test_a_lost_controller_is_not_restarted_the_launcher_stops_the_robot(faults)
 def test_the_operators_certificate_on_the_station_engages_the_e_stop(faults):
     """What the operator may do from the station, across the station-robot link: the plant latches its e-stop."""
     dep, t, _, _, msgs = faults
-    put = dep.strangers["station"]["first_put_ns"]
     ours = [(lt, m) for lt, m in msgs["safety/estop"] if m.source == "stranger"]
     assert ours and ours[0][1].engaged
-    states = [m for _, m in msgs["state/plant"]]
-    before = [s for s in states if t["reset2_done"] + 500_000_000 <= s.stamp_ns < put]
-    after = [s for s in states if put + 300_000_000 <= s.stamp_ns <= t["controller_kill"]]
-    latched = next(s.stamp_ns for s in states if s.stamp_ns >= put and s.estop)
-    print(f"\noperator e-stop from the station: the plant latched it {(latched - put) / 1e6:.0f} ms after the put")
-    assert before and not any(s.estop for s in before)  # it was released and moving before
+    put = dep.strangers["station"]["first_put_ns"]  # taken just before its first put
+    # The states by their receipt on the station (log time, the same wall clock as the put's): a state's own stamp
+    # is its tick's, which lags the wall clock when the twin's loop is late on a loaded machine (measured 68 ms).
+    states = msgs["state/plant"]
+    before = [s for lt, s in states if put - 500_000_000 <= lt < put]
+    after = [s for lt, s in states if put + 300_000_000 <= lt <= t["controller_kill"]]
+    latched = next(lt for lt, s in states if lt >= put and s.estop)
+    print(f"\noperator e-stop from the station: the plant's first e-stopped state reached the station "
+          f"{(latched - put) / 1e6:.0f} ms after the put")
+    assert before and not any(s.estop for s in before)  # released just before the put
     assert after and all(s.estop for s in after)
 
 

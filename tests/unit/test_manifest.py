@@ -261,3 +261,15 @@ restart = "never"
     assert next(s for s in p.services if s.name == "ultrasonics").restart == "never"
     assert next(s for s in p.services if s.name == "recorder").restart == "on-failure"
     assert all(s.restart == "never" for s in p.services if s.name in ("twin", "controller", "monitor", "planner"))
+
+
+def test_a_launcher_started_on_the_wrong_host_is_refused_with_one_line(tmp_path):
+    from services.deploy.cli import foreign_addresses
+
+    # 10.0.0.2 (the base manifest's lab host) is not this machine's: launching that host here is refused
+    # before anything starts (exit 2 by service_main), naming the address.
+    assert foreign_addresses(["127.0.0.1", "robot.local"]) == []
+    assert foreign_addresses(["10.0.0.2"]) == ["10.0.0.2"]
+    with pytest.raises(ConfigError, match=r"--host lab: this machine does not have lab's address 10\.0\.0\.2: "
+                                          r"started on the wrong host\?"):
+        main([str(_write(tmp_path)), "--host", "lab", "--out", str(tmp_path / "out")])
