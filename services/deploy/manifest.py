@@ -16,7 +16,10 @@ where each service runs:
 
     [run]                          # run values of the stack (VARIABLES of services/run/stack.py)
     scenario = "paper-sim"         # also: planner, clock (sim|wall), gains, load_kg, duration,
-    clock = "wall"                 #       monitor (enforce|observe), record, can
+    clock = "wall"                 #       monitor (enforce|observe), record, can, rangers
+    # can = "socketcan:can0"       # plant = "robot": the ODrives' CAN bus (the real robot: no simulator starts,
+                                   # collisions are not observed); can = "sim" the simulated ODrive instead
+    # rangers = "/dev/ttyUSB0"     # the real robot in a world: the ultrasonic ranger board's serial port
 
     [security]
     mode = "none"                  # none | usrpwd | mtls
@@ -55,7 +58,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.common.registry import SERVICES
-from services.run.stack import VARIABLES, Launch, StackFile, build, load_stack
+from services.run.real_robot import split_spec
+from services.run.stack import VARIABLES, Launch, StackFile, build, load_stack, robot_values
 from services.runtime.errors import ConfigError
 
 SECURITY_MODES = ("none", "usrpwd", "mtls")
@@ -89,8 +93,12 @@ RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 
 #: Run values a manifest may set in [run], with their type or choices; the rest are derived.
 RUN_KEYS: dict[str, object] = {
     "scenario": str, "planner": ("fuzzy", "apf"), "clock": ("sim", "wall"), "gains": str, "load_kg": float,
-    "duration": float, "monitor": ("enforce", "observe"), "record": bool, "can": str,
+    "duration": float, "monitor": ("enforce", "observe"), "record": bool, "can": str, "rangers": str,
 }
+#: `[run] can = "sim"`: the simulated ODrive on this loopback CAN link (it hosts it, on the safety host). Any other
+#: `can` is the bus of ODrives the deployment does not start: `socketcan:can0` on the real robot.
+SIM_CAN = "sim"
+SIM_CAN_LINK = "cushion_loopback:127.0.0.1:7460"
 TOP_KEYS = frozenset({"deployment", "run", "security", "host", "link", "service"})
 DEPLOYMENT_KEYS = frozenset({"name", "robot", "stack", "plant", "safety_host", "split_safety_loop", "auth_key"})
 HOST_KEYS = frozenset({"name", "addresses", "services", "router"})
@@ -508,6 +516,7 @@ def run_values(m: Manifest, run_dir: Path | str) -> dict[str, object]:
     except UnknownScenario as exc:
         raise ManifestError([f"{m.path}: [run] scenario: {exc}"]) from None
     robot_plant = m.plant == "robot"
+    can = (SIM_CAN_LINK if r.get("can") == SIM_CAN else r.get("can")) if robot_plant else None
     clock = r.get("clock", "wall" if robot_plant else "sim")
     gains = r.get("gains", "lmi")
     load = r.get("load_kg", spec.source.load_kg if spec.kind == "world" else 60.0)
@@ -520,7 +529,9 @@ def run_values(m: Manifest, run_dir: Path | str) -> dict[str, object]:
         "record": r.get("record", True), "view": False, "run_dir": str(run_dir), "run_name": m.name,
         "calibration": None, "marker_size": None, "occlude": None, "occlude_from": None, "occlude_for": None,
         "odometry": True, "estimate_load": False, "plant": m.plant, "robot": robot_plant,
-        "can": r.get("can") if robot_plant else None,
+        "can": can,
+        **robot_values(spec.kind == "world", can if robot_plant and r.get("can") != SIM_CAN else None,
+                       r.get("rangers"), robot_plant),
         # run values of stacks with a standby plant and a shadow twin (`cushion run --standby`, `--no-shadow`):
         # one plant, no standby, no shadow twin unless the robot is the plant
         "standby": None, "twin_up": not robot_plant, "robot_up": robot_plant, "twin_role": None,
@@ -556,8 +567,21 @@ def plan(m: Manifest, run_dirs: dict[str, Path | str] | None = None) -> Plan:
         if values["clock"] == "sim":
             err("[run] clock sim: the robot plant runs on the wall clock only")
         if not values["can"]:
-            err("[run] can: the robot plant needs its CAN link (e.g. socketcan:can0, or "
-                "cushion_loopback:127.0.0.1:PORT for the simulated ODrive)")
+            err(f'[run] can: plant = "robot" needs the ODrives\' CAN bus: can = "socketcan:can0" drives the real '
+                f'robot (no simulator starts), can = "{SIM_CAN}" the simulated ODrive')
+        else:
+            try:
+                split_spec(values["can"])
+            except ConfigError as exc:
+                err(f"[run] can: {exc}".replace("--can expects", "expects"))
+        if values["external_can"] and values["world"] and not values["rangers"]:
+            err(f"[run] rangers: scenario {values['scenario']} is a world: on the real robot (can = "
+                f"{values['can']!r}) the rangers are its board, give its serial port (rangers = \"/dev/ttyUSB0\")")
+    elif m.run.get("can") is not None or m.run.get("rangers") is not None:
+        err('[run] can and rangers are for plant = "robot" (the motor bridge)')
+    if values["rangers"] and not values["external_can"]:
+        if m.plant == "robot":
+            err('[run] rangers: the ranger board is the real robot\'s: it needs can = "socketcan:..." (not "sim")')
     stack_names = {s.name for s in m.stack.services}
     placed: dict[str, list[str]] = {}
     for h in m.hosts.values():

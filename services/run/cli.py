@@ -25,6 +25,7 @@ from services.runtime.config import DEPLOY_DIR, _Parser
 from services.runtime.errors import ConfigError
 
 from .camera_fit import check_camera_view
+from .real_robot import check_can_args, check_can_scenario, probe_can
 from .stack import AUTH_KEY_FILE, CREDENTIALS_DIR, DEFAULT_STACK, build, load_stack, run_values
 from .summary import format_summary, recording_summary, summarize
 from .supervise import BusWatch, supervise
@@ -51,7 +52,14 @@ def parser() -> argparse.ArgumentParser:
                    help="sim: lockstep, repeatable (the default with the twin); wall: real time (--plant robot)")
     p.add_argument("--plant", choices=["twin", "robot"], default="twin",
                    help="twin: the plant twin (default); robot: the motor bridge driving a simulated ODrive over a "
-                        "loopback CAN link (wall clock)")
+                        "loopback CAN link (wall clock), or with --can the ODrives on that bus")
+    p.add_argument("--can", metavar="INTERFACE:CHANNEL",
+                   help="--plant robot: drive the ODrives on this CAN bus and start no simulator: socketcan:can0 "
+                        "(the real robot), cushion_loopback:127.0.0.1:PORT (a simulated ODrive started elsewhere); "
+                        "collisions are then not observed (the monitor runs --collisions none)")
+    p.add_argument("--rangers", metavar="PORT",
+                   help="--can, world scenarios: the robot's ultrasonic ranger board on this serial port "
+                        "(cushion ultrasonics --source serial --port PORT)")
     p.add_argument("--standby", choices=["twin", "robot"],
                    help="also start the other plant on standby (wall clock only): it publishes no state and drives "
                         "nothing until `cushion switch` hands over to it")
@@ -133,6 +141,7 @@ def check_args(args: argparse.Namespace):
     from services.common.gains import GAIN_PRESETS
     from twin.catalog import UnknownScenario, resolve
 
+    check_can_args(args)
     check_plant(args)
     if args.load_kg is not None and not (math.isfinite(args.load_kg) and 0 <= args.load_kg <= 200):
         raise ConfigError(f"--load-kg must be between 0 and 200 kg, got {args.load_kg:g}")
@@ -164,6 +173,7 @@ def check_args(args: argparse.Namespace):
         raise ConfigError(str(exc)) from None
     if args.feedback == "camera":
         check_camera_view(args, spec)
+    check_can_scenario(args, spec)
     if args.load_kg is None:
         args.load_kg = spec.source.load_kg if spec.kind == "world" else 60.0
     args.estimate_load = estimate_load(args)
@@ -172,7 +182,8 @@ def check_args(args: argparse.Namespace):
 
 def check_plant(args: argparse.Namespace) -> None:
     """`--plant` and the clock: the twin defaults to the sim clock; the robot runs on the wall clock only (its
-    motors keep real time), over a loopback CAN link on a free port (`args.can_link`). `--standby` (the other
+    motors keep real time), over a loopback CAN link on a free port (`args.can_link`), or with `--can` over that
+    bus (services/run/real_robot.py). `--standby` (the other
     plant, started too) is wall clock only as well."""
     if args.standby is not None:
         if args.standby == args.plant:
@@ -189,7 +200,7 @@ def check_plant(args: argparse.Namespace) -> None:
         from services.runtime.canlink import INTERFACE, free_udp_port
 
         args.clock = "wall"
-        args.can_link = f"{INTERFACE}:127.0.0.1:{free_udp_port()}"
+        args.can_link = getattr(args, "can", None) or f"{INTERFACE}:127.0.0.1:{free_udp_port()}"
     else:
         args.clock = args.clock or "sim"
         args.can_link = None
@@ -238,6 +249,8 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     """Run the stack; return (exit code, summary). `on_started(stack, watch)` is a test hook."""
     spec, gains = check_args(args)
     stack = load_stack(args.stack)
+    if getattr(args, "can", None) is not None:
+        probe_can(args.can)  # a bus that cannot be opened ends the run here, naming it
     out = run_dir(args, spec)
     new_key(out / AUTH_KEY_FILE)
     t_wall0 = time.monotonic()
@@ -249,6 +262,9 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     codes, failures = supervise(args, services, watch, out, on_started, security)
     summary = summarize(args, spec, gains, watch, time.monotonic() - t_wall0, codes, failures, out)
     summary["security"] = security_summary(security)
+    if getattr(args, "can", None) is not None:
+        summary["can"] = args.can
+        summary["safety"]["collisions"]["mode"] = "none"
     if any(s.name == "recorder" for s in services):
         summary["recording"] = recording_summary(out, args.robot)
         summary["failures"] += recording_gaps(summary["recording"], summary["messages"])

@@ -42,6 +42,8 @@ from services.common.registry import SERVICES
 from services.runtime.config import DEPLOY_DIR
 from services.runtime.errors import ConfigError
 
+from .real_robot import collisions_mode
+
 DEFAULT_STACK = DEPLOY_DIR / "stacks" / "twin.toml"
 AUTH_KEY_FILE = "auth.key"  # in the run directory: `cushion run` writes a fresh one (services.common.auth)
 CREDENTIALS_DIR = "zenoh"  # in the run directory: the run's zenoh credentials (services.runtime.security)
@@ -77,8 +79,15 @@ VARIABLES: dict[str, str] = {
     "odometry": "false with --no-odometry",
     "estimate_load": "whether the estimator learns the load",
     "plant": "twin | robot (--plant)",
-    "robot": "true with --plant robot: the motor bridge drives the simulated ODrive over the loopback CAN link",
-    "can": "--plant robot: the loopback CAN link, cushion_loopback:127.0.0.1:PORT; unset otherwise",
+    "robot": "true with --plant robot: the motor bridge drives the simulated ODrive over the loopback CAN link, or "
+             "with --can the ODrives on that bus",
+    "can": "--plant robot: the bridge's CAN bus: --can as given (socketcan:can0), else the simulated ODrive's "
+           "loopback link, cushion_loopback:127.0.0.1:PORT; unset otherwise",
+    "external_can": "true with --can: the bus is not the run's (the real robot, or a simulated ODrive started "
+                    "elsewhere): no simulator starts, nothing publishes sim/truth",
+    "odrive_sim": "true when the run starts the simulated ODrive (the robot plant, or its standby, without --can)",
+    "collisions": "the monitor's --collisions: none with --can, truth in a world, auto on a fixed path",
+    "rangers": "--rangers PORT: the robot's ranger board's serial port (a world with --can); unset otherwise",
     "standby": "--standby twin | robot: the other plant, started on standby (cushion switch); unset otherwise",
     "twin_up": "true when the run starts the twin (its plant, or its standby)",
     "robot_up": "true when the run starts the motor bridge and the simulated ODrive (its plant, or its standby)",
@@ -275,8 +284,17 @@ def run_values(args: argparse.Namespace, spec, out: Path) -> dict[str, object]:
         "auth_key": str(out / AUTH_KEY_FILE),
         "plant": args.plant, "robot": args.plant == "robot", "can": getattr(args, "can_link", None),
         **_plant_values(args.plant, getattr(args, "standby", None)),
+        **robot_values(spec.kind == "world", getattr(args, "can", None), getattr(args, "rangers", None),
+                       "robot" in (args.plant, getattr(args, "standby", None))),
         "shadow": args.plant == "robot" and getattr(args, "shadow", True),
     }
+
+
+def robot_values(world: bool, external_can: str | None, rangers: str | None, robot_up: bool) -> dict[str, object]:
+    """The run values of the robot's CAN bus (`cushion run --can`, a manifest's `can`): see VARIABLES."""
+    ext = bool(external_can)
+    return {"external_can": ext, "odrive_sim": robot_up and not ext, "collisions": collisions_mode(world, ext),
+            "rangers": rangers or None}
 
 
 def _plant_values(plant: str, standby: str | None) -> dict[str, object]:
