@@ -181,6 +181,9 @@ def collisions_line(s: dict) -> str:
     """One line: where collisions were seen, or that they were not (no sim/truth: the real robot)."""
     c = s.get("safety", {}).get("collisions") or {}
     n, mon = c.get("truth_samples", 0), c.get("monitor")
+    if c.get("mode") == "none":
+        return (f"  collisions        NOT OBSERVED: --can {s.get('can')}: no simulator, nothing on the bus knows the "
+                "obstacles (the monitor runs --collisions none)")
     if n and mon != "lost":
         return f"  collisions        observed on sim/truth ({n} samples; monitor: {mon})"
     if mon == "lost":
