@@ -58,7 +58,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.common.registry import SERVICES
-from services.run.real_robot import split_spec
+from services.run.real_robot import check_can_launches, split_spec
 from services.run.stack import VARIABLES, Launch, StackFile, build, load_stack, robot_values
 from services.runtime.errors import ConfigError
 
@@ -605,6 +605,11 @@ def plan(m: Manifest, run_dirs: dict[str, Path | str] | None = None) -> Plan:
         launches = {h: build(stack, {**values, "run_dir": str(run_dirs[h])}) for h in m.hosts}
     except ConfigError as exc:
         raise ManifestError([f"{m.path}: {exc}"]) from None
+    if values["external_can"]:
+        try:
+            check_can_launches([s.name for s in launches[first]], values["can"])
+        except ConfigError as exc:
+            raise ManifestError([f"{m.path}: [run] can: {exc}"]) from None
     out = Plan(m, values)
     for i, launch in enumerate(launches[first]):
         hs = placed.get(launch.name)

@@ -25,7 +25,7 @@ from services.runtime.config import DEPLOY_DIR, _Parser
 from services.runtime.errors import ConfigError
 
 from .camera_fit import check_camera_view
-from .real_robot import check_can_args, check_can_scenario, probe_can
+from .real_robot import check_can_args, check_can_launches, check_can_scenario, probe_can
 from .stack import AUTH_KEY_FILE, CREDENTIALS_DIR, DEFAULT_STACK, build, load_stack, run_values
 from .summary import format_summary, recording_summary, summarize
 from .supervise import BusWatch, supervise
@@ -258,6 +258,7 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     if spec.kind == "world":
         watch.goal = (*spec.source.goal, spec.source.goal_tolerance)
     services = build(stack, run_values(args, spec, out))
+    check_can_launches([s.name for s in services], getattr(args, "can", None))
     security = credentials(args, services, out)
     codes, failures = supervise(args, services, watch, out, on_started, security)
     summary = summarize(args, spec, gains, watch, time.monotonic() - t_wall0, codes, failures, out)

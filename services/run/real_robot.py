@@ -65,6 +65,20 @@ def check_can_scenario(args: argparse.Namespace, spec) -> None:
         raise ConfigError(f"--rangers is for world scenarios; {args.scenario} is a fixed path (no rangers run)")
 
 
+SIMULATORS = ("odrive", "twin")  # services that simulate a plant: none may run on a bus the run does not own
+
+
+def check_can_launches(names, can: str | None) -> None:
+    """With `--can`, the stack must start no simulator (a stack whose simulated ODrive is conditioned on
+    `robot_up` rather than `odrive_sim` would put it on the robot's bus, answering as its ODrives; faults
+    are injected there, so none can be on this run)."""
+    sims = [n for n in names if n in SIMULATORS]
+    if can and sims:
+        raise ConfigError(f"--can {can}: this stack would start the simulator {sims[0]} on a run that drives the "
+                          "ODrives on that bus (condition it on odrive_sim, as deploy/stacks/twin.toml does); "
+                          "simulator faults need the simulated ODrive, --plant robot without --can")
+
+
 def collisions_mode(world: bool, external_can: bool) -> str:
     """The monitor's `--collisions`: none with `--can` (no simulator: nothing on the bus knows the obstacles),
     truth in a world (a simulator's `sim/truth` must be there), auto on a fixed path."""

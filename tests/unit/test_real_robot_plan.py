@@ -188,3 +188,31 @@ def test_can_on_a_twin_manifest_is_refused(tmp_path):
     with pytest.raises(ManifestError) as exc:
         check_manifest(path)
     assert any('can and rangers are for plant = "robot"' in e for e in exc.value.errors), exc.value.errors
+
+
+def old_style_stack(tmp_path: Path) -> Path:
+    """The stack file with its simulated ODrive conditioned on robot_up (as before --can): it would start it."""
+    text = STACK.read_text()
+    assert 'name = "odrive"\nwhen = "odrive_sim"' in text
+    path = tmp_path / "old.toml"
+    path.write_text(text.replace('name = "odrive"\nwhen = "odrive_sim"', 'name = "odrive"\nwhen = "robot_up"')
+                    .replace('"../params/bridge.toml"', f'"{BRIDGE_PARAMS}"'))
+    return path
+
+
+def test_a_stack_that_would_put_a_simulator_on_the_given_bus_is_refused(tmp_path):
+    from services.run.cli import run
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as hub:  # the probe finds the link hosted
+        hub.bind(("127.0.0.1", 0))
+        can = f"cushion_loopback:127.0.0.1:{hub.getsockname()[1]}"
+        args = parser().parse_args(["--plant", "robot", "--can", can, "--stack", str(old_style_stack(tmp_path)),
+                                    "--out", str(tmp_path / "O")])
+        with pytest.raises(ConfigError, match=re.escape(f"--can {can}: this stack would start the simulator odrive")):
+            run(args)
+    path = manifest(tmp_path, 'can = "socketcan:can0"')
+    path.write_text(path.read_text().replace(str(STACK), str(old_style_stack(tmp_path))))
+    with pytest.raises(ManifestError) as exc:
+        check_manifest(path)
+    assert any("[run] can: --can socketcan:can0: this stack would start the simulator odrive" in e
+               for e in exc.value.errors), exc.value.errors
