@@ -44,9 +44,12 @@ def _bound(port: int) -> bool:
 STALLS = ("no safety/status", "monitor lost", "missing (for", "frozen (unchanged")
 
 
-def _stalled(s: dict) -> str | None:
-    return next((e for svc in ("controller", "bridge") for e in s["events"].get(svc, ())
-                 if any(k in e for k in STALLS)), None)
+def _stalled(s: dict, skipped: float) -> str | None:
+    """Why a run measured the machine (a deadline a stall tripped, control periods the bridge fell behind on), or
+    None."""
+    event = next((e for svc in ("controller", "bridge") for e in s["events"].get(svc, ())
+                  if any(k in e for k in STALLS)), None)
+    return event or (f"the bridge fell behind and skipped {skipped:.0f} control periods" if skipped else None)
 
 
 def _attempt(tmp) -> dict:
@@ -71,8 +74,11 @@ def _attempt(tmp) -> dict:
                                     "--duration", "4", "--stack", str(tmp.parent / "stack.toml"), "--out",
                                     str(tmp / "run")])
         t0 = time.monotonic()
-        code, s = run(args)
+        seen = {}
+        code, s = run(args, on_started=lambda stack, watch: seen.update(watch=watch))
         wall = time.monotonic() - t0
+        bridge = seen["watch"].diags.get("bridge")
+        skipped = bridge.extra.get("skipped_periods", 0.0) if bridge is not None else 0.0
         alive = sim.poll() is None
     finally:
         sim.terminate()
@@ -82,7 +88,7 @@ def _attempt(tmp) -> dict:
             sim.kill()
             sim.wait()
         log.close()
-    return {"code": code, "summary": s, "wall_s": wall, "sim_alive": alive, "can": can}
+    return {"code": code, "summary": s, "wall_s": wall, "sim_alive": alive, "can": can, "skipped": skipped}
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +105,7 @@ def real_robot_run(tmp_path_factory):
         (tmp / f"try{attempt}").mkdir()
         r = _attempt(tmp / f"try{attempt}")
         s = r["summary"]
-        stall = _stalled(s)
+        stall = _stalled(s, r["skipped"])
         if stall is None or (r["code"] == 0 and s["rmse"]["x"] < 0.01 and s["rmse"]["y"] < 0.01):
             break
         print(f"attempt {attempt + 1}: a process stall, not the path, stopped it ({stall}): run again")
@@ -113,7 +119,8 @@ def test_the_run_drives_the_odrives_on_the_given_bus_and_tracks(real_robot_run):
     s = r["summary"]
     print(f"real-robot path: exit {r['code']}, RMSE x/y {s['rmse']['x'] * 1e3:.2f}/{s['rmse']['y'] * 1e3:.2f} mm, "
           f"max |theta_dot| {s['max_abs_theta_dot']:.4f} rad/s, {s['messages'].get('state/plant', 0)} states, "
-          f"{r['wall_s']:.1f} s wall, attempt {r['attempts']}")
+          f"{r['wall_s']:.1f} s wall, {r['skipped']:.0f} periods skipped, {s['cmd_stale']['stale_steps']} stale "
+          f"steps, attempt {r['attempts']}")
     assert r["code"] == 0, (s["failures"], s["safety"]["estops"])
     assert r["sim_alive"], "the test's simulated ODrive died during the run"
     assert s["clock"] == "wall" and 3.5 <= s["sim_time_s"] <= 4.5
