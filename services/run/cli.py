@@ -265,6 +265,7 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     summary["security"] = security_summary(security)
     if getattr(args, "can", None) is not None:
         summary["can"] = args.can
+        summary["load_kg"] = None  # no simulator: the load is the user's, not known to the run
         summary["safety"]["collisions"]["mode"] = "none"
     if any(s.name == "recorder" for s in services):
         summary["recording"] = recording_summary(out, args.robot)

@@ -266,8 +266,9 @@ def format_summary(s: dict) -> str:
     planner = f"  planner {s['planner']}" if "planner" in s else ""
     change = f" -> {s['load_change']}" if s.get("load_change") else ""
     lines = [
-        f"scenario {s['scenario']}{planner}  clock {s['clock']}  true load {s['load_kg']:g} kg{change}  "
-        f"gains {g['source']}",
+        f"scenario {s['scenario']}{planner}  clock {s['clock']}  "
+        + (f"true load {s['load_kg']:g} kg{change}  " if s["load_kg"] is not None else "load the user's (--can)  ")
+        + f"gains {g['source']}",
         f"  Kp = diag({_v(g['kp'])})  Kd = diag({_v(g['kd'])})"
         + (f"  (certified |θ̇| ≤ {g['certified_bound']:.4f} rad/s)" if g.get("certified_bound") else ""),
         f"  reached goal      {'yes' if s['reached_goal'] else 'NO'}  (final error {_f(s['final_error_m'], '.3f')} m)",

@@ -106,10 +106,12 @@ def real_robot_run(tmp_path_factory):
         r = _attempt(tmp / f"try{attempt}")
         s = r["summary"]
         stall = _stalled(s, r["skipped"])
-        if stall is None or (r["code"] == 0 and s["rmse"]["x"] < 0.01 and s["rmse"]["y"] < 0.01):
+        if r["code"] == 0 and s["rmse"]["x"] < 0.01 and s["rmse"]["y"] < 0.01:
+            stall = None
+        if stall is None:
             break
         print(f"attempt {attempt + 1}: a process stall, not the path, stopped it ({stall}): run again")
-    r["attempts"] = attempt + 1
+    r["attempts"], r["stall"] = attempt + 1, stall
     yield r
     shutil.rmtree(tmp, ignore_errors=True)
 
@@ -121,6 +123,8 @@ def test_the_run_drives_the_odrives_on_the_given_bus_and_tracks(real_robot_run):
           f"max |theta_dot| {s['max_abs_theta_dot']:.4f} rad/s, {s['messages'].get('state/plant', 0)} states, "
           f"{r['wall_s']:.1f} s wall, {r['skipped']:.0f} periods skipped, {s['cmd_stale']['stale_steps']} stale "
           f"steps, attempt {r['attempts']}")
+    if r["stall"] is not None:  # as tests/integration/test_bridge_world.py: the machine, not the path, measured
+        pytest.skip(f"a process stall stopped each of {r['attempts']} runs (last: {r['stall']})")
     assert r["code"] == 0, (s["failures"], s["safety"]["estops"])
     assert r["sim_alive"], "the test's simulated ODrive died during the run"
     assert s["clock"] == "wall" and 3.5 <= s["sim_time_s"] <= 4.5
@@ -138,5 +142,8 @@ def test_the_run_started_no_simulator_and_says_collisions_were_not_observed(real
     assert s["messages"].get("sim/truth", 0) == 0  # the simulator's truth stays on its own session
     assert s["can"] == r["can"]
     assert s["safety"]["collisions"] == {"truth_samples": 0, "monitor": "unobserved", "mode": "none"}
-    line = next(ln for ln in format_summary(s).splitlines() if ln.strip().startswith("collisions"))
+    text = format_summary(s)
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("collisions"))
     assert "NOT OBSERVED" in line and r["can"] in line and "--collisions none" in line
+    # No simulator, no true load: the summary claims none.
+    assert s["load_kg"] is None and "true load" not in text.splitlines()[0]
