@@ -216,3 +216,12 @@ def test_a_stack_that_would_put_a_simulator_on_the_given_bus_is_refused(tmp_path
         check_manifest(path)
     assert any("[run] can: --can socketcan:can0: this stack would start the simulator odrive" in e
                for e in exc.value.errors), exc.value.errors
+
+
+def test_the_summary_line_says_collisions_were_not_observed_on_the_given_bus():
+    from services.run.summary import collisions_line
+
+    s = {"can": "socketcan:can0", "safety": {"collisions": {"truth_samples": 0, "monitor": "unobserved",
+                                                           "mode": "none"}}}
+    assert collisions_line(s) == ("  collisions        NOT OBSERVED: --can socketcan:can0: no simulator, nothing on "
+                                  "the bus knows the obstacles (the monitor runs --collisions none)")
