@@ -181,6 +181,9 @@ def collisions_line(s: dict) -> str:
     """One line: where collisions were seen, or that they were not (no sim/truth: the real robot)."""
     c = s.get("safety", {}).get("collisions") or {}
     n, mon = c.get("truth_samples", 0), c.get("monitor")
+    if c.get("mode") == "none":
+        return (f"  collisions        NOT OBSERVED: --can {s.get('can')}: no simulator, nothing on the bus knows the "
+                "obstacles (the monitor runs --collisions none)")
     if n and mon != "lost":
         return f"  collisions        observed on sim/truth ({n} samples; monitor: {mon})"
     if mon == "lost":
@@ -263,8 +266,9 @@ def format_summary(s: dict) -> str:
     planner = f"  planner {s['planner']}" if "planner" in s else ""
     change = f" -> {s['load_change']}" if s.get("load_change") else ""
     lines = [
-        f"scenario {s['scenario']}{planner}  clock {s['clock']}  true load {s['load_kg']:g} kg{change}  "
-        f"gains {g['source']}",
+        f"scenario {s['scenario']}{planner}  clock {s['clock']}  "
+        + (f"true load {s['load_kg']:g} kg{change}  " if s["load_kg"] is not None else "load the user's (--can)  ")
+        + f"gains {g['source']}",
         f"  Kp = diag({_v(g['kp'])})  Kd = diag({_v(g['kd'])})"
         + (f"  (certified |θ̇| ≤ {g['certified_bound']:.4f} rad/s)" if g.get("certified_bound") else ""),
         f"  reached goal      {'yes' if s['reached_goal'] else 'NO'}  (final error {_f(s['final_error_m'], '.3f')} m)",
