@@ -308,7 +308,7 @@ def main(argv: list[str]) -> int:
     from services.runtime.bus import Node, wait_alive
     from services.runtime.config import auth_key, load_params, service_parser, setup_logging, stop_event, zenoh_config
     from services.runtime.errors import ConfigError
-    from services.runtime.monitor_watch import check_bound
+    from services.runtime.monitor_watch import add_monitor_timeout
 
     p = service_parser("cushion twin", "The plant twin: eq. (1) with RK4, watchdog, e-stop, saturation.")
     p.add_argument("--scenario", default="eq28", help="scenario name or file (start pose and duration)")
@@ -324,14 +324,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--role", choices=["active", "standby"],
                    help="one of two plants of a run (wall clock; `cushion switch` hands over): active publishes "
                         "state/plant, standby publishes none and drives nothing until it takes over")
-    p.add_argument("--monitor-timeout", type=float, default=0.0, metavar="S",
-                   help="a lost safety monitor (token gone, or safety/status older than S s of the run's clock) "
-                        "is an e-stop; 0 (default): not watched")
+    add_monitor_timeout(p)
     args = p.parse_args(argv)
-    try:
-        check_bound(args.monitor_timeout)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
     if args.role is not None and args.clock != "wall":
         raise ConfigError("--role (a run with a standby plant) needs --clock wall: both plants keep real time")
     try:

@@ -233,7 +233,7 @@ def main(argv: list[str]) -> int:
     from services.runtime.canlink import open_bus
     from services.runtime.config import auth_key, load_params, service_parser, setup_logging, stop_event, zenoh_config
     from services.runtime.errors import ConfigError
-    from services.runtime.monitor_watch import check_bound
+    from services.runtime.monitor_watch import add_monitor_timeout
     from twin.catalog import UnknownScenario, resolve
 
     p = service_parser("cushion bridge", "The motor bridge: three ODrive axes (CANSimple, firmware 0.6.10) "
@@ -248,14 +248,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--role", choices=["active", "standby"],
                    help="one of two plants of a run (`cushion switch` hands over): active publishes state/plant, "
                         "standby publishes none and keeps the axes unarmed until it takes over")
-    p.add_argument("--monitor-timeout", type=float, default=0.0, metavar="S",
-                   help="a lost safety monitor (token gone, or no safety/status for S s of wall time) is an e-stop "
-                        "(0: do not watch; enforcing stacks)")
+    add_monitor_timeout(p, "silent for S s of wall time")
     args = p.parse_args(argv)
-    try:
-        check_bound(args.monitor_timeout)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
     try:
         scenario = resolve(args.scenario)
     except UnknownScenario as exc:

@@ -315,7 +315,7 @@ def main(argv: list[str]) -> int:
     from services.runtime.bus import Node
     from services.runtime.config import auth_key, load_params, service_parser, setup_logging, stop_event, zenoh_config
     from services.runtime.errors import ConfigError
-    from services.runtime.monitor_watch import check_bound
+    from services.runtime.monitor_watch import add_monitor_timeout
 
     p = service_parser("cushion controller", "Computed-torque controller, eq. (6) of Sun & Yu.")
     p.add_argument("--gains", help="gain preset (" + ", ".join(GAIN_PRESETS) + ") or `lmi`: wait for the "
@@ -328,14 +328,8 @@ def main(argv: list[str]) -> int:
                    help="feedback: the plant's state (default) or the estimator's (camera)")
     p.add_argument("--lockstep-timeout", type=float, default=default_timeout(SERVICE),
                    help="sim: wall bound on waiting for a reference (s, default %(default)g)")
-    p.add_argument("--monitor-timeout", type=float, default=0.0, metavar="S",
-                   help="a lost safety monitor (token gone, or safety/status older than S s of the run's clock) "
-                        "is an e-stop; 0 (default): not watched")
+    add_monitor_timeout(p)
     args = p.parse_args(argv)
-    try:
-        check_bound(args.monitor_timeout)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
     params = load_params(core.ControllerParams, args.params, {"m_nom": args.m_nom})
     if args.gains is not None and args.gains != "lmi":
         if args.gains not in GAIN_PRESETS:

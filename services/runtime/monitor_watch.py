@@ -36,6 +36,22 @@ def check_bound(bound_s: float) -> float:
     return bound_s
 
 
+def add_monitor_timeout(parser, age: str = "older than S s of the run's clock") -> None:
+    """The shared `--monitor-timeout S` flag of the services that watch the monitor (controller, twin, bridge),
+    checked by `check_bound` as it is parsed (a bad value: one line, exit 2)."""
+    import argparse
+
+    def bound(text: str) -> float:
+        try:
+            return check_bound(float(text))
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parser.add_argument("--monitor-timeout", type=bound, default=0.0, metavar="S",
+                        help=f"a lost safety monitor (token gone, or safety/status {age}) is an e-stop; "
+                             "0 (default): not watched")
+
+
 class MonitorWatch:
     """The watch (see the module docstring). clock: "sim" or "wall"; bound_s: the status age bound (s)."""
 
