@@ -171,7 +171,7 @@ def test_camera_feedback_on_the_wall_clock(run_args):
     estimator fuses poses as they arrive at their own (wall) stamps, latency compensated."""
     code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--clock", "wall", "--duration", "8",
                            "--no-record", name="wall"))
-    assert code == 0, s["failures"]
+    assert code == 0, (s["failures"], s["safety"]["estops"])
     m, est, cam = s["messages"], s["estimator"], s["camera"]
     # how many frames a loaded machine renders in 8 s is a benchmark (bench_camera_latency), not a test;
     # here: the camera ran, the bus lost none of its frames, and it never held the twin up
