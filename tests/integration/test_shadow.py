@@ -40,6 +40,12 @@ def shadow_run(tmp_path_factory):
         "heartbeat_timeout_s = 0.3 ", "heartbeat_timeout_s = 0.6 ")
     assert "encoder_timeout_s = 0.25" in bridge and "heartbeat_timeout_s = 0.6" in bridge
     (tmp / "bridge.toml").write_text(bridge)
+    # Likewise the bridge's watch on the monitor (0.3 s): a 0.3 s stall of the monitor's process stopped the run
+    # before the jam once in CI (the controller keeps its own 0.3 s watch).
+    head, sep, tail = text.partition('name = "bridge"')
+    watch = '{when = "enforce", args = ["--monitor-timeout", "0.3"]}'
+    assert watch in tail
+    text = head + sep + tail.replace(watch, watch.replace("0.3", "0.6"), 1)
     (tmp / "stack.toml").write_text(text)
     args = parser().parse_args(["--scenario", "shuttle", "--plant", "robot", "--load-kg", f"{TRUE_KG:g}",
                                 "--stack", str(tmp / "stack.toml"), "--out", str(tmp / "run")])
