@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+from services.common.auth import load_key
 from services.runtime.config import DEPLOY_DIR, _Parser
 from services.runtime.errors import ConfigError
 
@@ -254,7 +255,7 @@ def run(args: argparse.Namespace, on_started=None) -> tuple[int, dict]:
     out = run_dir(args, spec)
     new_key(out / AUTH_KEY_FILE)
     t_wall0 = time.monotonic()
-    watch = BusWatch(args.robot)
+    watch = BusWatch(args.robot, auth_key=load_key(out / AUTH_KEY_FILE))
     if spec.kind == "world":
         watch.goal = (*spec.source.goal, spec.source.goal_tolerance)
     services = build(stack, run_values(args, spec, out))

@@ -38,6 +38,7 @@ from schemas import (
     relative,
     type_for,
 )
+from services.common import auth
 from services.common.limits import REST_SPEED
 from services.common.stamps import STATE_HORIZON_S, state_rejection
 from services.common.ticks import TickGrid
@@ -71,6 +72,9 @@ class BusWatch:
     goal: tuple[float, float, float] | None = None  # world runs: (x, y, tolerance) in m to detect arrival
     arrived: threading.Event = field(default_factory=threading.Event)
     tokens: list[tuple[float, str, bool]] = field(default_factory=list)  # (monotonic s, service, alive)
+    # The run's deployment key: a reset that does not verify under it is a forgery the plants refuse, so the
+    # summary must not take it for the end of an e-stop (counted as bad instead). None: every reset is kept.
+    auth_key: bytes | None = None
     answered: set[str] = field(default_factory=set)  # services that answered the final diag query
     _ref_mode: str = "hold"
 
@@ -124,8 +128,13 @@ class BusWatch:
         elif isinstance(msg, SafetyStatus):
             self.safety = msg
         elif isinstance(msg, EStop):
+            forged = (not msg.engaged and self.auth_key is not None
+                      and not auth.verify(self.auth_key, auth.estop_fields(self.robot, msg), msg.auth))
             with self.lock:
-                self.estops.append(msg)
+                if forged:
+                    self.bad[rel] = self.bad.get(rel, 0) + 1
+                else:
+                    self.estops.append(msg)
         elif isinstance(msg, Gains):
             with self.lock:
                 self.gains.append((len(self.gains), msg))

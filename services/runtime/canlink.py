@@ -31,6 +31,7 @@ _FMT = struct.Struct("<IBB8s")
 _HELLO = b"cushion-can-hello"
 KEEPALIVE_S = 0.5
 MEMBER_TIMEOUT_S = 2.0
+RCVBUF_BYTES = 4 << 20
 _RTR, _ERR, _EXT = 1, 2, 4
 
 
@@ -72,6 +73,10 @@ class LoopbackBus(can.BusABC):
         host, port = parse_channel(channel)
         self._hub_addr = (host, port)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # A CAN bus does not lose an acknowledged frame; a datagram is lost when the receiver's socket buffer
+        # overflows while its process stalls (the default, about 280 frames, is 0.2 s of arming plus 1 kHz
+        # garbage). The kernel caps the request at net.core.rmem_max.
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
         try:
             self._sock.bind(self._hub_addr)
             self.is_hub = True

@@ -217,6 +217,10 @@ def test_cushion_estop_engages_and_resets_and_only_allowed_sources_reset(run_arg
         # controller chase a reference that went on without the robot (that catch-up exceeds a).
         assert watch.wait_state(20_500_000_000, timeout=60)
         out["engage"] = estop_cli(stack, "--reason", "hand on the button")
+        # The CLI returns on the monitor's answer; the plant shows the e-stop a tick or more later.
+        # Wait for that (bounded) before the intruder's reset, which also reaches the plant.
+        with watch.cond:
+            watch.cond.wait_for(lambda: (st := watch.states.get(watch.last_state_ns)) is not None and st.estop, 10)
         t_engaged = watch.last_state_ns
         out["intruder"] = estop_cli(stack, "--reset", "--source", "intruder")
         out["still"] = probe.statuses[-1][1]
