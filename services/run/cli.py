@@ -193,11 +193,13 @@ def check_plant(args: argparse.Namespace) -> None:
             raise ConfigError("--standby runs on the wall clock only (both plants keep real time, a handover "
                               "happens in real time); drop --clock sim or use --clock wall")
     if "robot" in (args.plant, args.standby):
+        which = "--plant robot" if args.plant == "robot" else "--standby robot"
         if args.clock == "sim":
-            raise ConfigError("--plant robot runs on the wall clock only; drop --clock sim or use --clock wall")
+            raise ConfigError(f"{which} runs on the wall clock only; drop --clock sim or use --clock wall")
         for flag, given in (("--feedback camera", args.feedback == "camera"), ("--load-change", args.load_change)):
             if given:
-                raise ConfigError(f"{flag} needs --plant twin (the simulated ODrive has no twin camera or load step)")
+                raise ConfigError(f"{flag} needs the twin alone (--plant twin, no --standby robot): the simulated "
+                                  "ODrive has no twin camera or load step")
         from services.runtime.canlink import INTERFACE, free_udp_port
 
         args.clock = "wall"

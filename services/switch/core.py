@@ -143,6 +143,9 @@ class Handover:
             return Done(False, f"{self.why}, and the {self.new} did not confirm the abort within {seconds:g} s: the "
                                f"{self.old} stays stood down (no state, no torque) under the latched e-stop; whether "
                                f"the {self.new} publishes is unknown (see plant/active)", "take_over")
+        if self.why.startswith("step 1"):  # the old plant answered nothing at all: it may never have heard a request
+            return Done(False, f"{self.why}, and the {self.old} did not answer the resume either within {seconds:g} s "
+                               f"(whether it stood down is unknown: see plant/active)", "stand_down")
         return Done(False, f"{self.why}, and the resume of the {self.old} was not confirmed within {seconds:g} s: "
                            "no plant may be publishing; the e-stop stays latched", self._failed())
 

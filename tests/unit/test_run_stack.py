@@ -385,8 +385,11 @@ def test_plant_robot_starts_the_simulated_odrive_and_the_bridge_last(tmp_path):
 
 @pytest.mark.parametrize(("argv", "needle"), [
     ("--plant robot --clock sim", "--plant robot runs on the wall clock only"),
-    ("--plant robot --scenario eq28-room --feedback camera", "--feedback camera needs --plant twin"),
-    ("--plant robot --load-change 10:30", "--load-change needs --plant twin"),
+    ("--plant robot --scenario eq28-room --feedback camera", "--feedback camera needs the twin alone"),
+    ("--plant robot --load-change 10:30", "--load-change needs the twin alone"),
+    ("--plant twin --standby robot --load-change 10:30", "--load-change needs the twin alone"),
+    ("--plant twin --standby robot --clock wall --feedback camera --scenario eq28-room",
+     "--feedback camera needs the twin alone"),
 ])
 def test_plant_robot_refuses_what_it_cannot_do(argv, needle, tmp_path):
     with pytest.raises(ConfigError, match=re.escape(needle)):

@@ -127,6 +127,12 @@ def test_timeouts_name_the_step_and_resume_the_old_plant_only_once_the_new_one_i
     h.on_timeout(2.0)
     d = h.on_timeout(2.0)
     assert "did not confirm the abort" in d.message and "stays stood down" in d.message
+    h = Handover("twin", "robot", 1)
+    h.start()
+    assert h.on_timeout(2.0) == Send("resume", "twin", 2)
+    d = h.on_timeout(2.0)  # nothing answered at all (a request the router dropped): no claim that none publishes
+    assert d.failed_step == "stand_down" and "did not answer the resume either" in d.message
+    assert "no plant may be publishing" not in d.message
 
 
 def test_no_lost_message_ever_leaves_both_plants_publishing():
