@@ -276,7 +276,139 @@ def check_axis(ac: AxisCertificate, control_hz: float | None = None) -> list[str
     All LMIs are evaluated in coordinates normalised by D = diag(√W11, √W22) (a congruence,
     so definiteness is unchanged) and must hold with CHECK_MARGIN; bounds must hold exactly.
     Every test is written so that a NaN (overflow of a received, hostile certificate) fails it.
+
+    The items are first evaluated all at once (`_axis_passes`: the same matrices, stacked by
+    size, one eigvalsh per size, the same comparisons); only when one fails are they gone
+    through one by one (`_axis_failures`) to name every failure.
     """
+    try:
+        with np.errstate(all="ignore"):
+            if _axes_pass([ac], control_hz):
+                return []
+    except (ArithmeticError, ValueError, TypeError, np.linalg.LinAlgError):
+        pass  # the item-by-item check names what is wrong
+    return _axis_failures(ac, control_hz)
+
+
+
+def _axes_pass(acs: list[AxisCertificate], control_hz: float | None) -> bool:
+    """True iff every item of `_axis_failures` holds for every axis in acs (False on any doubt).
+
+    The same matrices as there, built for all axes and both vertices at once (items that do not
+    apply to an axis are masked), one eigvalsh per matrix size and one eigvals for the closed
+    and the sampled loops: about 0.1 ms for a certificate instead of 1–2 ms one by one.
+    """
+    n = len(acs)
+    W = np.array([np.asarray(a.W, dtype=float) for a in acs])
+    K = np.array([[float(a.kp), float(a.kd)] for a in acs])
+    if W.shape != (n, 2, 2) or not (np.isfinite(W).all() and np.isfinite(K).all()):
+        return False
+    big = np.maximum(1.0, np.abs(W).reshape(n, 4).max(axis=1))
+    if not bool((np.abs(W[:, 0, 1] - W[:, 1, 0]) <= 1e-12 * big).all()):
+        return False
+    if not bool((K < 0).all() and (W[:, 0, 0] > 0).all() and (W[:, 1, 1] > 0).all()):
+        return False
+    d = np.sqrt(np.stack([W[:, 0, 0], W[:, 1, 1]], axis=1))  # n × 2
+    di = 1.0 / d
+    Wn = W * di[:, :, None] * di[:, None, :]
+    Wn = 0.5 * (Wn + Wn.transpose(0, 2, 1))
+    bs = np.array([[a.b_min, a.b_max] for a in acs])  # n × 2
+    alpha = np.array([a.alpha for a in acs])
+    lam = np.array([a.lam for a in acs])
+    Acl = np.zeros((n, 2, 2, 2))  # axis, vertex, 2 × 2
+    Acl[:, :, 0, 1] = 1.0
+    Acl[:, :, 1, 0] = bs * K[:, None, 0]
+    Acl[:, :, 1, 1] = bs * K[:, None, 1]
+    An = Acl * di[:, None, :, None] * d[:, None, None, :]
+    AW = An @ Wn[:, None]
+    L = AW + AW.transpose(0, 1, 3, 2)
+    neg2 = [(L + 2.0 * alpha[:, None, None, None] * Wn[:, None]).reshape(-1, 2, 2)]
+    neg2_on = [np.ones(2 * n, dtype=bool)]
+    wmax = np.array([a.w_max for a in acs])
+    wb = np.abs(bs - 1.0) * np.array([a.ref_accel for a in acs])[:, None]
+    dist = wmax > 0
+    if bool((dist & ~(lam > 0)).any()):
+        return False
+    Llam = L + lam[:, None, None, None] * Wn[:, None]
+    neg2.append(Llam.reshape(-1, 2, 2))
+    neg2_on.append((dist[:, None] & ~(wb > 0)).reshape(-1))
+    S = np.zeros((n, 2, 3, 3))
+    S[:, :, :2, :2] = Llam
+    S[:, :, 1, 2] = S[:, :, 2, 1] = di[:, None, 1] * wb
+    S[:, :, 2, 2] = -lam[:, None]
+    neg3, neg3_on = S.reshape(-1, 3, 3), (dist[:, None] & (wb > 0)).reshape(-1)
+    has_pole = np.array([a.pole_max is not None for a in acs])
+    pmax = np.array([a.pole_max if a.pole_max is not None else 0.0 for a in acs])
+    qW = (pmax / 2.0)[:, None, None, None] * Wn[:, None]
+    P4 = np.zeros((n, 2, 4, 4))
+    P4[:, :, :2, :2] = -qW
+    P4[:, :, 2:, 2:] = -qW
+    P4[:, :, :2, 2:] = qW + AW
+    P4[:, :, 2:, :2] = qW + AW.transpose(0, 1, 3, 2)
+    neg4, neg4_on = P4.reshape(-1, 4, 4), np.repeat(has_pole, 2)
+    nv = max((len(a.vertices) for a in acs), default=0)
+    pos3, pos3_on = [], []
+    if nv:
+        V = np.zeros((n, nv, 2))
+        von = np.zeros((n, nv), dtype=bool)
+        for i, a in enumerate(acs):
+            if a.vertices:
+                V[i, :len(a.vertices)] = np.array(a.vertices, dtype=float).reshape(-1, 2)
+                von[i, :len(a.vertices)] = True
+        z = V * di[:, None, :]
+        M = np.zeros((n, nv, 3, 3))
+        M[:, :, 0, 0] = 1.0
+        M[:, :, 0, 1:] = M[:, :, 1:, 0] = z
+        M[:, :, 1:, 1:] = Wn[:, None]
+        pos3.append(M.reshape(-1, 3, 3))
+        pos3_on.append(von.reshape(-1))
+    if not bool((W[:, 1, 1] <= np.array([a.y_req for a in acs]) ** 2).all()):
+        return False
+    has_u = np.array([a.u_max is not None for a in acs])
+    if has_u.any():
+        u = np.array([a.u_max if a.u_max is not None else 1.0 for a in acs])
+        z = ((K[:, None, :] @ W)[:, 0, :] * di) / u[:, None]
+        M = np.zeros((n, 3, 3))
+        M[:, 0, 0] = 1.0
+        M[:, 0, 1:] = M[:, 1:, 0] = z
+        M[:, 1:, 1:] = Wn
+        pos3.append(M)
+        pos3_on.append(has_u)
+    m3 = np.concatenate([neg3, *pos3])
+    e2 = np.linalg.eigvalsh(np.concatenate([*neg2, Wn]))
+    e3 = np.linalg.eigvalsh(0.5 * (m3 + m3.transpose(0, 2, 1)))
+    e4 = np.linalg.eigvalsh(neg4)
+    k2 = sum(len(x) for x in neg2)
+    ok = (bool((e2[:k2, -1] < -CHECK_MARGIN)[np.concatenate(neg2_on)].all())
+          and bool((e2[k2:, 0] > CHECK_MARGIN).all())
+          and bool((e3[:len(neg3), -1] < -CHECK_MARGIN)[neg3_on].all())
+          and bool((e3[len(neg3):, 0] >= CHECK_MARGIN)[np.concatenate(pos3_on)].all() if pos3 else True)
+          and bool((e4[:, -1] < -CHECK_MARGIN)[neg4_on].all()))
+    if not ok:
+        return False
+    mats = [Acl.reshape(-1, 2, 2)]
+    if control_hz is not None:
+        T = 1.0 / control_hz
+        bb = np.array([np.linspace(a.b_min, a.b_max, 9) for a in acs])  # n × 9
+        Ad = np.zeros((n, 9, 2, 2))
+        Ad[:, :, 0, 0] = 1.0 + bb * (T * T / 2.0) * K[:, None, 0]
+        Ad[:, :, 0, 1] = T + bb * (T * T / 2.0) * K[:, None, 1]
+        Ad[:, :, 1, 0] = bb * T * K[:, None, 0]
+        Ad[:, :, 1, 1] = 1.0 + bb * T * K[:, None, 1]
+        mats.append(Ad.reshape(-1, 2, 2))
+    ev = np.linalg.eigvals(np.concatenate(mats))
+    ec = ev[:2 * n]
+    re = ec.real.max(axis=1)
+    if not bool(((re < 0) & (re <= -np.repeat(alpha, 2) * (1.0 - 1e-6))).all()):
+        return False
+    if has_pole.any() and not bool((np.abs(ec).max(axis=1) <= np.repeat(pmax, 2) * (1.0 + 1e-9))[
+            np.repeat(has_pole, 2)].all()):
+        return False
+    return not (control_hz is not None and not bool((np.abs(ev[2 * n:]).max(axis=1) < 1.0).all()))
+
+
+def _axis_failures(ac: AxisCertificate, control_hz: float | None = None) -> list[str]:
+    """`check_axis` item by item: every failed item, named."""
     f: list[str] = []
     W = np.asarray(ac.W, dtype=float)
     K = ac.K
@@ -361,9 +493,15 @@ def check_certificate(cert: Certificate) -> Certificate:
     f: list[str] = []
     if set(cert.axes) != set(AXES):
         raise CertificateError([f"axes must be {AXES}, got {tuple(cert.axes)}"])
+    try:
+        with np.errstate(all="ignore"):
+            axes_ok = _axes_pass([cert.axes[name] for name in AXES], cert.control_hz)
+    except (ArithmeticError, ValueError, TypeError, np.linalg.LinAlgError):
+        axes_ok = False
     for i, name in enumerate(AXES):
         ac = cert.axes[name]
-        f += [f"{name}: {m}" for m in check_axis(ac, cert.control_hz)]
+        if not axes_ok:
+            f += [f"{name}: {m}" for m in _axis_failures(ac, cert.control_hz)]
         if cert.gains.kp[i] != ac.kp or cert.gains.kd[i] != ac.kd:
             f.append(f"{name}: published gains differ from the certified ones")
     r = cert.reference

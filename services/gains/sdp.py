@@ -140,6 +140,7 @@ class SynthesisSDP:
         self.u2 = cp.Parameter(pos=True, value=1.0)
         self.xi0 = tuple(cp.Parameter(2, value=np.zeros(2)) for _ in range(n_vertices))
         dI2 = self.delta * _I2
+        self._inv: list[tuple[cp.Constraint, cp.Parameter]] = []
         cons = [W >> dI2, cp.bmat([[cp.reshape(mu, (1, 1), order="C"), Y], [Y.T, W]]) >> 0]
         for g, wl in zip(self.g, self.wl, strict=True):
             AW = self.r * (A_ERR @ W) + g * (B_V @ Y)
@@ -148,6 +149,7 @@ class SynthesisSDP:
                 cons.append(L + self.al2 * W << -dI2)
             if "invariance" in groups:
                 cons.append(L + self.lam * W + wl * _E22 << -dI2)
+                self._inv.append((cons[-1], wl))
             if "pole-region" in groups:
                 qW = self.q * W
                 cons.append(cp.bmat([[-qW, qW + AW], [qW + AW.T, -qW]]) << -self.delta * np.eye(4))
@@ -166,6 +168,20 @@ class SynthesisSDP:
         if st in _ACCEPT and self.W.value is not None and self.Y.value is not None:
             return Point(st, float(self.mu.value), (self.W.value.copy(), self.Y.value.copy()), float(self.lam.value))
         return Point(st, math.inf)
+
+    def dmu_dlam(self) -> float | None:
+        """dμ*/dλ at the last solution from the invariance duals Z_i (envelope theorem, as in
+        services/gains/conic.py): Σ_i ⟨Z_i, W̃ − (w̃_i²/λ²) E22⟩; None without duals."""
+        if not self._inv or self.W.value is None:
+            return None
+        lam = float(self.lam.value)
+        total = 0.0
+        for con, wl in self._inv:
+            Z = con.dual_value
+            if Z is None:
+                return None
+            total += float(np.sum(np.asarray(Z) * (self.W.value - (float(wl.value) / lam) * _E22)))
+        return total
 
 
 class AnalysisSDP:

@@ -73,6 +73,7 @@ from services.gains.certificate import (
     eigmin,
     sym,
 )
+from services.gains.conic import ConicSynthesisSDP
 from services.gains.sdp import (
     GROUPS,
     LAM_HI,
@@ -84,6 +85,10 @@ from services.gains.sdp import (
     line_search,
     solver_name,
 )
+from services.gains.search import Probe, derivative_search
+
+#: Synthesis methods (see GainSynthesizer).
+METHODS = ("fast", "golden")
 
 
 @dataclass(frozen=True)
@@ -204,26 +209,36 @@ class GainSynthesizer:
     load (kg) the controller's nominal M0 assumes; solver: "clarabel" (default) or "scs";
     control_hz: the control rate the sampled loop is checked at and the default pole bound
     (rad/s) derives from. Each problem structure (number of initial-error vertices, groups)
-    is compiled on first use and then re-solved with new Parameter values; the last optimal
+    is built on first use and then re-solved with new Parameter values; the last optimal
     λ per axis seeds the next line search. Not thread-safe.
+
+    method (synthesis with CLARABEL; SCS always takes "golden"): "fast" (default) assembles
+    the SDP in numpy for Clarabel (services/gains/conic.py) and searches λ with derivatives
+    (services/gains/search.py); "golden" solves the same SDP through cvxpy with the
+    golden-section search (sdp.line_search), the algorithm before issue 15, kept as the
+    reference the bench and the tests compare against.
     """
 
     def __init__(self, plant: PlantParams | None = None, m_nom: float = DEFAULT_M_NOM, solver: str = "clarabel",
-                 control_hz: int = CONTROL_HZ) -> None:
+                 control_hz: int = CONTROL_HZ, method: str = "fast") -> None:
         self.plant = (plant or PlantParams()).validate()
         self.m_nom = finite("m_nom (kg)", m_nom, 0.0)
         self.solver = solver_name(solver)
         self.control_hz = int(control_hz)
         if self.control_hz <= 0:
             raise ValueError(f"control_hz must be > 0, got {control_hz!r}.")
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}.")
+        self.method = method
         self._synth: dict[tuple, SynthesisSDP] = {}
+        self._conic: dict[tuple, ConicSynthesisSDP] = {}
         self._anal: dict[tuple, AnalysisSDP] = {}
         self._lam_hint: dict[tuple, float] = {}
 
     @property
     def compiled(self) -> int:
-        """Number of distinct SDPs compiled so far (re-solves do not add any)."""
-        return len(self._synth) + len(self._anal)
+        """Number of distinct SDPs built so far (re-solves do not add any)."""
+        return len(self._synth) + len(self._conic) + len(self._anal)
 
     # -- synthesis --------------------------------------------------------------------
 
@@ -233,11 +248,19 @@ class GainSynthesizer:
             self._synth[key] = SynthesisSDP(nv, groups)
         return self._synth[key]
 
+    def _conic_sdp(self, nv: int, groups: frozenset[str]) -> ConicSynthesisSDP:
+        key = (nv, groups)
+        if key not in self._conic:
+            self._conic[key] = ConicSynthesisSDP(nv, groups)
+        return self._conic[key]
+
     def _solve_axis(self, spec: _AxisSpec, solver: str, groups: frozenset[str] | None = None,
                     use_hint: bool = True) -> tuple[Point | None, int, str]:
         """Best point for spec with the given groups (default: all of spec's); (point, solves, status)."""
         groups = spec.groups if groups is None else groups
-        sdp = self._sdp(len(spec.vertices), groups)
+        fast = self.method == "fast"
+        conic = fast and solver == "CLARABEL"
+        sdp = (self._conic_sdp if conic else self._sdp)(len(spec.vertices), groups)
         d1, d2 = spec.scaling()
         delta = SDP_MARGIN[solver]
         sdp.r.value = d2 / d1
@@ -263,18 +286,31 @@ class GainSynthesizer:
             sdp.wl[0].value, sdp.wl[1].value = w_s[0] ** 2 / lam, w_s[1] ** 2 / lam
             pt = sdp.solve(solver)
             last_status["s"] = pt.status
-            if verify and math.isfinite(pt.value) and (solver == "SCS" or pt.status != cp.OPTIMAL):
+            if verify and math.isfinite(pt.value) and (solver == "SCS" or pt.status != cp.OPTIMAL or conic):
                 # Only points that pass the numpy check compete (SCS can report optimal or
-                # optimal_inaccurate for a point that violates an LMI). CLARABEL's optimal points
-                # (margin 1e-6, interior point) are checked once, in check_certificate: 0.35 ms each.
+                # optimal_inaccurate for a point that violates an LMI). Through cvxpy, CLARABEL's
+                # optimal points (margin 1e-6, interior point) are checked once, in check_certificate;
+                # on the conic route one optimal point in the flat region where the decay rate binds
+                # missed the initial-set containment by 2e-8, so there every point is checked (the
+                # vectorised check: about 0.1 ms, a tenth of the solve).
                 bad = check_axis(self._axis_certificate(spec, pt, 0), self.control_hz)
                 if bad:
                     rejected[:] = bad
                     return Point(pt.status, math.inf)
             return pt
 
-        hkey = (spec.axis, groups)
-        best, n = line_search(evaluate, self._lam_hint.get(hkey) if use_hint else None)
+        hkey = (spec.axis, groups, fast)
+        hint = self._lam_hint.get(hkey) if use_hint else None
+        if fast:
+            def probe(lam: float) -> Probe:
+                pt = evaluate(lam)
+                g = sdp.dmu_dlam() if math.isfinite(pt.value) else None
+                return Probe(lam, pt.value, None if g is None else g * lam, pt)
+
+            pr, n = derivative_search(probe, hint)
+            best = pr.point if pr is not None else None
+        else:
+            best, n = line_search(evaluate, hint)
         if best is not None:
             self._lam_hint[hkey] = best.lam
             return best, n, best.status
