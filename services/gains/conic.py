@@ -38,6 +38,12 @@ _STATUS = {"Solved": "optimal", "AlmostSolved": "optimal_inaccurate", "PrimalInf
            "AlmostDualInfeasible": "unbounded_inaccurate", "MaxIterations": "user_limit", "MaxTime": "user_limit"}
 _ACCEPT = ("optimal", "optimal_inaccurate")
 
+#: Weight of W̃22 (≤ 1 in scaled units) in the objective. Where μ* does not fix W (no disturbance, or the
+#: flat region where the decay rate binds) the solver's pick among the optimal W is arbitrary and with it
+#: the certified |θ̇| bound (seen: 5e-6 rad/s either way with other solver settings); this tie-break makes
+#: it the smallest, at a cost in μ below 1e-6 absolute (scaled units: μ is 0.003–50 on the requests measured).
+TIE = 1e-6
+
 #: Extra relative margin on the output peak y² (only here): where it binds, the solver lands within ~1e-10
 #: of the constraint either way, so without it the certified bound could come out looser than the cvxpy
 #: route's by that much; with it the bound is tighter by about y·5e-9 (4e-10 rad/s on θ), never looser.
@@ -107,12 +113,58 @@ class ConicSynthesisSDP:
         self.xi0 = tuple(_Value(np.zeros(2)) for _ in range(n_vertices))
         self._settings = clarabel.DefaultSettings()
         self._settings.verbose = False
+        # Clarabel's defaults, as cvxpy passes them: without presolve and chordal decomposition the solver
+        # could be updated in place (0.14 ms less per solve), but it then lands elsewhere on a degenerate
+        # optimal face (no disturbance: μ* does not fix W) and the |θ̇| bound came out 3e-6 looser.
+        self._update = self._settings.presolve_enable is False and not self._settings.chordal_decomposition_enable
         self._P = sp.csc_matrix((_NX, _NX))
         self._q = np.zeros(_NX)
-        self._q[5] = 1.0  # minimise μ
+        self._q[5] = 1.0  # minimise μ ...
+        self._q[2] = TIE  # ... and, among (nearly) equal μ, the smaller W̃22: the tighter certified bound
         self.last: tuple[np.ndarray, np.ndarray] | None = None
-        self._inv_rows: list[tuple[int, int]] = []
-        self.sizes = self._assemble()[2]  # cone sizes, fixed by the structure
+        self._solver = None
+        self._tensor()
+
+    def _scalars(self) -> list[tuple[_Value, int | None]]:
+        """Every parameter entry (holder, index in a vector or None): the data is affine in these."""
+        out: list[tuple[_Value, int | None]] = [(v, None) for v in (self.r, *self.g, self.al2, self.lam, self.q,
+                                                                      self.delta, *self.wl, self.y2, self.u2)]
+        return out + [(v, i) for v in self.xi0 for i in range(2)]
+
+    def _tensor(self) -> None:
+        """Precompute the data as an affine map of the parameter entries: S(p) = S0 + Σ_k p_k S_k, S the 7 × m
+        stack of `_stack` (row 0 = b, rows 1.. = −Aᵀ), and the fixed sparsity pattern of A over all p."""
+        ents = self._scalars()
+        saved = [v.value.copy() if i is not None else v.value for v, i in ents]
+        for v, i in ents:
+            if i is None:
+                v.value = 0.0
+            else:
+                v.value = np.zeros(2)
+        S0, sizes, inv = self._stack()
+        T = []
+        for v, i in ents:
+            if i is None:
+                v.value = 1.0
+            else:
+                v.value = np.eye(2)[i]
+            T.append(self._stack()[0] - S0)
+            v.value = 0.0 if i is None else np.zeros(2)
+        for (v, _i), old in zip(ents, saved, strict=True):
+            v.value = old
+        self._S0, self._T = S0, np.stack(T)  # (7, m), (n_p, 7, m)
+        self.sizes, self._inv_rows = sizes, inv
+        nz = (np.abs(S0[1:]) + np.abs(self._T[:, 1:]).sum(axis=0)) > 0  # 6 × m: A's columns, transposed
+        cols, rows = np.nonzero(nz)  # column-major order of A (m × 6): by column, then row
+        self._pat_rows, self._pat_cols = rows, cols
+        m = S0.shape[1]
+        self._indptr = np.searchsorted(cols, np.arange(_NX + 1)).astype(np.int64)
+        self._shape = (m, _NX)
+        self._cones_list = [clarabel.NonnegativeConeT(sizes[0])] + [clarabel.PSDTriangleConeT(n) for n in sizes[1:]]
+
+    def _pvec(self) -> np.ndarray:
+        return np.array([float(v.value) if i is None else float(np.asarray(v.value, dtype=float)[i])
+                         for v, i in self._scalars()])
 
     def _blocks(self) -> tuple[list[np.ndarray], list[np.ndarray], list[int]]:
         """The constraint stacks M (PSD, each 7×n×n, M(x) ⪰ 0) and scalars (7-vectors, ≥ 0)."""
@@ -146,34 +198,42 @@ class ConicSynthesisSDP:
             nonneg.append(self.u2.value * one[:, 0, 0] - mu[:, 0, 0])
         return psd, nonneg, inv
 
-    def _assemble(self) -> tuple[sp.csc_matrix, np.ndarray, list[int]]:
+    def _stack(self) -> tuple[np.ndarray, list[int], list[tuple[int, int]]]:
+        """The data from the constraint stacks directly: (S 7 × m, cone sizes, rows of the invariance LMIs)."""
         psd, nonneg, inv = self._blocks()
         rows = [np.stack(nonneg, axis=1)]  # 7 × n_nonneg
         sizes = [len(nonneg)]
-        self._inv_rows = []
+        inv_rows = []
         off = len(nonneg)
         for k, M in enumerate(psd):
             i, j, s = _SVEC[M.shape[1]]
             rows.append(M[:, i, j] * s)
             if k in inv:
-                self._inv_rows.append((off, off + len(i)))
+                inv_rows.append((off, off + len(i)))
             off += len(i)
             sizes.append(M.shape[1])
-        S = np.concatenate(rows, axis=1)  # 7 × m: row 0 = b, rows 1.. = the columns of −A
-        return sp.csc_matrix(-S[1:].T), S[0].copy(), sizes
+        return np.concatenate(rows, axis=1), sizes, inv_rows
 
-    def _cones(self, sizes: list[int]) -> list:
-        return [clarabel.NonnegativeConeT(sizes[0])] + [clarabel.PSDTriangleConeT(n) for n in sizes[1:]]
+    def _assemble(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A's nonzeros in the fixed pattern, b) for the current parameter values."""
+        S = self._S0 + np.tensordot(self._pvec(), self._T, axes=1)
+        return -S[1:][self._pat_cols, self._pat_rows], S[0]
 
     def solve(self, solver: str = "CLARABEL"):
         from services.gains.sdp import Point  # sdp imports cvxpy; this module must not at import time
 
         if solver != "CLARABEL":
             raise ValueError(f"ConicSynthesisSDP solves with CLARABEL only, got {solver!r}.")
-        A, b, sizes = self._assemble()
+        data, b = self._assemble()
         try:
-            res = clarabel.DefaultSolver(self._P, self._q, A, b, self._cones(sizes), self._settings).solve()
+            if self._solver is None or not self._update:
+                A = sp.csc_matrix((data, self._pat_rows, self._indptr), shape=self._shape)
+                self._solver = clarabel.DefaultSolver(self._P, self._q, A, b, self._cones_list, self._settings)
+            else:
+                self._solver.update(A=data, b=b)
+            res = self._solver.solve()
         except Exception:  # noqa: BLE001 - a solver failure is a status here, as cvxpy's SolverError is
+            self._solver = None
             self.last = None
             return Point("solver_error", math.inf)
         st = _STATUS.get(str(res.status), "solver_error")
@@ -183,7 +243,7 @@ class ConicSynthesisSDP:
             return Point(st, math.inf)
         self.last = (x, np.asarray(res.z, dtype=float))
         Wt = np.array([[x[0], x[1]], [x[1], x[2]]])
-        return Point(st, float(x[5]), (Wt, x[3:5].reshape(1, 2)), float(self.lam.value))
+        return Point(st, float(x[5] + TIE * x[2]), (Wt, x[3:5].reshape(1, 2)), float(self.lam.value))
 
     def dmu_dlam(self) -> float | None:
         """dμ*/dλ at the last solution (envelope theorem on the invariance duals); None without one."""

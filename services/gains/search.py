@@ -52,13 +52,23 @@ class Probe:
     point: object
 
 
-def derivative_search(evaluate: Callable[[float], Probe], hint: float | None = None
-                      ) -> tuple[Probe | None, int]:
+def derivative_search(evaluate: Callable[[float], Probe], hint: float | None = None,
+                      accept: Callable[[Probe], bool] | None = None) -> tuple[Probe | None, int]:
     """Minimise evaluate(λ).value over λ in [LAM_LO, LAM_HI] (see the module docstring); (best probe, solves).
 
-    None if no λ was feasible.
+    The result is the feasible probe of least value that `accept` passes (the numpy check, asked
+    lazily from the best down, so once in the usual case); None if there is none.
     """
     probes: dict[float, Probe] = {}
+    _search(evaluate, hint, probes)
+    for p in sorted((p for p in probes.values() if math.isfinite(p.value)), key=lambda p: p.value):
+        if accept is None or accept(p):
+            return p, len(probes)
+    return None, len(probes)
+
+
+def _search(evaluate: Callable[[float], Probe], hint: float | None, probes: dict[float, Probe]) -> None:
+    """The search itself: fills `probes` (log λ rounded → Probe)."""
     t_lo, t_hi = math.log(LAM_LO), math.log(LAM_HI)
 
     def f(t: float) -> Probe:
@@ -73,10 +83,6 @@ def derivative_search(evaluate: Callable[[float], Probe], hint: float | None = N
     def flat(p: Probe) -> bool:
         return abs(p.g) <= RTOL * abs(p.value)
 
-    def best() -> Probe | None:
-        feas = [p for p in probes.values() if math.isfinite(p.value)]
-        return min(feas, key=lambda p: p.value) if feas else None
-
     # 1. a feasible start: the hint, else λ = 1, else the golden search's grid by distance.
     t0 = math.log(hint) if hint is not None and math.isfinite(hint) and LAM_LO <= hint <= LAM_HI else 0.0
     p = f(t0)
@@ -87,9 +93,9 @@ def derivative_search(evaluate: Callable[[float], Probe], hint: float | None = N
             if ok(p):
                 break
         else:
-            return best(), len(probes)  # None: nothing feasible on the grid (or, never seen, no derivative)
+            return  # None: nothing feasible on the grid (or, never seen, no derivative)
     if flat(p):
-        return p, len(probes)  # stationary (μ flat where the decay rate binds)
+        return  # stationary (μ flat where the decay rate binds)
     # 2. bracket: downhill by HINT_STEP, the stride doubling, until g changes sign or the problem turns infeasible
     sgn = -1.0 if p.g > 0 else 1.0
     a, pa, prev = math.log(p.lam), p, None
@@ -99,14 +105,14 @@ def derivative_search(evaluate: Callable[[float], Probe], hint: float | None = N
     interior = edge = None
     while len(probes) < MAX_EVALS:
         if (a >= t_hi) if sgn > 0 else (a <= t_lo):
-            return pa, len(probes)  # the range ends downhill: its end is the best (as on the golden grid)
+            return  # the range ends downhill: its end is the best (as on the golden grid)
         t = min(max(a + sgn * stride, t_lo), t_hi)
         q = f(t)
         if not ok(q):
             edge = (a, pa, t, prev)
             break
         if flat(q):
-            return q, len(probes)
+            return
         if q.g * sgn > 0:  # g changed sign: the minimum is between
             interior = ((a, pa), (t, q)) if sgn > 0 else ((t, q), (a, pa))
             break
@@ -118,7 +124,7 @@ def derivative_search(evaluate: Callable[[float], Probe], hint: float | None = N
         a, pa, b, prev = edge
         w = abs(b - a)
         if w <= math.log(EDGE_TOL) or abs(pa.g) * w <= RTOL * abs(pa.value):
-            return pa, len(probes)
+            return
         t = a + 0.5 * (b - a)
         if prev is not None:
             t1, q1 = prev
@@ -130,7 +136,7 @@ def derivative_search(evaluate: Callable[[float], Probe], hint: float | None = N
         if not ok(q):
             edge = (a, pa, t, prev)
         elif flat(q):
-            return q, len(probes)
+            return
         elif q.g * sgn > 0:
             interior = ((a, pa), (t, q)) if sgn > 0 else ((t, q), (a, pa))
             edge = None
@@ -154,7 +160,7 @@ def derivative_search(evaluate: Callable[[float], Probe], hint: float | None = N
         if not ok(q):  # not an interval after all (never seen): stop with the best so far
             break
         if flat(q):
-            return q, len(probes)
+            return
         if q.g < 0:
             interior, gl = ((t, q), (hi, ph)), q.g
             kept = kept + 1 if kept > 0 else 1  # hi kept
@@ -165,4 +171,4 @@ def derivative_search(evaluate: Callable[[float], Probe], hint: float | None = N
             kept = kept - 1 if kept < 0 else -1  # lo kept
             if kept <= -2:
                 gl *= 0.5
-    return best(), len(probes)
+    return

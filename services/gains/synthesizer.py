@@ -286,13 +286,12 @@ class GainSynthesizer:
             sdp.wl[0].value, sdp.wl[1].value = w_s[0] ** 2 / lam, w_s[1] ** 2 / lam
             pt = sdp.solve(solver)
             last_status["s"] = pt.status
-            if verify and math.isfinite(pt.value) and (solver == "SCS" or pt.status != cp.OPTIMAL or conic):
+            if verify and math.isfinite(pt.value) and (solver == "SCS" or pt.status != cp.OPTIMAL):
                 # Only points that pass the numpy check compete (SCS can report optimal or
-                # optimal_inaccurate for a point that violates an LMI). Through cvxpy, CLARABEL's
-                # optimal points (margin 1e-6, interior point) are checked once, in check_certificate;
-                # on the conic route one optimal point in the flat region where the decay rate binds
-                # missed the initial-set containment by 2e-8, so there every point is checked (the
-                # vectorised check: about 0.1 ms, a tenth of the solve).
+                # optimal_inaccurate for a point that violates an LMI). CLARABEL's optimal points
+                # (margin 1e-6, interior point) are checked once: through cvxpy in check_certificate,
+                # on the conic route also by the search's `accept` below (one optimal point in the flat
+                # region where the decay rate binds missed the initial-set containment by 2e-8 there).
                 bad = check_axis(self._axis_certificate(spec, pt, 0), self.control_hz)
                 if bad:
                     rejected[:] = bad
@@ -307,7 +306,15 @@ class GainSynthesizer:
                 g = sdp.dmu_dlam() if math.isfinite(pt.value) else None
                 return Probe(lam, pt.value, None if g is None else g * lam, pt)
 
-            pr, n = derivative_search(probe, hint)
+            def accept(pr: Probe) -> bool:
+                if not verify:
+                    return True
+                bad = check_axis(self._axis_certificate(spec, pr.point, 0), self.control_hz)
+                if bad:
+                    rejected[:] = bad
+                return not bad
+
+            pr, n = derivative_search(probe, hint, accept)
             best = pr.point if pr is not None else None
         else:
             best, n = line_search(evaluate, hint)
