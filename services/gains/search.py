@@ -1,29 +1,31 @@
-"""The λ line search with derivatives: bracket from the previous optimum, then bisection or secant.
+"""The λ line search with derivatives: from the previous optimum downhill, then regula falsi or bisection.
 
 μ*(λ), the optimal synthesis objective at a fixed S-procedure multiplier λ, is finite on an
-interval of λ and, where finite, smooth with the derivative the conic solve returns
-(services/gains/conic.py, envelope theorem). On every request measured (the load cycle of
-the bench, steps, narrow and wide intervals) it is convex in t = log λ, and its minimum lies
-either inside the interval (g = dμ/dt = 0) or at the interval's end (μ still falling where
-the problem turns infeasible; the default θ and x problems). The golden-section search of
-services/gains/sdp.py (`line_search`) uses values only and spends about 17 solves per axis
-on a first solve, 8–15 on a re-solve; this one spends about 5–9 and 3–6:
+interval of λ and, where finite, smooth with the derivative the solve returns (the duals of
+the invariance LMIs, envelope theorem: services/gains/conic.py, sdp.SynthesisSDP.dmu_dlam).
+On every request measured it is convex in t = log λ with its minimum just inside the upper
+end of the interval (the default θ and x problems: at about 0.94 of λ_max = y/ē1, where dμ/dt
+rises steeply) or flat (the decay rate binds: any λ there is optimal). The golden-section
+search of services/gains/sdp.py (`line_search`, values only) spends 17 solves per axis on a
+first solve and 8–15 on a re-solve; this one 6–8 and 2–11:
 
 1. start at the hint (the last optimum for this axis and structure) or at λ = 1, the
    geometric centre of [LAM_LO, LAM_HI]; if that is infeasible, the points of the golden
    search's grid and its midpoints (17 points, a factor 1.78 apart) in order of distance,
    so an infeasible request is declared infeasible after the same coverage as before;
-2. step downhill (against the sign of g) by a factor HINT_STEP, the log-stride doubling
-   while g keeps its sign, until g changes sign (an interior bracket) or the problem turns
-   infeasible (an end bracket), or the range [LAM_LO, LAM_HI] ends;
-3. an interior bracket is refined by the secant on g (safeguarded inside the bracket) until
-   the convexity bound on what the bracket can still gain (tangents at its ends) is below
-   RTOL of μ; an end bracket by bisection until it is narrower than a factor EDGE_TOL (or
-   the tangent bound is below RTOL), keeping the last feasible point.
+2. step downhill (against the sign of g = dμ/dt) by a factor HINT_STEP (less where μ is
+   nearly flat at the start), the stride doubling while g keeps its sign, until g changes
+   sign (an interior bracket), the problem turns infeasible (an end bracket) or the range
+   [LAM_LO, LAM_HI] ends;
+3. an end bracket is cut at the zero of g extrapolated from the last two feasible probes
+   (kept in the bracket's 10–60 %) or halved, until it is narrower than a factor EDGE_TOL or
+   g changes sign; an interior bracket by regula falsi on g with the Illinois rule, until the
+   convexity bound (the tangents at its ends) says it cannot gain RTOL of μ any more.
 
-Any feasible λ gives a valid certificate (the check decides, not the search): the search
-only decides how gentle the gains are, and the certified |θ̇| bound does not depend on it
-where the output peak binds. Pure Python.
+The result is the feasible probe of least μ that passes `accept` (the numpy check). Any
+feasible λ gives a valid certificate (the check decides, not the search): the search only
+decides how gentle the gains are; the certified |θ̇| bound does not depend on λ where the
+output peak binds. Pure Python.
 """
 
 from __future__ import annotations
