@@ -85,6 +85,14 @@ def test_fast_synthesis_is_never_looser_and_solves_fewer_sdps(both):
     assert sum(f.solves for _, f in both) <= 0.6 * sum(g.solves for g, _ in both)
 
 
+def test_cold_narrow_interval_is_not_looser():
+    """55–65 kg from a fresh synthesizer: the output peak does not bind and μ is nearly flat in λ, so the bound
+    depends on where the search stops (a start near λ = 0.9 y/ē1 stopped where it was 6e-3 rad/s looser)."""
+    g, f = GainSynthesizer(method="golden").solve((55.0, 65.0)), GainSynthesizer().solve((55.0, 65.0))
+    assert f.theta_rate_bound <= g.theta_rate_bound and f.solves < g.solves
+    assert f.axes["theta"].effort <= g.axes["theta"].effort * (1 + 1e-6)
+
+
 def test_unknown_method_is_a_value_error():
     with pytest.raises(ValueError):
         GainSynthesizer(method="bisection")
