@@ -420,6 +420,7 @@ class FuzzySystem:
         w_m[:-1] += dx * (2 * x[:-1] + x[1:]) / 6
         w_m[1:] += dx * (x[:-1] + 2 * x[1:]) / 6
         self._w = np.stack([w_a, w_m], axis=1)  # (G, 2)
+        self._fast = _FastPath.build(spec) if spec.method == "exact" else None
 
     # -- construction --
 
@@ -506,7 +507,21 @@ class FuzzySystem:
     # -- inference --
 
     def infer(self, d_l: float, d_f: float, d_r: float, a_f_deg: float) -> float:
-        """Steering angle A_D [deg, positive = turn right] for distances [m] and goal angle A_F [deg]."""
+        """Steering angle A_D [deg, positive = turn right] for distances [m] and goal angle A_F [deg].
+
+        With method "exact" and output terms that form a chain (the default file's do) this is
+        the closed-form scalar engine `_FastPath` (a few µs); otherwise, and always for
+        `infer_many`, the vectorised engine (`infer_reference`). The two agree to ~1e-13 deg.
+        """
+        if self._fast is not None:
+            return self._fast.infer(d_l, d_f, d_r, a_f_deg)
+        return self.infer_reference(d_l, d_f, d_r, a_f_deg)
+
+    def infer_reference(self, d_l: float, d_f: float, d_r: float, a_f_deg: float) -> float:
+        """`infer` through the vectorised engine (the kink-locating centroid), whatever the terms.
+
+        The reference the closed-form path is tested and benchmarked against.
+        """
         return float(self.infer_many(np.array([[d_l, d_f, d_r, a_f_deg]], dtype=float))[0])
 
     def infer_many(self, x: np.ndarray) -> np.ndarray:
@@ -621,6 +636,165 @@ class FuzzySystem:
         np.clip(pts, self._out_lo, self._out_hi, out=pts)
         pts.sort(axis=1)
         return pts
+
+
+class _FastPath:
+    """Scalar inference for one input with a closed-form exact centroid (method "exact").
+
+    It applies when the output terms form a chain: sorted by peak, p_0 < p_1 < ..., each term
+    starts at or after the previous peak (l_k >= p_(k-1)) and ends at or before the next one
+    (r_k <= p_(k+1)); the default file's terms do (r_k = l_(k+2) = p_(k+1)). Then on
+    [p_k, p_(k+1)] only two clipped edges are non-zero: g = max(0, min(h_k, fall_k)), which never
+    increases, and f = max(0, min(h_(k+1), rise_(k+1))), which never decreases, so the aggregate
+    max(g, f) crosses over at most once. Its kinks there are the interval ends, where each edge
+    reaches its clip level or 0, and that crossing (found exactly: between consecutive kinks of
+    g and f, g - f is linear); between kinks the aggregate is linear, so area and first moment
+    are exact trapezoid sums. Left of p_0 only the rise of the first term counts, right of the
+    last peak only the fall of the last; everything is cut to the output universe.
+
+    Memberships, rule strengths (min) and clip levels (max) are the vectorised engine's
+    formulas on Python floats (the same IEEE operations, so the same bits); only the centroid's
+    summation order differs (agreement ~1e-13 deg; tests/unit/test_fuzzy_fast.py holds it to 1e-9).
+    Only rules whose four input terms all have membership > 0 are visited (at most 16 of them).
+    """
+
+    __slots__ = ("_inputs", "_table", "_dims", "_n_out", "_segments", "_source")
+
+    def __init__(self, inputs, table, dims, n_out, segments, source):
+        self._inputs, self._table, self._dims = inputs, table, dims
+        self._n_out, self._segments, self._source = n_out, segments, source
+
+    @classmethod
+    def build(cls, spec: _Spec) -> _FastPath | None:
+        """The fast path for `spec`, or None if its output terms do not form a chain."""
+        tris = list(spec.output.terms.values())
+        order = sorted(range(len(tris)), key=lambda k: tris[k].peak)
+        chain = [tris[k] for k in order]
+        for prev, cur in itertools.pairwise(chain):
+            if not (prev.peak < cur.peak and cur.left >= prev.peak and prev.right <= cur.peak):
+                return None
+        pos = {k: j for j, k in enumerate(order)}  # file index of an output term -> chain position
+        lo, hi = spec.output.universe
+        # Segments (a, b, g, f): on [a, b] the fall of chain term g and the rise of chain term f
+        # (-1: none) make the aggregate. Each edge is stored as the engine evaluates it.
+        bounds = [(-math.inf, chain[0].peak, -1, 0)]
+        bounds += [(chain[j].peak, chain[j + 1].peak, j, j + 1) for j in range(len(chain) - 1)]
+        bounds.append((chain[-1].peak, math.inf, len(chain) - 1, -1))
+        segments = []
+        for a, b, g, f in bounds:
+            a, b = max(a, lo), min(b, hi)
+            if b > a:
+                fall = None if g < 0 else (chain[g].right, 1.0 / (chain[g].right - chain[g].peak),
+                                           chain[g].right - chain[g].peak)
+                rise = None if f < 0 else (chain[f].left, 1.0 / (chain[f].peak - chain[f].left),
+                                           chain[f].peak - chain[f].left)
+                segments.append((a, b, g, f, fall, rise))
+        inputs = []
+        for var in spec.inputs:
+            inputs.append((var.universe[0], var.universe[1],
+                           tuple((j, t.left, t.right, 1.0 / (t.peak - t.left), 1.0 / (t.right - t.peak))
+                                 for j, t in enumerate(var.terms.values()))))
+        dims = tuple(len(v.terms) for v in spec.inputs)
+        table = [0] * math.prod(dims)
+        names = [v.term_names for v in spec.inputs]
+        out_names = spec.output.term_names
+        for r in spec.rules:
+            a, b, c, d = (names[i].index(t) for i, t in enumerate(r.conditions))
+            table[((a * dims[1] + b) * dims[2] + c) * dims[3] + d] = pos[out_names.index(r.consequent)]
+        return cls(tuple(inputs), table, dims, len(chain), tuple(segments), spec.source)
+
+    def infer(self, d_l: float, d_f: float, d_r: float, a_f_deg: float) -> float:
+        x = [float(d_l), float(d_f), float(d_r), float(a_f_deg)]
+        isfinite = math.isfinite
+        if not (isfinite(x[0]) and isfinite(x[1]) and isfinite(x[2]) and isfinite(x[3])):
+            raise FuzzyInputError("fuzzy inputs must be finite, got "
+                                  + ", ".join(f"{n} = {v}" for n, v in zip(INPUTS, x, strict=True)))
+        a = x[3]
+        if not -180.0 <= a < 180.0:  # as `FuzzySystem._prepare`: values in range pass untouched
+            x[3] = (a + 180.0) % 360.0 - 180.0
+        # Memberships > 0 of every input (the engine's clip and triangle formula, on floats).
+        mus = []
+        for v, (lo, hi, terms) in zip(x, self._inputs, strict=True):
+            v = lo if v < lo else hi if v > hi else v
+            nz = []
+            for j, left, right, rise, fall in terms:
+                m1, m2 = (v - left) * rise, (right - v) * fall
+                m = m1 if m1 < m2 else m2
+                if m > 0.0:
+                    nz.append((j, m))
+            mus.append(nz)
+        # Clip level of every output term (chain order): max over the fired rules of min(mu).
+        act = [0.0] * self._n_out
+        table = self._table
+        _, n1, n2, n3 = self._dims
+        m0, m1_, m2_, m3 = mus
+        for i0, u0 in m0:
+            for i1, u1 in m1_:
+                u01 = u0 if u0 < u1 else u1
+                for i2, u2 in m2_:
+                    u012 = u01 if u01 < u2 else u2
+                    base = ((i0 * n1 + i1) * n2 + i2) * n3
+                    for i3, u3 in m3:
+                        s = u012 if u012 < u3 else u3
+                        k = table[base + i3]
+                        if s > act[k]:
+                            act[k] = s
+        area, moment = self._integrals(act)
+        if not area > 0.0:
+            raise FuzzyInferenceError("no fuzzy rule fired for " + _combo([f"{v:g}" for v in x]))
+        return moment / area
+
+    def _integrals(self, act: list[float]) -> tuple[float, float]:
+        """Area and first moment [deg] of the aggregate max_k min(h_k, term_k) on the universe."""
+        area = moment = 0.0
+        for a, b, g, f, fall, rise in self._segments:
+            hg = act[g] if g >= 0 else 0.0
+            hf = act[f] if f >= 0 else 0.0
+            if hg <= 0.0 and hf <= 0.0:
+                continue
+            pts = [a, b]
+            if hg > 0.0:
+                r, _, w = fall
+                for p in (r - hg * w, r):  # where the fall reaches its clip level, and 0
+                    if a < p < b:
+                        pts.append(p)
+            if hf > 0.0:
+                left, _, w = rise
+                for p in (left, left + hf * w):  # where the rise leaves 0, and reaches its level
+                    if a < p < b:
+                        pts.append(p)
+            pts.sort()
+            gy, fy = [], []
+            for p in pts:
+                if hg > 0.0:
+                    r, s, _ = fall
+                    y = (r - p) * s
+                    gy.append(0.0 if y < 0.0 else hg if y > hg else y)
+                else:
+                    gy.append(0.0)
+                if hf > 0.0:
+                    left, s, _ = rise
+                    y = (p - left) * s
+                    fy.append(0.0 if y < 0.0 else hf if y > hf else y)
+                else:
+                    fy.append(0.0)
+            x0, g0, f0 = pts[0], gy[0], fy[0]
+            y0 = g0 if g0 > f0 else f0
+            for x1, g1, f1 in zip(pts[1:], gy[1:], fy[1:], strict=True):
+                y1 = g1 if g1 > f1 else f1
+                d0, d1 = g0 - f0, g1 - f1
+                if d0 > 0.0 > d1:  # g and f cross inside (x0, x1), where both are linear
+                    xc = x0 + (x1 - x0) * (d0 / (d0 - d1))
+                    yc = g0 + (g1 - g0) * ((xc - x0) / (x1 - x0))
+                    dx = xc - x0
+                    area += dx * (y0 + yc) * 0.5
+                    moment += dx * (x0 * (2.0 * y0 + yc) + xc * (y0 + 2.0 * yc)) / 6.0
+                    x0, y0 = xc, yc
+                dx = x1 - x0
+                area += dx * (y0 + y1) * 0.5
+                moment += dx * (x0 * (2.0 * y0 + y1) + x1 * (y0 + 2.0 * y1)) / 6.0
+                x0, g0, f0, y0 = x1, g1, f1, y1
+        return area, moment
 
 
 @lru_cache(maxsize=1)

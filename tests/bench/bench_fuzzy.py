@@ -2,7 +2,11 @@
 
 Both engines are built from the same data file (the packaged default unless --rules) and
 timed side by side, in one run, on the same random inputs: each call is timed on its own
-with perf_counter_ns and the medians are reported, with their ratio (goal: >= 50x). The
+with perf_counter_ns and the medians are reported, with their ratio (goal: >= 50x). Our
+"exact" method is timed twice: `infer` (the closed-form scalar centroid, `_FastPath`) and
+`infer_reference` (the vectorised kink-locating engine it replaced for single calls), so the
+before/after figures come from the same run (goal: <= 15 µs median; `fast_vs_reference` is
+their ratio, `max_abs_diff_fast_vs_reference_deg` their largest disagreement). The
 scikit-fuzzy system uses the same universes (its input universes contain every triangle
 vertex, so its interpolated memberships are exact; its output universe is our output grid).
 Outputs are compared too, so a fast wrong answer shows.
@@ -90,6 +94,9 @@ def run_bench(calls: int = 50, repeat: int = 200, seed: int = 0, rules: str | No
         sysm.infer(*rows[0])  # warm-up
         t, y = _time_calls(sysm.infer, rows, repeat)
         engines[method] = (t, y)
+        if method == "exact":  # the engine `infer` used before the closed-form path: the baseline
+            sysm.infer_reference(*rows[0])
+            engines["exact_reference"] = _time_calls(sysm.infer_reference, rows, repeat)
     # A batch figure as well (the sweep's use).
     big = random_inputs(10_000, seed + 1)
     t0 = time.perf_counter()
@@ -116,6 +123,13 @@ def run_bench(calls: int = 50, repeat: int = 200, seed: int = 0, rules: str | No
         for name, (t, y) in engines.items()
     }
     result["batch_exact_us_per_row"] = batch_us
+    fast, ref = result["engines"]["exact"]["median_us"], result["engines"]["exact_reference"]["median_us"]
+    result["exact_fast_path"] = system.with_method("exact")._fast is not None
+    result["fast_vs_reference"] = ref / fast
+    result["max_abs_diff_fast_vs_reference_deg"] = float(
+        np.max(np.abs(engines["exact"][1] - engines["exact_reference"][1])))
+    result["goal_exact_median_us"] = 15.0
+    result["goal_exact_median_met"] = bool(fast <= 15.0)
     ours = result["engines"][system.method]["median_us"]
     sk_fast = min(result["engines"]["skfuzzy_cache_true"]["median_us"],
                   result["engines"]["skfuzzy_cache_false"]["median_us"])
@@ -133,6 +147,11 @@ def _print_table(r: dict) -> None:
         print(f"  {name:<22} {e['median_us']:>11.1f} {e['p90_us']:>11.1f} {e['calls_timed']:>7d} "
               f"{e['max_abs_diff_vs_skfuzzy_deg']:>18.2e} °")
     print(f"  batch infer_many (exact): {r['batch_exact_us_per_row']:.1f} µs per row")
+    verdict = "met" if r["goal_exact_median_met"] else "NOT met"
+    print(f"  exact, closed form (infer) against the vectorised engine (infer_reference): "
+          f"{r['engines']['exact']['median_us']:.1f} µs against {r['engines']['exact_reference']['median_us']:.1f} µs"
+          f" median, x{r['fast_vs_reference']:.1f}; max |Δ| {r['max_abs_diff_fast_vs_reference_deg']:.1e}° "
+          f"(goal <= {r['goal_exact_median_us']:.0f} µs: {verdict})")
     verdict = "met" if r["goal_met"] else "NOT met"
     print(f"  speed-up of the default method ({r['default_method']}) over the fastest skfuzzy: "
           f"{r['speedup_vs_fastest_skfuzzy']:.0f}x (goal >= {r['goal_speedup']:.0f}x: {verdict})")
