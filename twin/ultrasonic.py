@@ -127,6 +127,15 @@ class RangerArray:
             "_sector_idx",
             tuple(np.array([k for k, r in enumerate(rangers) if r.sector == s]) for s in SECTORS),
         )
+        # The same tables as Python scalars for `measure`'s per-ranger arithmetic (3 values: a
+        # Python loop is cheaper than a dozen numpy calls), and the ray groups' first indices.
+        object.__setattr__(self, "_starts", np.cumsum([0] + [r.n_rays for r in rangers[:-1]]))
+        object.__setattr__(self, "_reach_extra", float(self._max.max()))
+        object.__setattr__(self, "_limits", tuple((r.min_range, r.max_range) for r in rangers))
+        object.__setattr__(self, "_noisy", bool(np.any(self._std > 0) or np.any(self._pdrop > 0)))
+        object.__setattr__(self, "_sector_lists",
+                           tuple(tuple(int(k) for k in idx) for idx in self._sector_idx))
+        object.__setattr__(self, "_cap", float(min(self._max.max(), READING_CAP)))
 
     @classmethod
     def default(
@@ -157,17 +166,16 @@ class RangerArray:
     @property
     def max_range(self) -> float:
         """Largest max_range of the array (m), capped at 5 m."""
-        return float(min(self._max.max(), READING_CAP))
+        return self._cap
 
     def raw(self, world: World, x: float, y: float, theta: float) -> np.ndarray:
         """Noise-free surface distance (m) per ranger: the cone minimum clipped to [min_range, max_range]."""
         r = world.robot_radius
-        reach = float(self._max.max()) + r
+        reach = self._reach_extra + r
         hits = world.ray_cast((x, y), theta + self._body_angles, reach)
         # A ray that reached the cap saw nothing; keep "no echo" exact instead of (max + r) − r.
         cast = np.where(hits < reach, hits - r, np.inf)
-        per = np.full(len(self.rangers), np.inf)
-        np.minimum.at(per, self._owner, cast)
+        per = np.minimum.reduceat(cast, self._starts)  # each ranger's rays are contiguous
         return np.clip(per, self._min, self._max)
 
     def measure(
@@ -177,16 +185,23 @@ class RangerArray:
 
         `rng` is required when any ranger has noise or dropouts; without it the reading is noise-free.
         """
-        d = self.raw(world, x, y, theta)
-        echo = d < self._max
-        dropped = np.zeros(len(d), dtype=bool)
+        d = self.raw(world, x, y, theta).tolist()
+        n = len(d)
+        dropouts = 0
         if rng is not None:
-            noise = rng.standard_normal(len(d)) * self._std
-            dropped = rng.random(len(d)) < self._pdrop
-            d = np.where(echo, np.clip(d + noise, self._min, self._max), d)
-        elif np.any(self._std > 0) or np.any(self._pdrop > 0):
+            # Drawn whatever the outcome (n normals, then n uniforms), so a seeded run repeats.
+            noise = (rng.standard_normal(n) * self._std).tolist()
+            dropped = (rng.random(n) < self._pdrop).tolist()
+            for k, ((lo, hi), v, e, drop) in enumerate(zip(self._limits, d, noise, dropped, strict=True)):
+                if drop:
+                    d[k] = hi
+                    dropouts += 1
+                elif v < hi:  # an echo: noise, then clipped as np.clip does (max, then min)
+                    v = v + e
+                    v = lo if v < lo else v
+                    d[k] = hi if v > hi else v
+        elif self._noisy:
             raise ValueError("a ranger array with noise or dropouts needs a random generator (rng)")
-        d = np.where(dropped, self._max, d)
-        cap = self.max_range
-        sectors = [float(min(d[idx].min(), READING_CAP)) if len(idx) else cap for idx in self._sector_idx]
-        return Reading(sectors[0], sectors[1], sectors[2], cap, int(dropped.sum()))
+        cap = self._cap
+        sectors = [min(min(d[k] for k in idx), READING_CAP) if idx else cap for idx in self._sector_lists]
+        return Reading(sectors[0], sectors[1], sectors[2], cap, dropouts)

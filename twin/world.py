@@ -191,6 +191,10 @@ class World:
         scalar = np.ndim(angles) == 0 and np.ndim(origin) == 1
         o = np.asarray(origin, dtype=float)
         ang = np.asarray(angles, dtype=float)
+        if o.shape == (2,) and ang.ndim == 1:
+            dx, dy = np.cos(ang), np.sin(ang)
+            if dx.all() and dy.all():  # the sonars' case; an axis-parallel ray takes the general path
+                return self._fan(float(o[0]), float(o[1]), dx, dy, float(max_range))
         ox, oy, ang = np.broadcast_arrays(o[..., 0], o[..., 1], ang)
         dx, dy = np.cos(ang), np.sin(ang)
         t = np.full(ang.shape, float(max_range))
@@ -201,6 +205,35 @@ class World:
         if len(self._circ):
             t = np.minimum(t, self._circles(ox, oy, dx, dy).min(axis=-1))
         return _out(np.maximum(t, 0.0), scalar)
+
+    def _fan(self, ox: float, oy: float, dx: np.ndarray, dy: np.ndarray, max_range: float) -> np.ndarray:
+        """`ray_cast` of a fan of rays (directions dx, dy, no component 0) from one point (ox, oy).
+
+        The general path's formulas on the same operands, so the same bits, in about a third
+        of its numpy calls: what depends only on the origin is computed once per obstacle
+        instead of once per ray, and no component is 0, so no division needs guarding.
+        """
+        if not (0.0 <= ox <= self.width and 0.0 <= oy <= self.height):
+            return np.zeros(dx.shape)  # outside the room: the general path's 0
+        tx = np.where(dx > 0, self.width - ox, -ox) / dx
+        ty = np.where(dy > 0, self.height - oy, -oy) / dy
+        t = np.minimum(np.minimum(tx, ty), max_range)
+        if len(self._box_lo):
+            dxc, dyc = dx[:, None], dy[:, None]
+            t1, t2 = (self._box_lo[:, 0] - ox) / dxc, (self._box_hi[:, 0] - ox) / dxc
+            u1, u2 = (self._box_lo[:, 1] - oy) / dyc, (self._box_hi[:, 1] - oy) / dyc
+            tmin = np.maximum(np.maximum(np.minimum(t1, t2), np.minimum(u1, u2)), 0.0)
+            tmax = np.minimum(np.maximum(t1, t2), np.maximum(u1, u2))
+            t = np.minimum(t, np.where(tmax >= tmin, tmin, np.inf).min(axis=1))
+        if len(self._circ):
+            cx, cy, r = self._circ[:, 0], self._circ[:, 1], self._circ[:, 2]
+            mx, my = ox - cx, oy - cy
+            b = mx * dx[:, None] + my * dy[:, None]
+            disc = b * b - (mx * mx + my * my - r * r)
+            root = np.sqrt(np.maximum(disc, 0.0))
+            hit = (disc >= 0) & (root - b >= 0)
+            t = np.minimum(t, np.where(hit, np.maximum(-b - root, 0.0), np.inf).min(axis=1))
+        return np.maximum(t, 0.0)
 
     def _walls(self, ox, oy, dx, dy) -> np.ndarray:
         inside = (ox >= 0) & (ox <= self.width) & (oy >= 0) & (oy <= self.height)

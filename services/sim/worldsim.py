@@ -42,7 +42,7 @@ import numpy as np
 from services.common.gate import Command, GateParams, PlantGate
 from services.common.limits import A_SAFE, REST_SPEED
 from services.common.model import CONTROL_HZ, DEFAULT_F_MAX, PHYSICS_HZ, PlantParams
-from services.common.reference import RefSample, reference_at
+from services.common.reference import RefSample
 from services.controller.core import ControllerParams, ControllerState, step
 from services.sim.batch import _resolve_gains
 from services.sim.metrics import RunMetrics, WorldMetrics
@@ -243,8 +243,9 @@ def simulate_world(
     range_log: list[tuple] = []
     plan_log: list[tuple] = []
     plan_modes: Counter[str] = Counter()
-    XY = np.empty((n + 1, 2))  # positions and linear velocities, for the world metrics after the loop
-    VXY = np.empty((n + 1, 2))
+    xy_log: list[tuple[float, float]] = []  # positions and linear velocities per tick, for the world
+    vxy_log: list[tuple[float, float]] = []  # metrics after the loop (lists: cheaper than array stores)
+    ref_f: tuple | None = None  # the reference sample's components as Python floats (see step 4)
     plan_ticks: list[tuple[int, float, str]] = []  # (tick, θ̇_d, mode) per planner step
     max_thd_tracked = 0.0
     stop_ticks = 0
@@ -256,8 +257,9 @@ def simulate_world(
         x, y, th = float(X[0]), float(X[1]), float(X[2])
         # 1. state; its clearance is evaluated for all ticks at once after the loop (it does not
         # feed back: there is no contact model), with the same World.clearance.
-        XY[k, 0], XY[k, 1] = x, y
-        VXY[k, 0], VXY[k, 1] = float(Xdot[0]), float(Xdot[1])
+        vx, vy = float(Xdot[0]), float(Xdot[1])
+        xy_log.append((x, y))
+        vxy_log.append((vx, vy))
         # 2. sensing on the ranger grid
         if t_ns % ranger_ns == 0:
             reading = sensors.measure(world, x, y, th, rng)
@@ -271,6 +273,7 @@ def simulate_world(
             plan_ticks.append((k, float(out.Xd_dot[2]), out.mode))
             ref = RefSample(stamp_ns=t_ns, Xd=out.Xd, Xd_dot=out.Xd_dot, Xd_ddot=out.Xd_ddot,
                             next_ns=t_ns + plan_ns, mode=out.mode)
+            ref_f = (ref.stamp_ns, *ref.Xd.tolist(), *ref.Xd_dot.tolist(), *ref.Xd_ddot.tolist())
             if record:
                 plan_log.append((t_s, x, y, th, reading.d_left, reading.d_front, reading.d_right,
                                  *out.Xd, *out.Xd_dot, out.mode))
@@ -281,9 +284,14 @@ def simulate_world(
         rep, X_next, Xdot_next = plant_step(gate, plant, t_ns, X, Xdot, Command(t_ns, u, cmode), dt, substeps,
                                             advance=k < n)
         u_sat, sat = rep.u_applied, rep.saturated
-        if ref is not None:
-            Xd, Xd_dot, _ = reference_at(ref, t_ns)
-            w = abs(float(Xd_dot[2]))
+        if ref_f is not None:
+            # `reference_at(ref, t_ns)` on Python floats: the same operations in the same order
+            # (Xd + Ẋd Δt + (½ Ẍd) Δt², Ẋd + Ẍd Δt), so the same bits, without five small arrays.
+            stamp, xd0, xd1, xd2, xv0, xv1, xv2, xa0, xa1, xa2 = ref_f
+            d = (t_ns - stamp) / 1e9
+            dd = d * d
+            Xd = (xd0 + xv0 * d + 0.5 * xa0 * dd, xd1 + xv1 * d + 0.5 * xa1 * dd, xd2 + xv2 * d + 0.5 * xa2 * dd)
+            w = abs(xv2 + xa2 * d)
             if w > max_thd_tracked:
                 max_thd_tracked = w
         else:
@@ -292,12 +300,13 @@ def simulate_world(
         if record:
             T[k], XS[k], VS[k], US[k] = t_s, X, Xdot, u_sat
             XDS[k] = Xd if Xd is not None else np.nan
-        if arrived_seen and math.hypot(gx - x, gy - y) <= tol and math.hypot(VXY[k, 0], VXY[k, 1]) < REST_SPEED:
+        if arrived_seen and math.hypot(gx - x, gy - y) <= tol and math.hypot(vx, vy) < REST_SPEED:
             stop_reason, k_end = "arrived", k
             break
         X, Xdot = X_next, Xdot_next
 
-    xy = XY[: k_end + 1]
+    xy = np.array(xy_log[: k_end + 1], dtype=float).reshape(-1, 2)
+    VXY = np.array(vxy_log[: k_end + 1], dtype=float).reshape(-1, 2)
     clear = np.asarray(world.clearance(xy[:, 0], xy[:, 1]), dtype=float)
     # Replay the run through the run summary's WorldMetrics (same definitions as the distributed
     # run): per tick, this tick's reference (if any) first, as the loop above ran them, then the state.

@@ -115,3 +115,42 @@ def test_bad_config_rejected():
         RangerConfig(0.0, "front", dropout_prob=1.5)
     with pytest.raises(ValueError, match="at least one ranger"):
         RangerArray(())
+
+
+def _reference_measure(arr: RangerArray, world: World, x, y, theta, rng):
+    """The array's measurement as the all-numpy code computed it before the scalar rewrite (the oracle)."""
+    r = world.robot_radius
+    reach = float(arr._max.max()) + r
+    hits = world.ray_cast(np.array([[x, y]]), theta + arr._body_angles, reach)  # the general ray path
+    cast = np.where(hits < reach, hits - r, np.inf)
+    per = np.full(len(arr.rangers), np.inf)
+    np.minimum.at(per, arr._owner, cast)
+    d = np.clip(per, arr._min, arr._max)
+    echo = d < arr._max
+    noise = rng.standard_normal(len(d)) * arr._std
+    dropped = rng.random(len(d)) < arr._pdrop
+    d = np.where(echo, np.clip(d + noise, arr._min, arr._max), d)
+    d = np.where(dropped, arr._max, d)
+    cap = float(min(arr._max.max(), 5.0))
+    sectors = [float(min(d[idx].min(), 5.0)) if len(idx) else cap for idx in arr._sector_idx]
+    return (*sectors, cap, int(dropped.sum()))
+
+
+@pytest.mark.parametrize("per_sector, noise, drop", [(1, 0.0, 0.0), (1, 0.05, 0.0), (3, 0.1, 0.2), (2, 0.0, 0.5)])
+def test_measure_is_bit_identical_to_the_numpy_reference(per_sector, noise, drop):
+    world = World(8.0, 6.0, (Box((4.0, 3.0), (1.0, 2.0)), Circle((2.0, 1.5), 0.5), Circle((6.5, 4.5), 0.8)),
+                  robot_radius=R)
+    arr = RangerArray.default(noise_std=noise, dropout_prob=drop, per_sector=per_sector)
+    poses = np.random.default_rng(7).uniform([0.2, 0.2, -4.0], [7.8, 5.8, 4.0], size=(200, 3))
+    rng_a, rng_b = np.random.default_rng(3), np.random.default_rng(3)
+    for x, y, th in poses:
+        got = arr.measure(world, x, y, th, rng_a)
+        want = _reference_measure(arr, world, x, y, th, rng_b)
+        assert (got.d_left, got.d_front, got.d_right, got.max_range, got.dropouts) == want
+        assert all(type(v) is float for v in (got.d_left, got.d_front, got.d_right, got.max_range))
+
+
+def test_left_only_array_reads_the_cap_in_empty_sectors():
+    arr = RangerArray((RangerConfig(math.pi / 4, "left", max_range=3.0),))
+    r = arr.measure(World(10.0, 10.0, robot_radius=R), 5.0, 5.0, 0.0)
+    assert r.d_front == r.d_right == r.max_range == 3.0

@@ -146,3 +146,35 @@ def test_invalid_geometry_rejected():
     with pytest.raises(WorldError, match="max_range"):
         World(5.0, 5.0).ray_cast((1.0, 1.0), 0.0, 0.0)
     assert issubclass(WorldError, ValueError)
+
+
+def _random_world(rng: np.random.Generator) -> World:
+    boxes = [Box((float(rng.uniform(0, 10)), float(rng.uniform(0, 8))), (float(rng.uniform(0.2, 3)),
+                                                                          float(rng.uniform(0.2, 3))))
+             for _ in range(int(rng.integers(0, 5)))]
+    circles = [Circle((float(rng.uniform(0, 10)), float(rng.uniform(0, 8))), float(rng.uniform(0.1, 1.5)))
+               for _ in range(int(rng.integers(0, 5)))]
+    return World(10.0, 8.0, tuple(boxes + circles))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_ray_fan_fast_path_is_bit_identical_to_the_general_path(seed):
+    """A fan from one point (the sonars' call) takes `World._fan`; an (1, 2) origin the general path."""
+    rng = np.random.default_rng(seed)
+    world = _random_world(rng)
+    # Inside the room (sometimes inside an obstacle), outside it, and on its edges.
+    ox, oy = rng.choice([rng.uniform(-1, 11), rng.uniform(0, 10), 0.0, 10.0]), rng.uniform(-1, 9)
+    angles = float(rng.uniform(-10, 10)) + np.linspace(-0.3, 0.3, int(rng.integers(1, 22)))
+    reach = float(rng.uniform(0.5, 15))
+    fast = world.ray_cast((ox, oy), angles, reach)
+    general = world.ray_cast(np.array([[ox, oy]]), angles, reach)
+    assert fast.shape == general.shape == angles.shape
+    np.testing.assert_array_equal(fast, general)
+
+
+def test_axis_parallel_fan_uses_the_general_path():
+    w = World(10.0, 6.0, (Box((5.0, 3.0), (2.0, 2.0)),))
+    got = w.ray_cast((1.0, 3.0), np.array([0.0, math.pi / 2, 0.1]), 20.0)
+    np.testing.assert_allclose(got[:2], [3.0, 3.0], atol=ATOL)
+    np.testing.assert_array_equal(got, w.ray_cast(np.array([[1.0, 3.0]]), np.array([0.0, math.pi / 2, 0.1]), 20.0))
