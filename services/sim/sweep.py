@@ -150,10 +150,18 @@ def run_sweep(scenarios: list, planners: list[str], options: dict[str, Any], job
             if progress:
                 progress.update(f"{p} {s.name}")
         return results
-    # Import the cores before the workers start, so forked workers all run the same code.
+    # Import the cores before the workers start, so forked workers all run the same code, and
+    # build what every run builds once (the fuzzy system, the planner adapter): a forked worker
+    # inherits it instead of paying it on its first run. One pool for the whole sweep; tasks go
+    # one at a time (runs last 0.1-3 s, far above the ~1 ms a task costs to send), so a worker
+    # that finishes early takes the next run and only the last run can leave a core idle.
     import services.planner.apf  # noqa: F401
     import services.planner.core  # noqa: F401
+    import services.planner.select  # noqa: F401
     import services.sim.worldsim  # noqa: F401
+    from services.planner.fuzzy import FuzzySystem
+
+    FuzzySystem.default()
 
     with cf.ProcessPoolExecutor(max_workers=min(jobs, len(tasks))) as pool:
         futures = {pool.submit(run_one, i, s, p, options): (i, p) for i, s, p in tasks}
