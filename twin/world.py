@@ -193,7 +193,9 @@ class World:
         ang = np.asarray(angles, dtype=float)
         if o.shape == (2,) and ang.ndim == 1:
             dx, dy = np.cos(ang), np.sin(ang)
-            if dx.all() and dy.all():  # the sonars' case; an axis-parallel ray takes the general path
+            # The sonars' case; an axis-parallel ray (a component exactly 0) takes the general path.
+            # One of |cos|, |sin| is >= 0.7, so the product is 0 only when a component is.
+            if (dx * dy).all():
                 return self._fan(float(o[0]), float(o[1]), dx, dy, float(max_range))
         ox, oy, ang = np.broadcast_arrays(o[..., 0], o[..., 1], ang)
         dx, dy = np.cos(ang), np.sin(ang)
