@@ -75,6 +75,8 @@ def _chain_system(seed: int) -> FuzzySystem:
     for j in range(k):
         lo_j = peaks[j - 1] if j else peaks[0] - 40.0
         lefts[j] = rng.uniform(lo_j, peaks[j] - 0.5)
+        if j and rng.random() < 0.3:  # sometimes the default's shape: starts at the previous peak
+            lefts[j] = peaks[j - 1]
     for j in range(k):
         hi_j = peaks[j + 1] if j + 1 < k else peaks[-1] + 40.0
         # Overlap the next term's start, so no point between two peaks is uncovered.
