@@ -12,8 +12,10 @@ Inference is the paper's Mamdani scheme: min for AND, min implication (each rule
 consequent at its firing strength), max aggregation, and the centroid of eq. (9). The
 centroid is either exact on the continuum (method "exact": the aggregate is piecewise linear
 and every kink is located, so the integral is exact) or taken over the aggregate sampled on
-a grid (method "sampled", as scikit-fuzzy does). Both are vectorised numpy; one call takes
-a few tens of microseconds.
+a grid (method "sampled", as scikit-fuzzy does). Both are vectorised numpy (`infer_many`,
+a few tens of microseconds for one row); a single "exact" call (`infer`, the planner's) takes
+the closed-form scalar path `_FastPath` when the output terms form a chain (the default's
+do), a few microseconds, and agrees with the vectorised engine to ~1e-14 deg.
 
 Universes, membership functions and the rule table live in one data file,
 `fuzzy_rules.toml` next to this module; `FuzzySystem.default()` loads it. The loader checks
