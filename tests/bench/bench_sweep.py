@@ -7,7 +7,9 @@ in the machine's load hits both sides alike: the baseline revision with --jobs 1
 before the issue-15 sweep work), extracted with `git archive` into a temporary directory;
 `--baseline-rev none` skips it.
 
-Reported per sweep: wall time, CPU time (the process and its workers), sim time per wall
+With --repeat N (default 2) the four sweeps run N times, interleaved, and each figure is the
+least over the rounds (the metrics must be the same every round). Reported per sweep: wall
+time, CPU time (the process and its workers), sim time per wall
 second ("× real time"; goal >= 500 on 2 cores with --jobs 2) and sim time per CPU second (the
 per-tick cost, robust to other load on the machine); the ratios this tree / baseline and
 jobs 2 / jobs 1; and whether the metrics agree: this tree's --jobs 1 and --jobs 2 must be
@@ -16,7 +18,7 @@ and the largest relative difference of a float field is shown (the fuzzy planner
 centroid changes last digits; apf is bit-identical).
 
     python -m tests.bench.bench_sweep [--rooms 20] [--seed 1] [--planner fuzzy|apf]
-        [--time-limit 60] [--baseline-rev REV|none] [--json]
+        [--time-limit 60] [--baseline-rev REV|none] [--repeat 2] [--json]
 """
 
 from __future__ import annotations
@@ -115,15 +117,28 @@ def main(argv: list[str]) -> int:
     p.add_argument("--planner", choices=["fuzzy", "apf"], default="fuzzy")
     p.add_argument("--time-limit", type=float, default=60.0, help="per-room time limit (s of sim time)")
     p.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision to compare with, or 'none'")
+    p.add_argument("--repeat", type=int, default=2, help="rounds; the least wall and CPU time of each sweep count")
     args = p.parse_args(argv)
+    if args.rooms < 1 or args.repeat < 1:
+        print("error: --rooms and --repeat must be >= 1", file=sys.stderr)
+        return 2
 
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
         base = None if args.baseline_rev == "none" else _baseline_tree(args.baseline_rev, Path(tmp))
         runs: dict[str, dict] = {}
-        for jobs in (1, 2):
-            if base:
-                runs[f"baseline_jobs{jobs}"] = _sweep(base, args, jobs)
-            runs[f"current_jobs{jobs}"] = _sweep(str(REPO), args, jobs)
+        for _ in range(args.repeat):  # interleaved rounds; each figure is the best round's
+            for jobs in (1, 2):
+                for name, tree in (("baseline", base), ("current", str(REPO))):
+                    if tree:
+                        r = _sweep(tree, args, jobs)
+                        key = f"{name}_jobs{jobs}"
+                        if key in runs and runs[key]["rows"] != r["rows"]:
+                            raise SystemExit(f"bench_sweep: {key} gave different metrics in two rounds")
+                        best = runs.setdefault(key, r)
+                        for f in ("wall_s", "cpu_s"):
+                            best[f] = min(best[f], r[f])
+                        best["x_real_time"] = best["sim_s"] / best["wall_s"]
+                        best["sim_per_cpu_s"] = best["sim_s"] / best["cpu_s"]
 
     cur1, cur2 = runs["current_jobs1"], runs["current_jobs2"]
     out: dict = {
