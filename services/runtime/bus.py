@@ -16,7 +16,10 @@ and one `Node` class gives every service the same habits:
   diagnostics (`diag/<service>`, a ServiceStatus) served the same way;
 - with the deployment key (`auth_key`, `--auth-key`) the diagnostics carry
   the service's HMAC tag, stamped on the service's clock (`Node.clock`), and
-  e-stops can be signed (`sign_estop`) and verified (`services.common.auth`).
+  e-stops can be signed (`sign_estop`) and verified (`services.common.auth`);
+- `CUSHION_PROFILE=DIR` in the environment: the node profiles every Python thread of its process
+  (zenoh's callback threads too) and writes the profile to `DIR/<service>.prof.txt` when it closes
+  (`ThreadProfiler`; a benchmark aid, off by default).
 
 A node holds no algorithm: it decodes, calls a core, publishes.
 """
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -174,6 +178,7 @@ class Node:
         self.state = "starting"
         self._token = None
         self._diag_pub: zenoh.Publisher | None = None
+        self._profiler: ThreadProfiler | None = None
 
     # -- lifecycle -----------------------------------------------------------------
     def __enter__(self) -> Node:
@@ -184,6 +189,8 @@ class Node:
         self.close()
 
     def open(self) -> None:
+        if os.environ.get(PROFILE_ENV):
+            self._profiler = ThreadProfiler(Path(os.environ[PROFILE_ENV]) / f"{self.name}.prof.txt")
         try:
             self.session = zenoh.open(self._config)
         except zenoh.ZError as exc:
@@ -216,6 +223,8 @@ class Node:
             self.session.close()
         finally:
             self.session = None
+            if self._profiler is not None:
+                self._profiler.stop()
 
     # -- counters and events ----------------------------------------------------------
     def _count(self, table: str, rel: str) -> None:
@@ -373,6 +382,68 @@ class Node:
         prefix = self.keys.alive_all[:-1]
         return {str(r.ok.key_expr)[len(prefix):]
                 for r in self.session.liveliness().get(self.keys.alive_all, timeout=timeout) if r.ok}
+
+
+PROFILE_ENV = "CUSHION_PROFILE"
+
+
+class ThreadProfiler:
+    """cProfile for every Python thread of a process: the thread that makes it and every thread started
+    after (zenoh's callback threads are Python threads, "pyo3-closure"), one profiler each, merged; `stop()`
+    writes the top functions by own and by cumulative time, and the CPU time per OS thread (/proc: zenoh's
+    Rust threads too), to `path`. A benchmark aid (`CUSHION_PROFILE`): cProfile slows Python code down."""
+
+    def __init__(self, path: Path):
+        import cProfile
+
+        self.path = Path(path)
+        self._profiles: list[cProfile.Profile] = []
+        self._t0_wall, self._t0_cpu = time.monotonic(), time.process_time()
+
+        def start_thread(frame, event, arg):  # the first event of a new thread: give it its own profiler
+            prof = cProfile.Profile()
+            self._profiles.append(prof)
+            prof.enable()
+
+        threading.setprofile(start_thread)
+        start_thread(None, "call", None)
+
+    @staticmethod
+    def _thread_cpu() -> dict[str, float]:
+        out: dict[str, float] = {}
+        tick = os.sysconf("SC_CLK_TCK")
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                stat = Path(f"/proc/self/task/{tid}/stat").read_text()
+            except OSError:
+                continue
+            name = stat[stat.index("(") + 1:stat.rindex(")")]
+            fields = stat[stat.rindex(")") + 2:].split()
+            out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+        return out
+
+    def stop(self) -> None:
+        import io
+        import pstats
+
+        threading.setprofile(None)
+        wall, cpu = time.monotonic() - self._t0_wall, time.process_time() - self._t0_cpu
+        lines = [f"wall {wall:.2f} s, process CPU {cpu:.2f} s ({100 * cpu / max(wall, 1e-9):.0f} % of a core), "
+                 f"{len(self._profiles)} Python threads profiled", "", "CPU s per OS thread alive at the end:"]
+        lines += [f"  {s:7.2f}  {n}" for n, s in sorted(self._thread_cpu().items(), key=lambda x: -x[1]) if s > 0]
+        buf = io.StringIO()
+        try:
+            self._profiles[0].disable()
+            stats = pstats.Stats(*self._profiles, stream=buf)
+            stats.sort_stats("tottime").print_stats(35)
+            stats.sort_stats("cumulative").print_stats(35)
+        except (TypeError, ValueError) as exc:  # a thread that never ran a function has no stats
+            buf.write(f"no stats: {exc}\n")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.path.write_text("\n".join(lines) + "\n\n" + buf.getvalue())
+        except OSError:
+            pass
 
 
 def _encoding(tp: type[Message]) -> zenoh.Encoding:
