@@ -5,8 +5,14 @@ plant's true state; both messages carry X, Xdot and the tick's stamp, and the no
 
 The algorithm is `services.controller.core`; this node only moves messages
 between the bus and the core. Callbacks run on zenoh threads and only hand
-over; the main loop answers every plant state with one command stamped
-for the same tick. In sim lockstep, before answering the tick at which the
+over; every plant state is answered with one command stamped for the same
+tick: on the wall clock by the main loop (which also brings the robot to a
+stop when states stop coming), on the sim clock at once on the state
+subscriber's own zenoh thread (each subscriber has its own, so the waits below
+do not hold up the reference, e-stop or monitor callbacks; the twin sends
+the next state only once this one is answered, so states never queue; and a
+hand-over to the main thread would cost a thread wake-up per tick on the
+lockstep's critical path). In sim lockstep, before answering the tick at which the
 reference source promised its next sample, the node waits (bounded) for
 that sample, so no result depends on which process ran first. A wait that
 runs out is logged and counted, the reference is then treated as lost and
@@ -87,7 +93,7 @@ class ControllerNode:
         self.answered: dict[int, WheelForces] = {}
         self.state_key, self.last_answered_ns = state_key, None  # newest state answered (ns): see answer()
         self.pub = node.publisher("cmd/wheels")
-        node.subscribe(state_key, self.states.put)
+        node.subscribe(state_key, self.answer if clock == "sim" else self.states.put)
         node.subscribe("plan/reference", self.on_ref)
         node.subscribe("safety/estop", self.on_estop)
         # Received gains are checked on their own thread, so no number of them delays a command; every
@@ -292,12 +298,15 @@ class ControllerNode:
             self.node.extra["mode_changes"] = self.node.extra.get("mode_changes", 0) + 1
 
     def run(self, stop: threading.Event) -> None:
-        timeout = self.params.state_timeout_s if self.clock == "wall" else 0.2
+        if self.clock == "sim":  # the state subscriber answers (see the module docstring)
+            stop.wait()
+            return
+        timeout = self.params.state_timeout_s
         while not stop.is_set():
             try:
                 st = self.states.get(timeout=timeout)
             except queue.Empty:
-                if self.clock == "wall" and self.state.last_state_ns is not None:
+                if self.state.last_state_ns is not None:
                     # No fresh state: controlled stop on the dead-reckoned estimate.
                     prev = self.state.mode
                     with self.cond:

@@ -67,7 +67,9 @@ class MonitorNode:
         self.q: queue.PriorityQueue = queue.PriorityQueue()
         self._seq = itertools.count()
         self.lag_max_s = 0.0
-        self.trail: deque[str] = deque(maxlen=TRAIL)  # the inputs before a latch, for the log
+        # The inputs before a latch, for the log: kept as they came, described only when a latch is logged
+        # (formatting each of 2 per tick cost more than judging it).
+        self.trail: deque = deque(maxlen=TRAIL)
         self.own_tags: deque[str] = deque(maxlen=OWN_TAGS)
         self.fresh = auth.Freshness()
         self.refusal = ""  # why the node refused the last reset (its tag or freshness)
@@ -167,14 +169,14 @@ class MonitorNode:
         if isinstance(ev, core.Sample):
             self.lag_max_s = max(self.lag_max_s, done - ev.wall_s)
         if not isinstance(ev, core.Tick):
-            self.trail.append(_describe(ev))
+            self.trail.append(ev)
         for text in out.events:
             self.node.event(text, logging.WARNING if _is_warning(text) else logging.INFO)
         if out.estop is not None and out.estop.engaged:
             lag = 1e3 * (done - getattr(ev, "wall_s", done))
             self.node.extra["latch_lag_ms"] = lag  # input received -> e-stop sent (wall)
             self.node.log.info("e-stop sent %.2f ms after its input arrived; inputs before it (oldest first): %s",
-                               lag, "; ".join(self.trail))
+                               lag, "; ".join(map(_describe, self.trail)))
         if self.state.refused_resets > refused:
             why = f": {self.refusal}" if self.refusal else ""
             self.node.reject("safety/estop", f"reset from {ev.msg.source!r} refused{why}")

@@ -8,7 +8,7 @@ spawned viewer, a gRPC URL, or several at once) with a blueprint.
 
 Entities, under R = `/cushion/<robot>` (units: m, rad, rad/s, N):
 
-- R/state/plant/pose: Transform3D (x, y, θ) every `map_period_s`, with static
+- R/state/plant/pose: Transform3D (x, y, θ) every `map_period_s` (PoseRow, batched), with static
   children `footprint` (circle, r = 0.35 m) and `heading` (arrow);
 - R/state/plant/path/<k>: LineStrips2D, the driven path, every `path_period_s`;
 - R/state/plant/theta_dot: Scalars [θ̇, +a, −a] (rad/s), every state;
@@ -16,7 +16,8 @@ Entities, under R = `/cushion/<robot>` (units: m, rad, rad/s, N):
   against the latest reference, extrapolated to the state's stamp;
 - R/state/plant/events: TextLog (|θ̇| crossing a, the plant's e-stop flag);
 - R/sim/truth/events: TextLog (collisions: only a simulator knows them, `sim/truth`);
-- R/plan/reference/point, R/plan/reference/path/<k>: Points2D, LineStrips2D;
+- R/plan/reference/point (PointRow, batched; radius and colour static), R/plan/reference/path/<k>: Points2D,
+  LineStrips2D;
 - R/plan/goal: Points2D (radius = tolerance);
 - R/sense/ranges: LineStrips2D, the three rays at +45°, 0°, −45° of the heading,
   from the footprint's surface out to the measured distance (latest pose);
@@ -39,9 +40,9 @@ Diagnostics carry stamp 0 and are logged at the latest time seen.
 
 Cost (measured here with rerun-sdk 0.41 and a file sink): `log(Scalars)` ≈ 30 µs,
 a Transform3D ≈ 40 µs, a 50-point strip ≈ 70 µs, `send_columns` ≈ 1.7 µs per
-row. So the time series are batched (`batch_rows` rows per `send_columns`,
-and at least every `batch_wall_s` of wall time for a live viewer), and the
-map is decimated on the run's clock: about 30–40 µs per 200 Hz control tick.
+row. So the time series, the pose and the reference point are batched (`batch_rows` rows per
+`send_columns`, and at least every `batch_wall_s` of wall time for a live viewer), and the
+map is decimated on the run's clock.
 
 Rerun's 2D views draw y downwards and ignore view coordinates
 (rerun-io/rerun#1387). The floor frame has y up, so a static transform on R
@@ -108,6 +109,26 @@ class ScalarRow:
 
     path: str
     values: tuple[float, ...]
+
+
+@dataclass
+class PoseRow:
+    """One row of a pose entity (Transform3D: translation (x, y, 0) m, rotation θ rad about z); batched like
+    ScalarRow (building and logging a Transform3D per row cost ~40 µs, a row of columns ~2 µs)."""
+
+    path: str
+    values: tuple[float, float, float]  # x, y (m), θ (rad)
+
+
+@dataclass
+class PointRow:
+    """One row of a one-point entity (Points2D position (x, y) m; its radius and colour are static); batched."""
+
+    path: str
+    values: tuple[float, float]
+
+
+ROW_TYPES = (ScalarRow, PoseRow, PointRow)
 
 
 @dataclass(frozen=True)
@@ -217,6 +238,7 @@ class RerunMapper:
                     (rr.SeriesLines(names=["f1 (N)", "f2 (N)", "f3 (N)"], colors=[BLUE, ORANGE, GREEN]),), True),
             LogCall(f"{R}/sense/ranges/d",
                     (rr.SeriesLines(names=["d_left (m)", "d_front (m)", "d_right (m)"]),), True),
+            LogCall(f"{R}/plan/reference/point", (rr.Points2D.from_fields(radii=[0.04], colors=[ORANGE]),), True),
         ]
         if self.scenario:
             calls += self._world_calls(self.scenario)
@@ -277,18 +299,17 @@ class RerunMapper:
         h = 0.5 * dt * dt
         return tuple(p + v * dt + a * h for p, v, a in zip(r.Xd, r.Xd_dot, r.Xd_ddot, strict=True))
 
-    def _state(self, rel: str, s: PlantState) -> list[LogCall | ScalarRow]:
+    def _state(self, rel: str, s: PlantState) -> list[LogCall | ScalarRow | PoseRow]:
         R = f"{self.root}/{rel}"
         x, y, th = s.X
         wdot = s.Xdot[2]
         self.pose = (x, y, th)
-        out: list[LogCall | ScalarRow] = [ScalarRow(f"{R}/theta_dot", (wdot, self.a, -self.a))]
+        out: list[LogCall | ScalarRow | PoseRow] = [ScalarRow(f"{R}/theta_dot", (wdot, self.a, -self.a))]
         Xd = self.reference_at(s.stamp_ns)
         if Xd is not None:
             out.append(ScalarRow(f"{R}/error", (x - Xd[0], y - Xd[1], wrap_angle(th - Xd[2]))))
         if self._every("pose", s.stamp_ns, self.map_period_ns):
-            out.append(LogCall(f"{R}/pose", (rr.Transform3D(
-                translation=[x, y, 0.0], quaternion=[0.0, 0.0, math.sin(th / 2), math.cos(th / 2)]),)))
+            out.append(PoseRow(f"{R}/pose", (x, y, th)))
         if self._every("path", s.stamp_ns, self.path_period_ns):
             out.append(self._path.add(x, y, BLUE))
         t = s.stamp_ns / 1e9
@@ -313,11 +334,10 @@ class RerunMapper:
         self._collision = s.collision
         return out
 
-    def _reference(self, rel: str, r: Reference) -> list[LogCall | ScalarRow]:
+    def _reference(self, rel: str, r: Reference) -> list[LogCall | PointRow]:
         self.ref = r
         R = f"{self.root}/{rel}"
-        out: list[LogCall | ScalarRow] = [LogCall(f"{R}/point", (rr.Points2D([r.Xd[:2]], radii=0.04,
-                                                                              colors=[ORANGE]),))]
+        out: list[LogCall | PointRow] = [PointRow(f"{R}/point", (r.Xd[0], r.Xd[1]))]
         if self._every("ref_path", r.stamp_ns, self.path_period_ns):
             out.append(self._ref_path.add(r.Xd[0], r.Xd[1], ORANGE))
         if r.mode != self._ref_mode:
@@ -446,6 +466,7 @@ def blueprint(robot: str = "r1") -> rrb.Blueprint:
 
 @dataclass
 class _Series:
+    kind: type = ScalarRow
     run_ns: list[int] = field(default_factory=list)
     wall_ns: list[int | None] = field(default_factory=list)
     rows: list[tuple[float, ...]] = field(default_factory=list)
@@ -463,8 +484,8 @@ class RerunLogger:
     app_id : rerun application id.
     scenario : scenario name or file, for the static world (see RerunMapper).
     robot : robot id.
-    batch_rows, batch_wall_s : time-series rows per `send_columns`, and the longest wall
-        time (s) rows wait before they are sent.
+    batch_rows, batch_wall_s : rows (time series, poses, reference points) per `send_columns`, and the
+        longest wall time (s) rows wait before they are sent.
     """
 
     def __init__(self, rrd_path=None, spawn: bool = False, connect_url: str | None = None,
@@ -503,10 +524,10 @@ class RerunLogger:
         self.messages += 1
         timed = False
         for it in items:
-            if isinstance(it, ScalarRow):
+            if isinstance(it, ROW_TYPES):
                 s = self._series.get(it.path)
                 if s is None:
-                    s = self._series[it.path] = _Series()
+                    s = self._series[it.path] = _Series(type(it))
                 s.run_ns.append(when.run_ns)
                 s.wall_ns.append(when.wall_ns)
                 s.rows.append(it.values)
@@ -532,7 +553,17 @@ class RerunLogger:
         indexes = [rr.TimeColumn(RUN_TIMELINE, duration=np.array(s.run_ns, dtype="timedelta64[ns]"))]
         if all(w is not None for w in s.wall_ns):
             indexes.append(rr.TimeColumn(WALL_TIMELINE, timestamp=np.array(s.wall_ns, dtype="datetime64[ns]")))
-        self.rec.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=np.array(s.rows, float)))
+        rows = np.array(s.rows, float)
+        if s.kind is PoseRow:
+            half = rows[:, 2] / 2
+            zeros = np.zeros(len(rows))
+            columns = rr.Transform3D.columns(translation=np.column_stack((rows[:, 0], rows[:, 1], zeros)),
+                                             quaternion=np.column_stack((zeros, zeros, np.sin(half), np.cos(half))))
+        elif s.kind is PointRow:
+            columns = rr.Points2D.columns(positions=rows)
+        else:
+            columns = rr.Scalars.columns(scalars=rows)
+        self.rec.send_columns(path, indexes=indexes, columns=columns)
         self.calls += 1
 
     def flush_series(self) -> None:

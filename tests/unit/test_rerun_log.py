@@ -16,9 +16,12 @@ from schemas import EStop, PlantState, Ranges, Reference, SafetyStatus, codec
 from services.common.limits import A_SAFE
 from services.recorder.rerun_log import (
     FOOTPRINT_RADIUS,
+    ROW_TYPES,
     RUN_TIMELINE,
     WALL_TIMELINE,
     LogCall,
+    PointRow,
+    PoseRow,
     RerunLogger,
     RerunMapper,
     ScalarRow,
@@ -43,7 +46,7 @@ def test_every_message_type_maps_under_its_key():
         for rel, msg in one_of_each(i).items():
             _, items = m.map(f"cushion/r1/{rel}", codec.validate(msg))
             for it in items:
-                assert isinstance(it, LogCall | ScalarRow)
+                assert isinstance(it, (LogCall, *ROW_TYPES))
                 assert it.path.startswith(f"/cushion/r1/{rel}"), (rel, it.path)
 
 
@@ -68,6 +71,11 @@ def test_state_gives_theta_dot_band_errors_and_decimated_pose():
         poses += sum(it.path == "/cushion/r1/state/plant/pose" for it in items)
         paths_ += sum(it.path.startswith("/cushion/r1/state/plant/path/") for it in items)
     assert (poses, paths_) == (40, 10)  # every 5th state, every 20th state
+    _, items = RerunMapper("r1").map("cushion/r1/state/plant", state(3))  # the first state: a pose row (batched)
+    assert [it.values for it in items if isinstance(it, PoseRow)] == [state(3).X]
+    _, items = m.map("cushion/r1/plan/reference", Reference(stamp_ns=0, Xd=(0.1, 0.5, 0.1), Xd_dot=(1.0, 0.0, 0.0),
+                                                            Xd_ddot=(0.0, 0.0, 0.0)))
+    assert [it.values for it in items if isinstance(it, PointRow)] == [(0.1, 0.5)]  # batched, not a Points2D each
 
 
 def test_path_segments_stay_bounded_and_join():
@@ -167,8 +175,9 @@ def test_calls_per_control_tick_stay_few(tmp_path):
                                                           Xd_dot=(2.0, 0.0, 0.0), Xd_ddot=(0.0, 0.0, 0.0)))
             lg.log("cushion/r1/sense/ranges", Ranges(stamp_ns=i * 5_000_000, d_left=1.0, d_front=2.0, d_right=3.0))
     lg.close()
-    assert lg.rows == ticks * 3 - 1 + ticks // 10  # θ̇ band, error (not before the 1st reference), forces; ranges
-    assert lg.calls / ticks < 1.0, lg.calls / ticks
+    # θ̇ band, error (not before the 1st reference), forces; ranges; the pose every 5th state, the reference point
+    assert lg.rows == ticks * 3 - 1 + ticks // 10 + ticks // 5 + ticks // 10
+    assert lg.calls / ticks < 0.5, lg.calls / ticks
 
 
 def test_blueprint_and_sinks():
