@@ -5,7 +5,8 @@ bytes and the receive time (`time.time_ns()`, the MCAP log_time) and puts
 them on a queue; nothing is decoded or dropped there. A writer thread takes
 them off in order, decodes each payload strictly only to find its
 `stamp_ns` (the MCAP publish_time; the log_time when it does not decode)
-and `seq`, and writes the raw bytes (`McapRecorder`). A payload that does
+and `seq`, and writes the raw bytes (`McapRecorder`); it takes what is queued in batches,
+at most 5 ms of wall apart (one wake-up per batch, not per message). A payload that does
 not decode is still written, and counted as rejected. With `--rrd`,
 `--view` or `--connect-viewer` the decoded messages go on to a second
 thread that logs them to rerun (`RerunLogger`), so a slow viewer never
@@ -51,8 +52,24 @@ Cost: about 42 instead of 34 bytes a message, no measurable throughput change
 (tests/bench/bench_recorder.py)."""
 
 
+WRITE_BATCH_S = 0.005
+RERUN_BATCH_S = 0.05
+
+
+def _drain(q: queue.SimpleQueue, first):
+    """`first`, then every item already queued behind it, in order (no waiting)."""
+    yield first
+    while True:
+        try:
+            yield q.get_nowait()
+        except queue.Empty:
+            return
+
+
 class Recorder:
-    """The recorder's threads around one McapRecorder (and optionally one RerunLogger)."""
+    """The recorder's threads around one McapRecorder (and optionally one RerunLogger): the writer and the
+    rerun logger each take what is queued in batches (WRITE_BATCH_S, RERUN_BATCH_S of wall apart), so a
+    200 Hz run wakes them a few hundred times a second, not once per message."""
 
     def __init__(self, node, mcap: McapRecorder, rerun=None, flush_idle_s: float = 0.5):
         self.node, self.mcap, self.rerun = node, mcap, rerun
@@ -105,13 +122,17 @@ class Recorder:
     def _write_loop(self) -> None:
         while True:
             try:
-                item = self.q.get(timeout=self.flush_idle_s)
+                first = self.q.get(timeout=self.flush_idle_s)
             except queue.Empty:
                 self.mcap.flush()  # idle: nothing may wait in an open chunk
                 continue
-            if item is _STOP:
-                break
-            self._write(item)
+            for item in _drain(self.q, first):
+                if item is _STOP:
+                    return
+                self._write(item)
+            # Let the next messages gather (at most WRITE_BATCH_S of wall): one wake-up per batch, not per message
+            # (3 a tick on the sim clock); what a SIGKILL can lose grows by at most that much.
+            time.sleep(WRITE_BATCH_S)
 
     def _write(self, item: tuple[str, bytes, int]) -> None:
         self.dequeued += 1
@@ -140,16 +161,17 @@ class Recorder:
 
     def _rerun_loop(self) -> None:
         while True:
-            item = self.rq.get()
-            if item is _STOP:
-                break
-            try:
-                self.rerun.log(*item)
-                self.rerun_logged += 1
-            except Exception as exc:  # noqa: BLE001 - the viewer is best effort, the MCAP file is not
-                self.rerun_errors += 1
-                if self.rerun_errors <= 5 or self.rerun_errors % 100 == 0:
-                    self.node.event(f"rerun error #{self.rerun_errors} on {item[0]}: {exc!r}")
+            for item in _drain(self.rq, self.rq.get()):
+                if item is _STOP:
+                    return
+                try:
+                    self.rerun.log(*item)
+                    self.rerun_logged += 1
+                except Exception as exc:  # noqa: BLE001 - the viewer is best effort, the MCAP file is not
+                    self.rerun_errors += 1
+                    if self.rerun_errors <= 5 or self.rerun_errors % 100 == 0:
+                        self.node.event(f"rerun error #{self.rerun_errors} on {item[0]}: {exc!r}")
+            time.sleep(RERUN_BATCH_S)  # the viewer is not live to the millisecond: wake up once per batch
 
     # -- main thread ------------------------------------------------------------------------
     def update_diag(self) -> None:
