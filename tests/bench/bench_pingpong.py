@@ -13,8 +13,9 @@ distributed run costs before any service does its work. Two setups, side by side
   controller connecting to it (no router, multicast scouting off), the twin's session authenticating the
   controller's by user/password and applying the same ACL on its side.
 
-The report gives the round-trip median and p99 (µs, wall, after a warm-up), and the floor of an eq28 run:
-13 601 ticks x the median. `bench_run` measures that floor in the same invocation as the run it compares.
+The report gives the round-trip median and p99 (µs, wall, after a warm-up), the CPU time all the processes
+of the setup (the router too) spend per round trip, and the floor of an eq28 run: 13 601 ticks x the median.
+`bench_run` measures that floor in the same invocation as the run it compares.
 """
 
 from __future__ import annotations
@@ -88,7 +89,12 @@ def _ping(args, node) -> int:
         return 1
     time.sleep(0.2)  # the controller's subscriber reaches us through the router
     rtts = []
+    watch = args.watch_pids  # "@FILE": read them from FILE (written once the controller side started)
+    watch = Path(watch[1:]).read_text() if watch.startswith("@") else watch
+    pids = ["self", *(p for p in watch.split(",") if p)]
     for i in range(args.warmup + args.n):
+        if i == args.warmup:
+            cpu0 = _cpu_s(pids)
         t = (i + 1) * 5_000_000
         t0 = time.perf_counter_ns()
         pub.put(_state(t))
@@ -99,8 +105,24 @@ def _ping(args, node) -> int:
             got.discard(t)
         if i >= args.warmup:
             rtts.append(time.perf_counter_ns() - t0)
-    print(json.dumps({"rtt_ns": rtts}), flush=True)
+    cpu = _cpu_s(pids) - cpu0
+    print(json.dumps({"rtt_ns": rtts, "cpu_s": cpu}), flush=True)
     return 0
+
+
+def _cpu_s(pids: list[str]) -> float:
+    """CPU seconds (user + system) so far of these processes ("self": this one), from /proc."""
+    import os
+
+    total = 0.0
+    for pid in pids:
+        try:
+            stat = open(f"/proc/{pid}/stat").read()  # noqa: SIM115 - one read
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def child(argv: list[str]) -> int:
@@ -113,6 +135,8 @@ def child(argv: list[str]) -> int:
     p.add_argument("-n", type=int, default=2000)
     p.add_argument("--warmup", type=int, default=200)
     p.add_argument("--timeout", type=float, default=30.0)
+    p.add_argument("--watch-pids", default="", help="twin side: also count these processes' CPU (the router, "
+                   "the controller side), comma-separated, or @FILE holding them")
     p.add_argument("--handover", action="store_true", help="controller side: answer from the main thread, the "
                    "state handed over by a queue (as the services do), not in the zenoh callback")
     args = p.parse_args(argv)
@@ -120,10 +144,11 @@ def child(argv: list[str]) -> int:
         return (_ping if args.role == "twin" else _echo)(args, node)
 
 
-def _summary(rtt_ns: list[int]) -> dict:
+def _summary(rtt_ns: list[int], cpu_s: float) -> dict:
     us = sorted(r / 1e3 for r in rtt_ns)
     return {"n": len(us), "median_us": statistics.median(us), "p99_us": us[min(len(us) - 1, int(0.99 * len(us)))],
-            "mean_us": statistics.fmean(us), "eq28_floor_s": EQ28_TICKS * statistics.median(us) / 1e6}
+            "mean_us": statistics.fmean(us), "eq28_floor_s": EQ28_TICKS * statistics.median(us) / 1e6,
+            "cpu_us_per_round_trip": 1e6 * cpu_s / max(len(us), 1)}
 
 
 def measure(setup: str, n: int = 2000, warmup: int = 200, timeout: float = 60.0, handover: bool = False) -> dict:
@@ -140,8 +165,9 @@ def measure(setup: str, n: int = 2000, warmup: int = 200, timeout: float = 60.0,
                       *(["--handover"] if handover else [])]
             if setup == "router":
                 stack.start_router()
-                stack.start("controller", ["--role", "controller", *common], module=MODULE)
-                twin = stack.start("twin", ["--role", "twin", *common], module=MODULE)
+                ctl = stack.start("controller", ["--role", "controller", *common], module=MODULE)
+                pids = f"{stack.procs['router'].pid},{ctl.pid}"
+                twin = stack.start("twin", ["--role", "twin", "--watch-pids", pids, *common], module=MODULE)
             elif setup == "peer":
                 port = free_port()
                 ep = f"tcp/127.0.0.1:{port}"
@@ -149,10 +175,13 @@ def measure(setup: str, n: int = 2000, warmup: int = 200, timeout: float = 60.0,
                 # users.txt and applies the run's ACL to what the controller's session sends (router.json holds
                 # both; only the mode and the endpoint differ from the router's).
                 # (the process is named router#twin, so the stack hands it router.json as its --zenoh-auth)
-                twin = stack.start("router#twin", ["--role", "twin", "--mode", "peer", "--listen", ep, *common],
-                                   module=MODULE, connect=False)
-                stack.start("controller", ["--role", "controller", "--mode", "peer", "--connect", ep, *common],
-                            module=MODULE, connect=False)
+                pid_file = Path(d) / "pids"  # the controller side's pid, for the twin side's CPU count
+                twin = stack.start("router#twin", ["--role", "twin", "--mode", "peer", "--listen", ep,
+                                                   "--watch-pids", f"@{pid_file}", *common], module=MODULE,
+                                   connect=False)
+                ctl = stack.start("controller", ["--role", "controller", "--mode", "peer", "--connect", ep, *common],
+                                  module=MODULE, connect=False)
+                pid_file.write_text(str(ctl.pid))
             else:
                 raise ValueError(f"unknown setup {setup!r}")
             try:
@@ -163,7 +192,7 @@ def measure(setup: str, n: int = 2000, warmup: int = 200, timeout: float = 60.0,
             result = next((json.loads(line) for line in reversed(out) if line.startswith("{")), None)
             if code != 0 or result is None or "rtt_ns" not in result:
                 raise RuntimeError(f"ping-pong ({setup}) failed (exit {code}): {out[-5:]}")
-    return _summary(result["rtt_ns"])
+    return _summary(result["rtt_ns"], result["cpu_s"])
 
 
 def main(argv: list[str]) -> int:
@@ -180,6 +209,7 @@ def main(argv: list[str]) -> int:
     for s, r in out.items():
         what = "client -> router -> client, usrpwd + ACL" if s == "router" else "peer to peer, usrpwd + ACL"
         print(f"  {s:6s} ({what:42s}) median {r['median_us']:7.0f} µs  p99 {r['p99_us']:7.0f} µs  "
+              f"CPU {r['cpu_us_per_round_trip']:5.0f} µs a round trip (all processes)  "
               f"eq28 floor ({EQ28_TICKS} ticks x median) {r['eq28_floor_s']:.2f} s")
     return 0
 

@@ -11,7 +11,9 @@ Side by side in one invocation, each repeat:
   (read from its summary), so the two compute the same thing: their max |θ̇| must agree to < 1e-9.
 
 The report gives the ratios distributed / floor (issue 15 goal: <= 1.5) and distributed / batch, the real-time
-factor, and the disagreement. `CUSHION_PROFILE=DIR` in the environment makes every service of the run write
+factor, the disagreement, and the CPU time of all the run's processes (services, router, supervisor; start and
+stop included) per tick against the floor's per round trip: on a machine whose cores every process shares, the
+wall time follows the CPU time. `CUSHION_PROFILE=DIR` in the environment makes every service of the run write
 its cProfile to DIR (services.runtime.bus).
 """
 
@@ -39,14 +41,21 @@ def main(argv: list[str]) -> int:
     p.add_argument("--pings", type=int, default=1000, help="round trips of each floor measurement")
     args = p.parse_args(argv)
 
-    batch, dist, floor, rtt, p99, agree = [], [], [], [], [], []
+    import os
+
+    batch, dist, floor, rtt, p99, agree, cpu, floor_cpu = [], [], [], [], [], [], [], []
     for i in range(args.repeat):
         f = measure("router", args.pings)
         floor.append(f["eq28_floor_s"])
         rtt.append(f["median_us"])
         p99.append(f["p99_us"])
+        floor_cpu.append(f["cpu_us_per_round_trip"])
+        t0, c0 = os.times(), time.process_time()
         with tempfile.TemporaryDirectory() as d:
             code, s = run(parser().parse_args(["--scenario", "eq28", "--gains", args.gains, "--out", f"{d}/run{i}"]))
+        t1 = os.times()  # every service and the router are children of this process, waited for by now
+        cpu.append(t1.children_user + t1.children_system - t0.children_user - t0.children_system
+                   + time.process_time() - c0)
         if code != 0:
             raise RuntimeError(f"distributed run failed: {s['failures']}")
         dist.append(s["wall_time_s"])
@@ -69,6 +78,10 @@ def main(argv: list[str]) -> int:
         "distributed_wall_s": dist,
         "floor_s": floor,
         "ratio_distributed_over_floor": med(dist) / med(floor),
+        "floor_cpu_us_per_round_trip": med(floor_cpu),
+        "distributed_cpu_s": med(cpu),
+        "distributed_cpu_us_per_tick": 1e6 * med(cpu) / EQ28_TICKS,
+        "ratio_cpu_per_tick_over_floor": 1e6 * med(cpu) / EQ28_TICKS / med(floor_cpu),
         "ratio_distributed_over_batch": med(dist) / med(batch),
         "real_time_factor_distributed": (65.0 + SETTLE_S) / med(dist),
         "max_abs_theta_dot_disagreement": max(agree),
@@ -85,6 +98,9 @@ def main(argv: list[str]) -> int:
         print(f"  distributed (services + router, recording on)         {out['distributed_wall_s_median']:.2f} s wall  "
               f"(x{out['ratio_distributed_over_floor']:.2f} the floor, x{out['ratio_distributed_over_batch']:.1f} "
               f"the batch; {out['real_time_factor_distributed']:.1f}x real time)")
+        print(f"  CPU, all processes: the run {out['distributed_cpu_us_per_tick']:.0f} µs a tick (start and stop "
+              f"included), the floor {out['floor_cpu_us_per_round_trip']:.0f} µs a round trip "
+              f"(x{out['ratio_cpu_per_tick_over_floor']:.1f})")
         print(f"  |max θ̇ distributed - batch|                          {out['max_abs_theta_dot_disagreement']:.2e} "
               "rad/s")
     return 0
