@@ -290,15 +290,21 @@ class Node:
         self._entities.append(pub)
         return TypedPublisher(self, rel, tp, pub)
 
-    def subscribe(self, rel: str, callback: Callable[[Any], None], tp: type[T] | None = None) -> None:
+    def subscribe(self, rel: str, callback: Callable[[Any], None], tp: type[T] | None = None, *,
+                  direct: bool = False) -> None:
         """Subscribe to `rel`; `callback(msg)` gets only messages that decode strictly.
 
-        Runs on a zenoh thread: keep it short (hand over to the main loop).
+        Runs on a zenoh thread: keep it short (hand over to the main loop). By default that is a Python
+        thread of this subscriber's own (zenoh-python's indirect callback), so it may wait (bounded) without
+        holding up other subscribers. direct=True runs it on zenoh's network thread instead, one thread
+        wake-up less per message, for a callback that only hands over and never waits: while it runs, this
+        session receives nothing else.
         """
         tp = tp or type_for(rel)
+        put = zenoh.SampleKind.PUT
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
+            if sample.kind != put:
                 return
             try:
                 msg = codec.decode(tp, sample.payload.to_bytes())
@@ -312,7 +318,8 @@ class Node:
                 self.reject(rel, f"handler error: {exc!r}")
                 self.log.exception("handler for %s failed", rel)
 
-        self._entities.append(self.session.declare_subscriber(self.keys[rel], on_sample))
+        handler = zenoh.handlers.Callback(on_sample, indirect=False) if direct else on_sample
+        self._entities.append(self.session.declare_subscriber(self.keys[rel], handler))
 
     def latch(self, rel: str, msg: Message, publisher: TypedPublisher | None = None,
               sign: Callable[[Message], Message] | None = None) -> Message:

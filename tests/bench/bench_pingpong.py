@@ -39,6 +39,11 @@ def _state(t_ns: int):
                       saturated=False, cmd_stale=False, estop=False, wheel_speeds=(0.1, 0.2, -0.3), source="twin")
 
 
+def _direct(args) -> dict:
+    """Node.subscribe's keyword for --direct (none without it, so the bench also runs on an older bus layer)."""
+    return {"direct": True} if args.direct else {}
+
+
 def _echo(args, node) -> int:
     """The controller side: answer every state with a command stamped for it, until told to stop."""
     import queue
@@ -53,7 +58,7 @@ def _echo(args, node) -> int:
         pub.put(WheelForces(stamp_ns=st.stamp_ns, f1=1.0, f2=2.0, f3=3.0, mode="track"))
 
     states: queue.Queue = queue.Queue()
-    node.subscribe("state/plant", states.put if args.handover else answer)
+    node.subscribe("state/plant", states.put if args.handover else answer, **_direct(args))
     node.watch_alive(lambda service, alive: done.set() if service == "twin" and not alive else None)
     node.ready()
     while not done.is_set():  # until the twin side has gone
@@ -82,7 +87,7 @@ def _ping(args, node) -> int:
             cond.notify()
 
     pub = node.publisher("state/plant")
-    node.subscribe("cmd/wheels", on_cmd)
+    node.subscribe("cmd/wheels", on_cmd, **_direct(args))
     node.ready()
     if wait_alive(node, ["controller"], args.timeout):
         print(json.dumps({"error": "controller side not alive"}), flush=True)
@@ -137,6 +142,8 @@ def child(argv: list[str]) -> int:
     p.add_argument("--timeout", type=float, default=30.0)
     p.add_argument("--watch-pids", default="", help="twin side: also count these processes' CPU (the router, "
                    "the controller side), comma-separated, or @FILE holding them")
+    p.add_argument("--direct", action="store_true", help="both sides' callbacks on zenoh's network thread "
+                   "(Node.subscribe(direct=True)), not on a Python thread of their own")
     p.add_argument("--handover", action="store_true", help="controller side: answer from the main thread, the "
                    "state handed over by a queue (as the services do), not in the zenoh callback")
     args = p.parse_args(argv)
@@ -151,7 +158,8 @@ def _summary(rtt_ns: list[int], cpu_s: float) -> dict:
             "cpu_us_per_round_trip": 1e6 * cpu_s / max(len(us), 1)}
 
 
-def measure(setup: str, n: int = 2000, warmup: int = 200, timeout: float = 60.0, handover: bool = False) -> dict:
+def measure(setup: str, n: int = 2000, warmup: int = 200, timeout: float = 60.0, handover: bool = False,
+            direct: bool = False) -> dict:
     """Round trips in `setup` ("router" or "peer"), secured as a run is; the summary (µs) and the eq28 floor (s)."""
     import subprocess
 
@@ -162,7 +170,7 @@ def measure(setup: str, n: int = 2000, warmup: int = 200, timeout: float = 60.0,
         sec = prepare(Path(d) / "zenoh", ["twin", "controller"], "usrpwd")
         with Stack(Path(d) / "logs", security=sec) as stack:
             common = ["-n", str(n), "--warmup", str(warmup), "--timeout", str(timeout),
-                      *(["--handover"] if handover else [])]
+                      *(["--handover"] if handover else []), *(["--direct"] if direct else [])]
             if setup == "router":
                 stack.start_router()
                 ctl = stack.start("controller", ["--role", "controller", *common], module=MODULE)
