@@ -76,11 +76,13 @@ class TwinNode:
                                              source=f"{self.judge} verdicts", resumed="verdicts",
                                              alive=lambda: self.judge_alive or self.verdicts_seen == 0,
                                              not_alive=f"{self.judge} not alive", progress=lambda: self.verdicts_seen)
-            node.subscribe("safety/verdict", self.on_verdict)
+            node.subscribe("safety/verdict", self.on_verdict, direct=True)  # hand-over only: see on_cmd
             node.watch_alive(self._on_judge_alive)
         self.pub = node.publisher("state/plant")
         self.truth_pub = node.publisher("sim/truth")
-        node.subscribe("cmd/wheels", self.on_cmd)
+        # Hand-over only (under the short-held tick lock), so on zenoh's network thread: one thread wake-up less on
+        # the lockstep's critical path each tick.
+        node.subscribe("cmd/wheels", self.on_cmd, direct=True)
         node.subscribe("safety/estop", self.on_estop)
         node.watch_alive(self.on_alive)
         self.report = None

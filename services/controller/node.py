@@ -7,12 +7,13 @@ The algorithm is `services.controller.core`; this node only moves messages
 between the bus and the core. Callbacks run on zenoh threads and only hand
 over; every plant state is answered with one command stamped for the same
 tick: on the wall clock by the main loop (which also brings the robot to a
-stop when states stop coming), on the sim clock at once on the state
-subscriber's own zenoh thread (each subscriber has its own, so the waits below
-do not hold up the reference, e-stop or monitor callbacks; the twin sends
-the next state only once this one is answered, so states never queue; and a
-hand-over to the main thread would cost a thread wake-up per tick on the
-lockstep's critical path). In sim lockstep, before answering the tick at which the
+stop when states stop coming); on the sim clock, once the node has started
+(a latched e-stop adopted), at once on the state subscriber's own zenoh
+thread (each subscriber has its own, so the waits below do not hold up the
+reference, e-stop or monitor callbacks; the twin sends the next state only
+once this one is answered, so states never queue; and a hand-over to the
+main thread would cost a thread wake-up per tick on the lockstep's critical
+path). In sim lockstep, before answering the tick at which the
 reference source promised its next sample, the node waits (bounded) for
 that sample, so no result depends on which process ran first. A wait that
 runs out is logged and counted, the reference is then treated as lost and
@@ -93,7 +94,11 @@ class ControllerNode:
         self.answered: dict[int, WheelForces] = {}
         self.state_key, self.last_answered_ns = state_key, None  # newest state answered (ns): see answer()
         self.pub = node.publisher("cmd/wheels")
-        node.subscribe(state_key, self.answer if clock == "sim" else self.states.put)
+        # Sim clock: states are answered on the subscriber's thread once run() has started (after an e-stop
+        # latched on the bus has been adopted); the ones before wait in `states` and run() answers them first.
+        self._direct = False
+        self._direct_lock = threading.Lock()
+        node.subscribe(state_key, self.on_state if clock == "sim" else self.states.put)
         node.subscribe("plan/reference", self.on_ref)
         node.subscribe("safety/estop", self.on_estop)
         # Received gains are checked on their own thread, so no number of them delays a command; every
@@ -297,8 +302,21 @@ class ControllerNode:
             self.node.event(f"mode {prev} -> {mode} at t={t / 1e9:.3f} s", logging.INFO)
             self.node.extra["mode_changes"] = self.node.extra.get("mode_changes", 0) + 1
 
+    def on_state(self, st: PlantState) -> None:
+        """Sim clock: answer on the state subscriber's thread, or leave the state for run() if it has not started."""
+        if not self._direct:
+            with self._direct_lock:
+                if not self._direct:
+                    self.states.put(st)
+                    return
+        self.answer(st)
+
     def run(self, stop: threading.Event) -> None:
-        if self.clock == "sim":  # the state subscriber answers (see the module docstring)
+        if self.clock == "sim":  # the state subscriber answers (see the module docstring), from now on
+            with self._direct_lock:  # what came before start-up ended first, in order; new states wait for it
+                while not self.states.empty():
+                    self.answer(self.states.get_nowait())
+                self._direct = True
             stop.wait()
             return
         timeout = self.params.state_timeout_s

@@ -77,8 +77,12 @@ class MonitorNode:
         # Enforcing: one verdict per plant state, after judging it, so a sim-clock twin obeys a latch at its next tick.
         self.verdict_pub = node.publisher("safety/verdict") if params.mode == "enforce" else None
         self._verdict_latches = 0  # latches already told in a verdict
+        # On zenoh's network thread (direct): the samples of every watched key go on the queue in the order they
+        # came off the wire. On a thread per subscriber, a starved thread could hold back one key's samples
+        # behind another's (a loaded machine once held commands 0.35 s of the run's clock behind the states in
+        # the sim lockstep, and the staleness rule latched); and it is one wake-up less per message.
         for rel in WATCHED:
-            node.subscribe(rel, partial(self._on_msg, rel))
+            node.subscribe(rel, partial(self._on_msg, rel), direct=True)
         for svc in params.watched_services:
             node.subscribe(f"diag/{svc}", partial(self._on_diag, svc), ServiceStatus)
         node.watch_alive(self._on_alive)
