@@ -67,7 +67,9 @@ class MonitorNode:
         self.q: queue.PriorityQueue = queue.PriorityQueue()
         self._seq = itertools.count()
         self.lag_max_s = 0.0
-        self.trail: deque[str] = deque(maxlen=TRAIL)  # the inputs before a latch, for the log
+        # The inputs before a latch, for the log: kept as they came, described only when a latch is logged
+        # (formatting each of 2 per tick cost more than judging it).
+        self.trail: deque = deque(maxlen=TRAIL)
         self.own_tags: deque[str] = deque(maxlen=OWN_TAGS)
         self.fresh = auth.Freshness()
         self.refusal = ""  # why the node refused the last reset (its tag or freshness)
@@ -75,8 +77,12 @@ class MonitorNode:
         # Enforcing: one verdict per plant state, after judging it, so a sim-clock twin obeys a latch at its next tick.
         self.verdict_pub = node.publisher("safety/verdict") if params.mode == "enforce" else None
         self._verdict_latches = 0  # latches already told in a verdict
+        # On zenoh's network thread (direct): the samples of every watched key go on the queue in the order they
+        # came off the wire. On a thread per subscriber, a starved thread could hold back one key's samples
+        # behind another's (a loaded machine once held commands 0.35 s of the run's clock behind the states in
+        # the sim lockstep, and the staleness rule latched); and it is one wake-up less per message.
         for rel in WATCHED:
-            node.subscribe(rel, partial(self._on_msg, rel))
+            node.subscribe(rel, partial(self._on_msg, rel), direct=True)
         for svc in params.watched_services:
             node.subscribe(f"diag/{svc}", partial(self._on_diag, svc), ServiceStatus)
         node.watch_alive(self._on_alive)
@@ -167,14 +173,14 @@ class MonitorNode:
         if isinstance(ev, core.Sample):
             self.lag_max_s = max(self.lag_max_s, done - ev.wall_s)
         if not isinstance(ev, core.Tick):
-            self.trail.append(_describe(ev))
+            self.trail.append(ev)
         for text in out.events:
             self.node.event(text, logging.WARNING if _is_warning(text) else logging.INFO)
         if out.estop is not None and out.estop.engaged:
             lag = 1e3 * (done - getattr(ev, "wall_s", done))
             self.node.extra["latch_lag_ms"] = lag  # input received -> e-stop sent (wall)
             self.node.log.info("e-stop sent %.2f ms after its input arrived; inputs before it (oldest first): %s",
-                               lag, "; ".join(self.trail))
+                               lag, "; ".join(map(_describe, self.trail)))
         if self.state.refused_resets > refused:
             why = f": {self.refusal}" if self.refusal else ""
             self.node.reject("safety/estop", f"reset from {ev.msg.source!r} refused{why}")
