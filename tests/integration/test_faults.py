@@ -105,7 +105,7 @@ def test_killed_reference_makes_the_controller_stop_the_robot_safely(run_args):
 
     # The monitor only observes: this is the controller's own stale-reference stop.
     args = run_args("--scenario", "eq28", "--monitor", "observe", name="noref")
-    args.duration = 30.0
+    args.duration = 15.0  # the kill near 5 s, the stop within 1 s, then 3 s at rest: 15 s covers it
     code, s = run(args, on_started=kill_reference)
     assert code == 1 and any("reference died" in f for f in s["failures"])
     events = " | ".join(s["events"]["controller"])
@@ -117,7 +117,7 @@ def test_killed_reference_makes_the_controller_stop_the_robot_safely(run_args):
     # judge from the last reference that was published, not from the wall clock.
     last_ref_s = max(watch.refs) / 1e9
     settled = [st for st in states if st.stamp_ns / 1e9 >= last_ref_s + 0.15 + 3.0]
-    assert settled, f"the kill landed too late (last reference at {last_ref_s:.1f} s of 30 s)"
+    assert settled, f"the kill landed too late (last reference at {last_ref_s:.1f} s of {args.duration:g} s)"
     assert all(math.hypot(st.Xdot[0], st.Xdot[1]) < 0.01 for st in settled), "controlled stop: the robot is at rest"
     assert not any(st.cmd_stale for st in settled), "the controller keeps commanding the stop; no watchdog trip"
     # The stopping-distance budget: from the reference sample that was promised and never came, to rest.
