@@ -144,8 +144,8 @@ def saturate(u: np.ndarray, f_max: float) -> tuple[np.ndarray, bool]:
     command itself before sending it.
     """
     u = np.array(u, dtype=float)
-    f1, f2, f3 = abs(float(u[0])), abs(float(u[1])), abs(float(u[2]))
-    if max(f1, f2, f3) <= f_max:  # the common case, kept cheap for the 200 Hz loop
+    f = u.tolist()
+    if max(abs(f[0]), abs(f[1]), abs(f[2])) <= f_max:  # the common case, kept cheap for the 200 Hz loop
         return u, False
     return np.clip(u, -f_max, f_max), True
 
@@ -158,7 +158,7 @@ def accel(X: np.ndarray, u: np.ndarray, params: PlantParams) -> np.ndarray:
 
 def _body_force(u: np.ndarray, params: PlantParams) -> tuple[float, float, float, float, float]:
     """(Fbx, Fby, torque, 1/(M+m), 1/(I0+m r0²)): B(0) u split for the fast kernel."""
-    f1, f2, f3 = float(u[0]), float(u[1]), float(u[2])
+    f1, f2, f3 = u.tolist() if isinstance(u, np.ndarray) else (float(u[0]), float(u[1]), float(u[2]))
     # Columns of B(0): (0, 1, l), (−√3/2, −½, l), (√3/2, −½, l).
     fbx = _SQRT3_2 * (f3 - f2)
     fby = f1 - 0.5 * (f2 + f3)
@@ -223,10 +223,24 @@ def integrate(
     Defaults elsewhere: dt_ctrl = 1/CONTROL_HZ, substeps = PHYSICS_HZ // CONTROL_HZ. θ is
     not wrapped (the plant angle is continuous; wrapping is the controller's business).
     """
+    out = integrate_f(_floats3(X) + _floats3(Xdot), u, dt_ctrl, substeps, params)
+    return np.array(out[:3]), np.array(out[3:])
+
+
+def _floats3(v) -> list[float]:
+    if isinstance(v, np.ndarray) and v.ndim == 1 and v.dtype.kind == "f":
+        return v.tolist()[:3]
+    return [float(v[0]), float(v[1]), float(v[2])]
+
+
+def integrate_f(state: list[float], u, dt_ctrl: float, substeps: int, params: PlantParams) -> list[float]:
+    """`integrate` on Python floats: state [x, y, θ, ẋ, ẏ, θ̇] in, the same after dt_ctrl (s) out.
+
+    The simulators keep the plant state as floats between ticks; this skips the two arrays
+    `integrate` builds (the same kernel, so the same bits).
+    """
     if substeps < 1:
         raise ValueError(f"substeps must be >= 1, got {substeps}.")
     if not (dt_ctrl > 0 and math.isfinite(dt_ctrl)):
         raise ValueError(f"dt_ctrl must be a positive finite time in s, got {dt_ctrl}.")
-    state = [float(X[0]), float(X[1]), float(X[2]), float(Xdot[0]), float(Xdot[1]), float(Xdot[2])]
-    out = _rk4_kernel(state, u, dt_ctrl / substeps, substeps, params)
-    return np.array(out[:3]), np.array(out[3:])
+    return _rk4_kernel(state, u, dt_ctrl / substeps, substeps, params)

@@ -22,7 +22,7 @@ REF_MODES: tuple[str, ...] = ("track", "arrived", "hold", "stop")
 
 def wrap_angle(a):
     """Wrap angle(s) a (rad) to (−π, π]; −π maps to +π. Scalars give float, arrays give arrays."""
-    if np.ndim(a) == 0:
+    if isinstance(a, float) or np.ndim(a) == 0:  # isinstance first: np.ndim costs ~1 µs a call
         # IEEE remainder is exact and lands in [−π, π]; only −π needs moving.
         r = math.remainder(float(a), _TWO_PI)
         return r + _TWO_PI if r <= -_PI else r
@@ -49,16 +49,23 @@ class RefSample:
     mode: str = "track"
 
     def __post_init__(self) -> None:
+        floats = []
         for name in ("Xd", "Xd_dot", "Xd_ddot"):
             v = np.array(getattr(self, name), dtype=float).reshape(-1)
-            if v.shape != (3,) or not np.all(np.isfinite(v)):
+            f = tuple(v.tolist())
+            # math.isfinite per component: the same test as np.all(np.isfinite(v)), without 3 numpy calls.
+            if len(f) != 3 or not (math.isfinite(f[0]) and math.isfinite(f[1]) and math.isfinite(f[2])):
                 raise ValueError(f"reference {name} must be 3 finite numbers, got {getattr(self, name)!r}.")
             v.setflags(write=False)
             object.__setattr__(self, name, v)
+            floats.append(f)
         if self.mode not in REF_MODES:
             raise ValueError(f"reference mode must be one of {REF_MODES}, got {self.mode!r}.")
         object.__setattr__(self, "stamp_ns", int(self.stamp_ns))
         object.__setattr__(self, "next_ns", int(self.next_ns))
+        # (Xd, Ẋd, Ẍd) as tuples of Python floats, for the scalar fast paths (controller, simulators);
+        # not a dataclass field, so fields(), replace() and the messages do not see it.
+        object.__setattr__(self, "floats", tuple(floats))
 
 
 def reference_at(ref: RefSample, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -28,6 +28,8 @@ from services.common.reference import RefSample, reference_at, wrap_angle
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 _ALPHA = np.array(WHEEL_OFFSETS)
+_A0, _A1, _A2 = (float(a) for a in WHEEL_OFFSETS)
+_TWO_THIRDS = 2.0 / 3.0
 
 
 def _is_positive_real(v) -> bool:
@@ -42,8 +44,23 @@ MODES: tuple[str, ...] = ("track", "stop_stale_ref", "stop_stale_state", "stop_e
 
 def _generalised_to_wheels(F: np.ndarray, theta: float, l: float) -> np.ndarray:
     """u = B⁻¹(θ) F with B⁻¹ = Bᵀ diag(2/3, 2/3, 1/(3l²)) (see services.common.model.B_inv)."""
-    phi = theta + _ALPHA
-    return (2.0 / 3.0) * (-np.sin(phi) * F[0] + np.cos(phi) * F[1]) + F[2] / (3.0 * l)
+    f0, f1, f2 = F.tolist() if isinstance(F, np.ndarray) else (float(F[0]), float(F[1]), float(F[2]))
+    return np.array(_wheels_f(f0, f1, f2, float(theta), l))
+
+
+def _wheels_f(f0: float, f1: float, f2: float, theta: float, l: float) -> list[float]:
+    """`_generalised_to_wheels` on Python floats: (2/3)(−sin φi F0 + cos φi F1) + F2/(3l), φi = θ + αi.
+
+    Why scalars: numpy's per-call overhead dominates 3-element arithmetic at 200 Hz. The same
+    operations in the same order as the array form (math.sin/cos equal numpy's float64 ones on
+    this build: tests/unit/test_controller_fast_path.py holds the two paths bit for bit).
+    """
+    sin, cos = math.sin, math.cos
+    p0, p1, p2 = theta + _A0, theta + _A1, theta + _A2
+    t = f2 / (3.0 * l)
+    return [_TWO_THIRDS * (-sin(p0) * f0 + cos(p0) * f1) + t,
+            _TWO_THIRDS * (-sin(p1) * f0 + cos(p1) * f1) + t,
+            _TWO_THIRDS * (-sin(p2) * f0 + cos(p2) * f1) + t]
 
 
 def computed_torque(
@@ -68,6 +85,30 @@ def computed_torque(
     e2 = np.asarray(Xdot, dtype=float) - np.asarray(Xd_dot, dtype=float)
     acc = np.asarray(Xd_ddot, dtype=float) + gains.kp_vec * e1 + gains.kd_vec * e2
     return _generalised_to_wheels(np.asarray(M0_nom, dtype=float) @ acc, float(X[2]), l)
+
+
+def _torque_f(
+    x: float, y: float, th: float, vx: float, vy: float, w: float,
+    xd: tuple[float, float, float], xv: tuple[float, float, float], xa: tuple[float, float, float],
+    kp: list[float], kd: list[float], m0: tuple[float, float, float], l: float,
+) -> list[float] | None:
+    """`computed_torque` on Python floats for a diagonal M0 = diag(m0); None if the acceleration is not finite.
+
+    The same operations in the same order as the array form: e1 = X − Xd (θ wrapped),
+    e2 = Ẋ − Ẋd, acc = (Ẍd + kp e1) + kd e2, F = M0 acc, u = B⁻¹(θ) F. M0 acc for a diagonal
+    M0 is m0·acc exactly (the off-diagonal products are exact zeros, so numpy's matmul gives
+    the same bits in any order, with FMA or not); `+ 0.0` maps −0 to +0 as that sum does.
+    A non-finite acceleration (0·inf = NaN in the matmul) is left to the array form.
+    """
+    e0, e1_, e2_ = x - xd[0], y - xd[1], th - xd[2]
+    r = math.remainder(e2_, _TWO_PI)  # wrap_angle on a float
+    e2_ = r + _TWO_PI if r <= -_PI else r
+    a0 = xa[0] + kp[0] * e0 + kd[0] * (vx - xv[0])
+    a1 = xa[1] + kp[1] * e1_ + kd[1] * (vy - xv[1])
+    a2 = xa[2] + kp[2] * e2_ + kd[2] * (w - xv[2])
+    if not math.isfinite(a0 + a1 + a2):
+        return None
+    return _wheels_f(m0[0] * a0 + 0.0, m0[1] * a1 + 0.0, m0[2] * a2 + 0.0, th, l)
 
 
 def clip_wheels(u: np.ndarray, f_max: float) -> tuple[np.ndarray, bool]:
@@ -230,6 +271,13 @@ class ControllerParams:
         M0 = self.nominal_plant.M0()
         M0.setflags(write=False)
         return M0
+
+    @cached_property
+    def m0_diag(self) -> tuple[float, float, float] | None:
+        """The diagonal of M0_nom as floats (kg, kg, kg·m²) if M0_nom is diagonal (it always is), else None."""
+        M0 = self.M0_nom
+        off = M0 - np.diag(np.diag(M0))
+        return tuple(float(v) for v in np.diag(M0)) if not np.any(off) else None
 
     @property
     def l(self) -> float:  # noqa: E743 - the paper's name for the wheel distance (m)
@@ -426,6 +474,15 @@ def _latch_estop(state: ControllerState, estop_engaged: bool) -> tuple[bool, int
     return state.estop_latched, state.estop_events
 
 
+def _ref_floats(ref: RefSample) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+    """(Xd, Ẋd, Ẍd) of `ref` as tuples of Python floats (RefSample keeps them; duck-typed samples are converted)."""
+    f = getattr(ref, "floats", None)
+    if f is None:
+        f = (tuple(np.asarray(ref.Xd, dtype=float).tolist()), tuple(np.asarray(ref.Xd_dot, dtype=float).tolist()),
+             tuple(np.asarray(ref.Xd_ddot, dtype=float).tolist()))
+    return f
+
+
 def step(
     state: ControllerState,
     t_ns: int,
@@ -450,8 +507,8 @@ def step(
       "hold" are tracked too: they hold a pose with zero velocity).
     """
     t_ns = int(t_ns)
-    X = np.asarray(X, dtype=float)
-    Xdot = np.asarray(Xdot, dtype=float)
+    X = np.array(X, dtype=float)  # copies: kept in the new state as est_X / est_Xdot
+    Xdot = np.array(Xdot, dtype=float)
     last_ref, received, ignored = state.last_ref, state.refs_received, state.refs_ignored
     rejected, rejected_ref = state.refs_rejected_future, state.rejected_ref
     if ref is not None and ref is not last_ref and ref is not rejected_ref:
@@ -479,7 +536,28 @@ def step(
         mode = "idle" if last_ref.mode == "stop" else "track"
 
     anchor = state.anchor
-    if mode == "track":
+    u = None
+    if mode == "track" and anchor is None and state.mode not in RESUME_FROM and params.m0_diag is not None:
+        # The common tick: `reference_at` and `computed_torque` on Python floats (`_torque_f`),
+        # the same operations in the same order, so the same bits without ~20 tiny arrays.
+        xd, xv, xa = _ref_floats(last_ref)
+        d = (t_ns - last_ref.stamp_ns) / 1e9
+        dd = d * d
+        xd = (xd[0] + xv[0] * d + 0.5 * xa[0] * dd, xd[1] + xv[1] * d + 0.5 * xa[1] * dd,
+              xd[2] + xv[2] * d + 0.5 * xa[2] * dd)
+        xv = (xv[0] + xa[0] * d, xv[1] + xa[1] * d, xv[2] + xa[2] * d)
+        g = effective_gains(state, t_ns, params)
+        x, y, th = X.tolist()
+        vx, vy, w = Xdot.tolist()
+        ul = _torque_f(x, y, th, vx, vy, w, xd, xv, xa, g.kp_vec.tolist(), g.kd_vec.tolist(), params.m0_diag,
+                       params.l)
+        if ul is not None:
+            u0, u1, u2 = ul
+            if max(abs(u0), abs(u1), abs(u2)) <= params.f_max:  # `clip_wheels`' common case
+                u, clipped = np.array(ul), False
+            else:
+                u, clipped = clip_wheels(np.array(ul), params.f_max)
+    if u is None and mode == "track":  # resuming, re-anchored, or a non-diagonal M0: the array form
         Xd, Xd_dot, Xd_ddot = reference_at(last_ref, t_ns)
         if state.mode in RESUME_FROM:  # resuming: close the gap gently instead of with a step response
             e1 = X - Xd
@@ -492,20 +570,26 @@ def step(
             Xd, Xd_dot, Xd_ddot = Xd + off[0], Xd_dot + off[1], Xd_ddot + off[2]
         u = computed_torque(X, Xdot, Xd, Xd_dot, Xd_ddot, effective_gains(state, t_ns, params), params.M0_nom,
                             params.l)
-    else:
+        u, clipped = clip_wheels(u, params.f_max)
+    elif u is None:
         anchor = None
         u = controlled_stop(X, Xdot, params.M0_nom, params.l, params.stop, params.f_max)
-    u, clipped = clip_wheels(u, params.f_max)
+        u, clipped = clip_wheels(u, params.f_max)
 
-    new = ControllerState(  # every field changes or is carried: built directly (cheaper than replace)
+    # Every field changes or is carried: the new state's fields are set directly (a frozen
+    # dataclass's __init__ sets its 25 fields one object.__setattr__ at a time, several µs a tick).
+    new = object.__new__(ControllerState)
+    d = new.__dict__
+    d.update(state.__dict__)
+    d.update(
         mode=mode,
         last_ref=last_ref,
         estop_latched=estop_latched,
         stale_ref_stamp_ns=stale_stamp,
         last_state_ns=t_ns,
         est_ns=t_ns,
-        est_X=X.copy(),
-        est_Xdot=Xdot.copy(),
+        est_X=X,
+        est_Xdot=Xdot,
         steps=state.steps + 1,
         track_steps=state.track_steps + (mode == "track"),
         stop_steps=state.stop_steps + (mode != "track"),
@@ -515,12 +599,6 @@ def step(
         rejected_ref=rejected_ref,
         stale_ref_events=stale_events,
         estop_events=estop_events,
-        stale_state_steps=state.stale_state_steps,
-        gains=state.gains,
-        gains_from=state.gains_from,
-        blend_t0_ns=state.blend_t0_ns,
-        blend_ns=state.blend_ns,
-        gain_switches=state.gain_switches,
         anchor=anchor,
         clipped_steps=state.clipped_steps + clipped,
     )

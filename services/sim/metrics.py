@@ -22,6 +22,13 @@ if TYPE_CHECKING:
     from schemas import PlantState, Reference, SimTruth
 
 
+def _max_abs(u) -> float:
+    """float(np.max(np.abs(u))) on Python floats: max is exact, so the same value; NaN wins, as in numpy."""
+    a = [abs(v) for v in (u.tolist() if isinstance(u, np.ndarray) else [float(v) for v in u])]
+    f = max(a)
+    return math.nan if math.isnan(sum(a)) else f  # a NaN makes the sum NaN (abs values: no inf − inf)
+
+
 class RunMetrics:
     """Accumulates |θ̇| peaks and violations of |θ̇| ≤ a (a in rad/s), tracking RMSE,
     wheel-force peak, saturation and command-staleness counts."""
@@ -98,7 +105,7 @@ class RunMetrics:
             self._n_err += 1
             self._final_error = math.hypot(ex, ey)
         if u is not None:
-            f = float(np.max(np.abs(u)))
+            f = _max_abs(u)
             if self.t_max_abs_wheel_force is None or f > self.max_abs_wheel_force:
                 self.max_abs_wheel_force, self.t_max_abs_wheel_force = f, t_s
         if saturated:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.common.gate import Command, GateReport, PlantGate
-from services.common.model import PlantParams, integrate, wheel_speeds
+from services.common.model import PlantParams, integrate, integrate_f, wheel_speeds
 
 
 def plant_step(
@@ -41,3 +41,28 @@ def plant_step(
     if advance:
         X, Xdot = integrate(X, Xdot, rep.u_applied, dt, substeps, plant)
     return rep, X, Xdot
+
+
+def plant_step_f(
+    gate: PlantGate,
+    plant: PlantParams,
+    t_ns: int,
+    state: list[float],
+    cmd: Command | None,
+    dt: float,
+    substeps: int,
+    *,
+    advance: bool = True,
+    estop_since_ns: int | None = None,
+    zero_since_ns: int | None = None,
+) -> tuple[GateReport, list[float]]:
+    """`plant_step` on a float state [x, y, θ, ẋ, ẏ, θ̇] (m, m, rad, m/s, m/s, rad/s): (report, next state).
+
+    The same gate call and the same RK4 kernel (`integrate_f`), so the same bits; the
+    simulators' loops keep the state as Python floats and skip two arrays a tick.
+    advance=False returns `state` itself.
+    """
+    rep = gate.force(t_ns, cmd, lambda: wheel_speeds(state[2], state[3:6], plant.l), estop_since_ns, zero_since_ns)
+    if advance:
+        return rep, integrate_f(state, rep.u_applied, dt, substeps, plant)
+    return rep, state

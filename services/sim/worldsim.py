@@ -18,7 +18,7 @@ The same cores as the services, in the order the sim-lockstep stack runs them. P
    mode=the planner's mode);
 4. the controller core (`services.controller.core.step`; paper-safe gains, nominal 60 kg by
    default) computes u_k from the newest sample; the plant's gate saturates it per wheel (the
-   twin's gate, `services.common.gate.PlantGate`, through `services.sim.plant.plant_step`; the
+   twin's gate, `services.common.gate.PlantGate`, through `services.sim.plant.plant_step_f` on a float state; the
    command is fresh and there is no e-stop here) and eq. (1) is integrated over [t_k, t_k+1)
    with the scenario's TRUE load (physics_hz / control_hz RK4 sub-steps, u held).
 
@@ -46,7 +46,7 @@ from services.common.reference import RefSample
 from services.controller.core import ControllerParams, ControllerState, step
 from services.sim.batch import _resolve_gains
 from services.sim.metrics import RunMetrics, WorldMetrics
-from services.sim.plant import plant_step
+from services.sim.plant import plant_step_f
 from twin.scenario import Scenario
 from twin.ultrasonic import RangerArray, Reading
 
@@ -230,8 +230,9 @@ def simulate_world(
     substeps = physics_hz // control_hz
     gx, gy, tol = float(scenario.goal[0]), float(scenario.goal[1]), float(scenario.goal_tolerance)
 
-    X = np.array(scenario.start, dtype=float)
-    Xdot = np.zeros(3)
+    # The plant state [x, y, θ, ẋ, ẏ, θ̇] as Python floats: the cores take it as sequences, and
+    # floats spare the loop the arrays `integrate` would build and it would turn back into floats.
+    S = [*np.array(scenario.start, dtype=float).tolist()[:3], 0.0, 0.0, 0.0]
     cstate = ControllerState()
     ref: RefSample | None = None
     arrived_seen = False  # the planner said "arrived" (WorldMetrics' rule: latched)
@@ -254,10 +255,10 @@ def simulate_world(
     for k in range(n + 1):
         t_ns = k * dt_ns
         t_s = t_ns / 1e9
-        x, y, th = float(X[0]), float(X[1]), float(X[2])
+        x, y, th, vx, vy, _ = S
+        X, Xdot = S[:3], S[3:]
         # 1. state; its clearance is evaluated for all ticks at once after the loop (it does not
         # feed back: there is no contact model), with the same World.clearance.
-        vx, vy = float(Xdot[0]), float(Xdot[1])
         xy_log.append((x, y))
         vxy_log.append((vx, vy))
         # 2. sensing on the ranger grid
@@ -281,8 +282,7 @@ def simulate_world(
         cstate, u, cmode = step(cstate, t_ns, X, Xdot, ref, False, cparams)
         if cmode != "track":
             stop_ticks += 1
-        rep, X_next, Xdot_next = plant_step(gate, plant, t_ns, X, Xdot, Command(t_ns, u, cmode), dt, substeps,
-                                            advance=k < n)
+        rep, S_next = plant_step_f(gate, plant, t_ns, S, Command(t_ns, u, cmode), dt, substeps, advance=k < n)
         u_sat, sat = rep.u_applied, rep.saturated
         if ref_f is not None:
             # `reference_at(ref, t_ns)` on Python floats: the same operations in the same order
@@ -303,7 +303,7 @@ def simulate_world(
         if arrived_seen and math.hypot(gx - x, gy - y) <= tol and math.hypot(vx, vy) < REST_SPEED:
             stop_reason, k_end = "arrived", k
             break
-        X, Xdot = X_next, Xdot_next
+        S = S_next
 
     xy = np.array(xy_log[: k_end + 1], dtype=float).reshape(-1, 2)
     VXY = np.array(vxy_log[: k_end + 1], dtype=float).reshape(-1, 2)

@@ -300,20 +300,22 @@ def test_rim_speeds_are_read_only_when_the_gate_brakes():
     assert not gate.force(0, None, w).u_applied.any(), "zero force needs no rim speeds either"
 
 
-@pytest.mark.parametrize("module", ["services.sim.batch", "services.sim.worldsim"])
-def test_the_simulators_ask_the_gate_every_tick(module, monkeypatch):
+@pytest.mark.parametrize(("module", "fn"), [("services.sim.batch", "plant_step"),
+                                             ("services.sim.worldsim", "plant_step_f")])
+def test_the_simulators_ask_the_gate_every_tick(module, fn, monkeypatch):
     import importlib
 
     from services.sim import plant as sim_plant
 
     mod = importlib.import_module(module)
     calls = []
+    real = getattr(sim_plant, fn)
 
     def spy(*args, **kw):
         calls.append(args[2])  # t_ns
-        return sim_plant.plant_step(*args, **kw)
+        return real(*args, **kw)
 
-    monkeypatch.setattr(mod, "plant_step", spy)
+    monkeypatch.setattr(mod, fn, spy)
     if module.endswith("batch"):
         r = mod.simulate("eq28", "paper-safe", t_end=0.05)
     else:
