@@ -178,28 +178,31 @@ def _rk4_kernel(state: list[float], u: np.ndarray, h: float, n: int, params: Pla
     x, y, th, vx, vy, w = state
     cos, sin = math.cos, math.sin
     h2 = 0.5 * h
+    h6 = h / 6.0
+    # θ̈ is constant over the hold, so the stage rates w2 = w3 = w + (h/2)θ̈ are one value and the
+    # products h2·θ̈, h·θ̈ are the same every step: computed once (the same roundings, fewer operations).
+    dw2, dw = h2 * ath, h * ath
     for _ in range(n):
         c, s = cos(th), sin(th)
         ax1, ay1 = (c * fbx - s * fby) * inv_mt, (s * fbx + c * fby) * inv_mt
-        vx2, vy2, w2 = vx + h2 * ax1, vy + h2 * ay1, w + h2 * ath
+        vx2, vy2, w2 = vx + h2 * ax1, vy + h2 * ay1, w + dw2
         th2 = th + h2 * w
         c, s = cos(th2), sin(th2)
         ax2, ay2 = (c * fbx - s * fby) * inv_mt, (s * fbx + c * fby) * inv_mt
-        vx3, vy3, w3 = vx + h2 * ax2, vy + h2 * ay2, w + h2 * ath
+        vx3, vy3 = vx + h2 * ax2, vy + h2 * ay2  # w3 = w2
         th3 = th + h2 * w2
         c, s = cos(th3), sin(th3)
         ax3, ay3 = (c * fbx - s * fby) * inv_mt, (s * fbx + c * fby) * inv_mt
-        vx4, vy4, w4 = vx + h * ax3, vy + h * ay3, w + h * ath
-        th4 = th + h * w3
+        vx4, vy4, w4 = vx + h * ax3, vy + h * ay3, w + dw
+        th4 = th + h * w2
         c, s = cos(th4), sin(th4)
         ax4, ay4 = (c * fbx - s * fby) * inv_mt, (s * fbx + c * fby) * inv_mt
-        h6 = h / 6.0
         x += h6 * (vx + 2.0 * vx2 + 2.0 * vx3 + vx4)
         y += h6 * (vy + 2.0 * vy2 + 2.0 * vy3 + vy4)
-        th += h6 * (w + 2.0 * w2 + 2.0 * w3 + w4)
+        th += h6 * (w + 2.0 * w2 + 2.0 * w2 + w4)
         vx += h6 * (ax1 + 2.0 * ax2 + 2.0 * ax3 + ax4)
         vy += h6 * (ay1 + 2.0 * ay2 + 2.0 * ay3 + ay4)
-        w += h * ath  # θ̈ is constant over the hold, so RK4's weighted sum is exact here
+        w = w4  # w + h·θ̈: RK4's weighted sum of a constant θ̈ is exact here
     return [x, y, th, vx, vy, w]
 
 

@@ -24,9 +24,14 @@ if TYPE_CHECKING:
 
 def _max_abs(u) -> float:
     """float(np.max(np.abs(u))) on Python floats: max is exact, so the same value; NaN wins, as in numpy."""
-    a = [abs(v) for v in (u.tolist() if isinstance(u, np.ndarray) else [float(v) for v in u])]
+    a = u.tolist() if isinstance(u, np.ndarray) and u.ndim == 1 else [float(v) for v in np.ravel(u)]
+    if len(a) == 3:  # the wheel forces: the per-tick case
+        f0, f1, f2 = abs(a[0]), abs(a[1]), abs(a[2])
+        f = max(f0, f1, f2)
+        return math.nan if math.isnan(f0 + f1 + f2) else f  # a NaN makes the sum NaN (no inf − inf here)
+    a = [abs(v) for v in a]
     f = max(a)
-    return math.nan if math.isnan(sum(a)) else f  # a NaN makes the sum NaN (abs values: no inf − inf)
+    return math.nan if math.isnan(sum(a)) else f
 
 
 class RunMetrics:

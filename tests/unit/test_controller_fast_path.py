@@ -137,3 +137,46 @@ def test_integrate_f_and_plant_step_f_equal_the_array_forms():
         assert rep.holding and bits(rep_f.u_applied) == bits(rep.u_applied)
     S = [0.0] * 6
     assert plant_step_f(gate, plant, 0, S, None, 0.005, 5, advance=False)[1] is S
+
+
+def _rk4_reference(state, u, h, n, params):
+    """The RK4 kernel before its issue-15 hoisting (every stage written out), kept to pin the bits."""
+    from services.common.model import _body_force
+
+    fbx, fby, torque, inv_mt, inv_it = _body_force(np.asarray(u, dtype=float), params)
+    ath = torque * inv_it
+    x, y, th, vx, vy, w = state
+    h2 = 0.5 * h
+    for _ in range(n):
+        c, s = math.cos(th), math.sin(th)
+        ax1, ay1 = (c * fbx - s * fby) * inv_mt, (s * fbx + c * fby) * inv_mt
+        vx2, vy2, w2 = vx + h2 * ax1, vy + h2 * ay1, w + h2 * ath
+        th2 = th + h2 * w
+        c, s = math.cos(th2), math.sin(th2)
+        ax2, ay2 = (c * fbx - s * fby) * inv_mt, (s * fbx + c * fby) * inv_mt
+        vx3, vy3, w3 = vx + h2 * ax2, vy + h2 * ay2, w + h2 * ath
+        th3 = th + h2 * w2
+        c, s = math.cos(th3), math.sin(th3)
+        ax3, ay3 = (c * fbx - s * fby) * inv_mt, (s * fbx + c * fby) * inv_mt
+        vx4, vy4, w4 = vx + h * ax3, vy + h * ay3, w + h * ath
+        th4 = th + h * w3
+        c, s = math.cos(th4), math.sin(th4)
+        ax4, ay4 = (c * fbx - s * fby) * inv_mt, (s * fbx + c * fby) * inv_mt
+        h6 = h / 6.0
+        x += h6 * (vx + 2.0 * vx2 + 2.0 * vx3 + vx4)
+        y += h6 * (vy + 2.0 * vy2 + 2.0 * vy3 + vy4)
+        th += h6 * (w + 2.0 * w2 + 2.0 * w3 + w4)
+        vx += h6 * (ax1 + 2.0 * ax2 + 2.0 * ax3 + ax4)
+        vy += h6 * (ay1 + 2.0 * ay2 + 2.0 * ay3 + ay4)
+        w += h * ath
+    return [x, y, th, vx, vy, w]
+
+
+def test_rk4_kernel_equals_the_written_out_rk4():
+    plant = PlantParams(m=33.0)
+    rng = np.random.default_rng(9)
+    for _ in range(200):
+        S = (rng.normal(size=6) * 10.0 ** rng.integers(-3, 2)).tolist()
+        u = rng.normal(size=3) * 300.0
+        n = int(rng.integers(1, 8))
+        assert bits(integrate_f(S, u, 0.005, n, plant)) == bits(_rk4_reference(S, u, 0.005 / n, n, plant))
