@@ -261,6 +261,11 @@ class ControllerParams:
         return PlantParams(m=float(self.m_nom), f_max=float(self.f_max)).validate()
 
     @cached_property
+    def ref_timeout_ns(self) -> int:
+        """ref_timeout_s in ns, as `ref_deadline_ns` rounds it."""
+        return int(round(self.ref_timeout_s * 1e9))
+
+    @cached_property
     def ref_horizon_ns(self) -> int:
         """ref_horizon_s in ns."""
         return int(round(self.ref_horizon_s * 1e9))
@@ -525,7 +530,7 @@ def step(
         mode = "stop_estop"
     elif last_ref is None:
         mode = "idle"
-    elif t_ns > ref_deadline_ns(last_ref, params.ref_timeout_s):
+    elif t_ns > (last_ref.next_ns or last_ref.stamp_ns) + params.ref_timeout_ns:  # `ref_deadline_ns`
         if stale_stamp is None or last_ref.stamp_ns > stale_stamp:
             stale_events += 1
         stale_stamp, mode = last_ref.stamp_ns, "stop_stale_ref"
