@@ -581,32 +581,31 @@ def step(
         u = controlled_stop(X, Xdot, params.M0_nom, params.l, params.stop, params.f_max)
         u, clipped = clip_wheels(u, params.f_max)
 
-    # Every field changes or is carried: the new state's fields are set directly (a frozen
-    # dataclass's __init__ sets its 25 fields one object.__setattr__ at a time, several µs a tick).
+    # Every field changes or is carried: the new state is the old one's field dict with the
+    # changed fields set (a frozen dataclass's __init__ sets its 25 fields one object.__setattr__
+    # at a time: several µs a tick; test_step_state_is_the_constructor_state holds the fields).
+    d = state.__dict__.copy()
+    d["mode"] = mode
+    d["last_ref"] = last_ref
+    d["estop_latched"] = estop_latched
+    d["stale_ref_stamp_ns"] = stale_stamp
+    d["last_state_ns"] = t_ns
+    d["est_ns"] = t_ns
+    d["est_X"] = X
+    d["est_Xdot"] = Xdot
+    d["steps"] = state.steps + 1
+    d["track_steps"] = state.track_steps + (mode == "track")
+    d["stop_steps"] = state.stop_steps + (mode != "track")
+    d["refs_received"] = received
+    d["refs_ignored"] = ignored
+    d["refs_rejected_future"] = rejected
+    d["rejected_ref"] = rejected_ref
+    d["stale_ref_events"] = stale_events
+    d["estop_events"] = estop_events
+    d["anchor"] = anchor
+    d["clipped_steps"] = state.clipped_steps + clipped
     new = object.__new__(ControllerState)
-    d = new.__dict__
-    d.update(state.__dict__)
-    d.update(
-        mode=mode,
-        last_ref=last_ref,
-        estop_latched=estop_latched,
-        stale_ref_stamp_ns=stale_stamp,
-        last_state_ns=t_ns,
-        est_ns=t_ns,
-        est_X=X,
-        est_Xdot=Xdot,
-        steps=state.steps + 1,
-        track_steps=state.track_steps + (mode == "track"),
-        stop_steps=state.stop_steps + (mode != "track"),
-        refs_received=received,
-        refs_ignored=ignored,
-        refs_rejected_future=rejected,
-        rejected_ref=rejected_ref,
-        stale_ref_events=stale_events,
-        estop_events=estop_events,
-        anchor=anchor,
-        clipped_steps=state.clipped_steps + clipped,
-    )
+    object.__setattr__(new, "__dict__", d)
     return new, u, mode
 
 

@@ -82,11 +82,16 @@ def test_step_state_is_the_constructor_state():
     """The state `step` assembles field by field equals one built by the dataclass constructor."""
     params = core.ControllerParams().validate()
     X, Xdot, ref, t_ns = next(_cases(1))
-    new, _, _ = core.step(core.ControllerState(), t_ns, X, Xdot, ref, False, params)
     import dataclasses
 
+    old = core.ControllerState(steps=4, clipped_steps=2, gain_switches=1)
+    before = dict(vars(old))
+    new, _, _ = core.step(old, t_ns, X, Xdot, ref, False, params)
+    assert vars(old) == before, "the old state is not touched"
     rebuilt = core.ControllerState(**{f.name: getattr(new, f.name) for f in dataclasses.fields(new)})
-    assert vars(new).keys() == vars(rebuilt).keys()
+    assert vars(new).keys() == vars(rebuilt).keys() == {f.name for f in dataclasses.fields(new)}
+    assert (new.steps, new.track_steps, new.clipped_steps, new.gain_switches, new.last_ref) == (5, 1, 2, 1, ref)
+    assert dataclasses.replace(new, mode="idle").steps == 5
     with pytest.raises(dataclasses.FrozenInstanceError):
         new.mode = "idle"
 
