@@ -306,18 +306,19 @@ def simulate_world(
         S = S_next
 
     xy = np.array(xy_log[: k_end + 1], dtype=float).reshape(-1, 2)
-    VXY = np.array(vxy_log[: k_end + 1], dtype=float).reshape(-1, 2)
     clear = np.asarray(world.clearance(xy[:, 0], xy[:, 1]), dtype=float)
     # Replay the run through the run summary's WorldMetrics (same definitions as the distributed
     # run): per tick, this tick's reference (if any) first, as the loop above ran them, then the state.
     wm = WorldMetrics((gx, gy), tol, rest_speed=REST_SPEED)
     plans = iter(plan_ticks)
     nxt = next(plans, None)
+    clear_f = clear.tolist()  # Python floats: the same values as float(clear[k]), without a numpy scalar a tick
     for k in range(k_end + 1):
         while nxt is not None and nxt[0] == k:
             wm.add_reference(nxt[1], nxt[2])
             nxt = next(plans, None)
-        wm.add_state(k * dt_ns / 1e9, xy[k], VXY[k], float(clear[k]), bool(clear[k] <= 0.0))
+        c = clear_f[k]
+        wm.add_state(k * dt_ns / 1e9, xy_log[k], vxy_log[k], c, c <= 0.0)
     m = metrics.result()
     m.update(wm.result())
     if stop_reason == "arrived" and m.get("arrival_t_s") != k_end * dt_ns / 1e9:
