@@ -38,7 +38,8 @@ class RefSample:
 
     stamp_ns: time (run clock, ns) the sample is valid at; Xd (m, m, rad), Xd_dot,
     Xd_ddot its derivatives; next_ns: stamp at which the source promises the next sample
-    (0 = no promise); mode: "track" | "arrived" | "hold" | "stop".
+    (0 = no promise); mode: "track" | "arrived" | "hold" | "stop". After validation the three
+    vectors are read-only arrays, and `floats` holds them as ((Xd), (Ẋd), (Ẍd)) tuples of floats.
     """
 
     stamp_ns: int
