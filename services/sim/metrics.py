@@ -22,6 +22,18 @@ if TYPE_CHECKING:
     from schemas import PlantState, Reference, SimTruth
 
 
+def _max_abs(u) -> float:
+    """float(np.max(np.abs(u))) on Python floats: max is exact, so the same value; NaN wins, as in numpy."""
+    a = u.tolist() if isinstance(u, np.ndarray) and u.ndim == 1 else [float(v) for v in np.ravel(u)]
+    if len(a) == 3:  # the wheel forces: the per-tick case
+        f0, f1, f2 = abs(a[0]), abs(a[1]), abs(a[2])
+        f = max(f0, f1, f2)
+        return math.nan if math.isnan(f0 + f1 + f2) else f  # a NaN makes the sum NaN (no inf − inf here)
+    a = [abs(v) for v in a]
+    f = max(a)
+    return math.nan if math.isnan(sum(a)) else f
+
+
 class RunMetrics:
     """Accumulates |θ̇| peaks and violations of |θ̇| ≤ a (a in rad/s), tracking RMSE,
     wheel-force peak, saturation and command-staleness counts."""
@@ -98,7 +110,7 @@ class RunMetrics:
             self._n_err += 1
             self._final_error = math.hypot(ex, ey)
         if u is not None:
-            f = float(np.max(np.abs(u)))
+            f = _max_abs(u)
             if self.t_max_abs_wheel_force is None or f > self.max_abs_wheel_force:
                 self.max_abs_wheel_force, self.t_max_abs_wheel_force = f, t_s
         if saturated:
