@@ -39,6 +39,7 @@ from twin.world import DEFAULT_ROBOT_RADIUS, Box, Circle, World
 __all__ = [
     "render_frame",
     "encode_jpeg",
+    "RENDER_METHODS",
     "FLOOR_GREY",
     "OBSTACLE_GREY",
     "OUTSIDE_GREY",
@@ -50,6 +51,8 @@ OBSTACLE_GREY = 45.0
 OUTSIDE_GREY = 100.0
 ROBOT_GREY = 150.0
 _TEXEL_PER_CELL = 16  # marker texture resolution (texels per marker cell)
+RENDER_METHODS = ("fast", "reference")
+_REMAP_ROW = 4096  # cv2.remap takes maps below 32767 columns: flat sample lists are remapped in rows of this
 
 
 def render_frame(
@@ -68,6 +71,7 @@ def render_frame(
     exposure: float = 1.0,
     show_marker: bool = True,
     supersample: int = 4,
+    method: str = "fast",
 ) -> np.ndarray:
     """A grey frame (height, width) uint8 of the room seen by `camera`, the robot at `pose` = (x m, y m, θ rad).
 
@@ -76,6 +80,9 @@ def render_frame(
     exposure : gain on the scene's grey levels before noise (1 = nominal).
     show_marker : False renders the robot's top without the marker card.
     supersample : samples per pixel side in the robot's region (≥ 1).
+    method : "fast" (default) supersamples only the pixels the robot's or the card's outline may cross
+        (`_draw_robot_fast`); "reference" supersamples the robot's whole bounding box (`_draw_robot`, the
+        renderer as it was, kept as the benchmarks' baseline). Both give the same frame up to float rounding.
     """
     x, y, th = (float(v) for v in pose)
     if not all(math.isfinite(v) for v in (x, y, th)):
@@ -84,6 +91,9 @@ def render_frame(
         raise CameraError("marker size must be positive and its height between the floor and the camera")
     if noise_std < 0 or blur < 0 or exposure <= 0 or int(supersample) < 1:
         raise CameraError("noise_std and blur must be non-negative, exposure positive and supersample ≥ 1")
+    if method not in RENDER_METHODS:
+        raise CameraError(f"render method must be one of {RENDER_METHODS}, got {method!r}")
+    draw = _draw_robot_fast if method == "fast" else _draw_robot
     img = _floor_image(camera, world).copy()
     radius = world.robot_radius if world is not None else DEFAULT_ROBOT_RADIUS
     # The card is the marker (markerSize + 2 border cells) plus a one-cell white zone each side, as
@@ -91,7 +101,7 @@ def render_frame(
     cells = cv2.aruco.getPredefinedDictionary(dictionary).markerSize + 2
     card = marker_size * (cells + 2) / cells if show_marker else 0.0
     reach = max(radius, card / math.sqrt(2))
-    _draw_robot(camera, img, (x, y, th), reach, radius, card, marker_height,
+    draw(camera, img, (x, y, th), reach, radius, card, marker_height,
                 _marker_texture(dictionary, marker_id) if show_marker else None, int(supersample))
     if blur > 0:
         n = max(1, int(math.ceil(blur)) | 1)
@@ -114,13 +124,13 @@ def plane_from_block(camera: CameraModel, u0: int, u1: int, v0: int, v1: int, of
     per-pixel map of `cv2.undistortPoints` (cached); the map is smooth, so the error is far below
     1e-4 px.
     """
-    n = normalised_block(camera, u0, u1, v0, v1, offs).reshape(-1, 2)
-    return ray_plane_points(np.column_stack([n, np.ones(len(n))]) @ camera.rotation_cam_to_floor().T,
-                            camera.center(), z)
+    return _plane_points(camera, normalised_block(camera, u0, u1, v0, v1, offs).reshape(-1, 2), z)
 
 
-def _draw_robot(camera: CameraModel, img, pose, reach, radius, card, h, texture, ss):
-    x, y, th = pose
+def _robot_box(camera: CameraModel, pose, reach, h) -> tuple[int, int, int, int] | None:
+    """Pixel box [u0, u1] × [v0, v1] (clipped to the image) holding the square of half-side `reach` (m) around
+    the robot at height h; None when it is out of the image."""
+    x, y, _ = pose
     corners = np.array([[x + sx * reach, y + sy * reach, h] for sx in (-1, 1) for sy in (-1, 1)])
     # The bounding square's image is not a bounding box under distortion; pad it.
     px = camera.project(np.vstack([corners, [[x, y, h]]]))
@@ -128,8 +138,16 @@ def _draw_robot(camera: CameraModel, img, pose, reach, radius, card, h, texture,
     u1, v1 = np.ceil(px.max(axis=0)).astype(int) + 3
     u0, v0 = max(u0, 0), max(v0, 0)
     u1, v1 = min(u1, camera.width - 1), min(v1, camera.height - 1)
-    if u1 < u0 or v1 < v0:
+    return None if u1 < u0 or v1 < v0 else (int(u0), int(u1), int(v0), int(v1))
+
+
+def _draw_robot(camera: CameraModel, img, pose, reach, radius, card, h, texture, ss):
+    """The reference renderer: every pixel of the robot's box supersampled (ss² samples)."""
+    x, y, th = pose
+    box = _robot_box(camera, pose, reach, h)
+    if box is None:
         return
+    u0, u1, v0, v1 = box
     offs = (np.arange(ss) + 0.5) / ss - 0.5
     p = plane_from_block(camera, u0, u1, v0, v1, offs, h)
     nv, nu = (v1 - v0 + 1) * ss, (u1 - u0 + 1) * ss
@@ -150,6 +168,90 @@ def _draw_robot(camera: CameraModel, img, pose, reach, radius, card, h, texture,
             val = np.where(on_card, tex, val)
     block = val.reshape(nv // ss, ss, nu // ss, ss).mean(axis=(1, 3))
     img[v0:v1 + 1, u0:u1 + 1] = block
+
+
+def _draw_robot_fast(camera: CameraModel, img, pose, reach, radius, card, h, texture, ss):
+    """What `_draw_robot` draws, supersampling only the pixels where it can matter.
+
+    A pixel's samples lie less than half a pixel from its centre along u and v, so on the marker plane
+    within `margin` = 1.5 × the largest centre-to-centre step of the box's pixels (m) of the centre's
+    floor point (the 1.5 covers the lens's curvature across one pixel many times over). A pixel whose
+    centre is farther than `margin` from the disc's rim and from the card has all its samples on the
+    same side of both: inside the disc it is exactly ROBOT_GREY, outside it keeps its background (the
+    reference's mean of ss² equal values). Only the rest, the card and a ring along the rim (~1/4 of
+    the box for the default camera), is sampled ss² times, with the reference's arithmetic per sample
+    (the same bilinear interpolation of the normalised map, ray-plane cut and texture remap).
+    """
+    x, y, th = pose
+    box = _robot_box(camera, pose, reach, h)
+    if box is None:
+        return
+    u0, u1, v0, v1 = box
+    c, s = math.cos(th), math.sin(th)
+    gmap = _normalised_map(camera)
+    centre = _plane_points(camera, gmap[v0 + 1:v1 + 2, u0 + 1:u1 + 2].reshape(-1, 2), h)
+    nv, nu = v1 - v0 + 1, u1 - u0 + 1
+    p = centre.reshape(nv, nu, 2)
+    with np.errstate(invalid="ignore"):
+        step = max(np.nanmax(np.hypot(*np.moveaxis(np.diff(p, axis=a), -1, 0)), initial=0.0)
+                   if p.shape[a] > 1 else 0.0 for a in (0, 1))
+        margin = 1.5 * step
+        dx, dy = centre[:, 0] - x, centre[:, 1] - y
+        xb, yb = c * dx + s * dy, -s * dx + c * dy
+        r = np.hypot(xb, yb)
+        mixed = ~np.isfinite(r) | (np.abs(r - radius) <= margin)
+        if texture is not None:
+            mixed |= np.maximum(np.abs(xb), np.abs(yb)) <= card / 2 + margin
+        inside = ~mixed & (r < radius)
+    block = img[v0:v1 + 1, u0:u1 + 1].ravel()  # a copy (the box is not contiguous in img), written back
+    block[inside] = ROBOT_GREY
+    idx = np.flatnonzero(mixed)
+    if len(idx) == 0:
+        img[v0:v1 + 1, u0:u1 + 1] = block.reshape(nv, nu)
+        return
+    iv, iu = np.divmod(idx, nu)
+    gv, gu = iv + v0, iu + u0  # row, column of pixel (iv, iu) in the padded map at offset 0 is (gv + 1, gu + 1)
+    offs = (np.arange(ss) + 0.5) / ss - 0.5
+    # the 3 × 3 map points around each pixel (every |offset| < 1/2 falls between them), gathered once
+    near = gmap[gv[None, None] + np.arange(3)[:, None, None], gu[None, None] + np.arange(3)[None, :, None]]
+    n = np.empty((ss, ss, len(idx), 2))
+    for b, ov in enumerate(offs):
+        jv, fv = (0, 1 + ov) if ov < 0 else (1, ov)
+        rows = (1 - fv) * near[jv] + fv * near[jv + 1]  # along v first, then u, as normalised_block does
+        for a, ou in enumerate(offs):
+            ju, fu = (0, 1 + ou) if ou < 0 else (1, ou)
+            n[b, a] = (1 - fu) * rows[ju] + fu * rows[ju + 1]
+    q = _plane_points(camera, n.reshape(-1, 2), h)
+    dx, dy = q[:, 0] - x, q[:, 1] - y
+    xb, yb = c * dx + s * dy, -s * dx + c * dy
+    background = np.broadcast_to(block[idx], (ss * ss, len(idx))).reshape(-1)
+    with np.errstate(invalid="ignore"):
+        val = np.where(xb * xb + yb * yb <= radius * radius, ROBOT_GREY, background)
+        if texture is not None:
+            k = texture.shape[0]
+            on_card = (np.abs(xb) <= card / 2) & (np.abs(yb) <= card / 2)
+            mx = ((xb / card + 0.5) * k - 0.5).astype(np.float32)
+            my = ((0.5 - yb / card) * k - 0.5).astype(np.float32)
+            val = np.where(on_card, _remap_flat(texture, mx, my), val)
+    block[idx] = val.reshape(ss * ss, len(idx)).mean(axis=0)
+    img[v0:v1 + 1, u0:u1 + 1] = block.reshape(nv, nu)
+
+
+def _plane_points(camera: CameraModel, n: np.ndarray, z: float) -> np.ndarray:
+    """Floor x, y (N, 2) (m) at height z of the rays with ideal normalised coordinates n (N, 2)."""
+    return ray_plane_points(np.column_stack([n, np.ones(len(n))]) @ camera.rotation_cam_to_floor().T,
+                            camera.center(), z)
+
+
+def _remap_flat(texture: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """`cv2.remap` (bilinear, border replicated) of `texture` at the flat float32 coordinates mx, my (N,)."""
+    n = len(mx)
+    rows = -(-n // _REMAP_ROW)
+    pad = rows * _REMAP_ROW - n
+    mx = np.concatenate([mx, np.zeros(pad, np.float32)]).reshape(rows, _REMAP_ROW)
+    my = np.concatenate([my, np.zeros(pad, np.float32)]).reshape(rows, _REMAP_ROW)
+    out = cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1)[:n]
 
 
 @functools.lru_cache(maxsize=8)
