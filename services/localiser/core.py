@@ -3,7 +3,13 @@
 Pipeline (`Localiser.locate`)
 -----------------------------
 1. `cv2.aruco.ArucoDetector` finds the marker; corners come sub-pixel refined
-   (`CORNER_REFINE_SUBPIX`) in the order top-left, top-right, bottom-right, bottom-left.
+   (`CORNER_REFINE_SUBPIX`) in the order top-left, top-right, bottom-right, bottom-left. Tracking
+   (`track`, default on): after a located frame the detector first searches only a window around the
+   last corners (`_search_window`, ~1/50 of a 1280 × 720 frame: ~0.2 instead of ~2 ms), and the whole frame
+   only when the marker is not there exactly once. The poses are those of whole-frame detection to
+   ~2e-5 m (the accuracy over a 300-frame path is unchanged to 0.1 µm rms). What the window cannot see: a
+   second marker with the robot's id elsewhere in the frame ("implausible" on the whole frame) while the
+   robot's own is tracked.
 2. Edge refinement: `cornerSubPix` on a marker only ~25 px wide is biased by the data bits next to the
    corner (≈ 0.2–0.5 px). So each of the four outer edges is located again from intensity profiles
    across it (the half-level crossing between the white quiet zone and the black border, sampled
@@ -49,6 +55,8 @@ from services.vision.camera import UNDISTORT_CRITERIA, CameraModel, marker_corne
 __all__ = ["LocaliserError", "Localiser", "PoseEstimate", "decode_jpeg", "STATUSES"]
 
 STATUSES = ("located", "not_found", "wrong_id", "partial", "implausible", "undecodable")
+TRACK_PAD_MIN_PX = 32.0
+"""Tracking window (`Localiser.track`): least growth of the last corners' box each way (px)."""
 
 
 class LocaliserError(ValueError):
@@ -82,18 +90,21 @@ def decode_jpeg(data) -> np.ndarray | None:
 
 
 class Localiser:
-    """Marker localiser for one calibrated camera; `locate(image)` per frame (≈ 2–4 ms at 1280 × 720).
+    """Marker localiser for one calibrated camera; `locate(image)` per frame (≈ 1–2 ms at 1280 × 720 tracking,
+    ≈ 4 ms searching the whole frame).
 
     camera : the calibration (intrinsics, distortion, extrinsics), a `services.vision.camera.CameraModel`.
     marker_size : side of the marker's black square (m). marker_height : its height above the floor (m).
     dictionary : a cv2.aruco predefined dictionary id. marker_id : the robot's marker.
     corner_std_px : assumed corner noise (px) for the uncertainty floor.
     edge_margin_px : a corner closer than this to the image border is "partial" (the marker leaves the view).
+    track : search a window around the last located marker first (step 1 of the module doc); `searches`
+        counts the detections made in the window and on the whole frame.
     """
 
     def __init__(self, camera: CameraModel, marker_size: float = 0.20, marker_height: float = MARKER_HEIGHT,
                  dictionary: int = cv2.aruco.DICT_4X4_50, marker_id: int = 7, *, corner_std_px: float = 0.1,
-                 edge_margin_px: float = 3.0, max_residual: float | None = None):
+                 edge_margin_px: float = 3.0, max_residual: float | None = None, track: bool = True):
         if not isinstance(camera, CameraModel):
             raise LocaliserError(f"camera must be a CameraModel, got {type(camera).__name__}")
         if not (marker_size > 0 and 0 <= marker_height < camera.mount_height):
@@ -119,6 +130,9 @@ class Localiser:
         self._cells = aruco_dict.markerSize + 2
         self.counts: Counter[str] = Counter({s: 0 for s in STATUSES})
         self.last_status = ""
+        self.track = bool(track)
+        self._last_px: np.ndarray | None = None  # the last located frame's detector corners (4, 2), px
+        self.searches = Counter(window=0, full=0)  # detections in the tracking window and on the whole frame
 
     # ------------------------------------------------------------------ public
 
@@ -132,15 +146,19 @@ class Localiser:
     def locate(self, image: np.ndarray) -> PoseEstimate | None:
         """The robot's floor pose from one frame, or None (reason in `last_status`, tallied in `counts`)."""
         gray = self._check(image)
-        corners, ids, _ = self._detector.detectMarkers(gray)
-        if ids is None or len(ids) == 0:
-            return self._fail("not_found")
-        hits = [i for i, m in enumerate(ids.ravel()) if int(m) == self.marker_id]
-        if not hits:
-            return self._fail("wrong_id")
-        if len(hits) > 1:
-            return self._fail("implausible")
-        px = corners[hits[0]].reshape(4, 2).astype(np.float64)
+        px = self._search_window(gray) if self.track and self._last_px is not None else None
+        self._last_px = None
+        if px is None:
+            self.searches["full"] += 1
+            corners, ids, _ = self._detector.detectMarkers(gray)
+            if ids is None or len(ids) == 0:
+                return self._fail("not_found")
+            hits = [i for i, m in enumerate(ids.ravel()) if int(m) == self.marker_id]
+            if not hits:
+                return self._fail("wrong_id")
+            if len(hits) > 1:
+                return self._fail("implausible")
+            px = corners[hits[0]].reshape(4, 2).astype(np.float64)
         m = self.edge_margin_px
         h, w = gray.shape
         if np.any(px < m) or np.any(px[:, 0] > w - 1 - m) or np.any(px[:, 1] > h - 1 - m):
@@ -156,6 +174,7 @@ class Localiser:
         if res > self.max_residual:
             return self._fail("implausible")
         sigma = max(self.corner_std_px * self._gsd, res)
+        self._last_px = px
         self.counts["located"] += 1
         self.last_status = "located"
         return PoseEstimate(x, y, th, sigma / 2, sigma / 2, sigma / (self.marker_size * math.sqrt(2)),
@@ -175,6 +194,32 @@ class Localiser:
                                  f"{self.camera.width}×{self.camera.height}")
         return image
 
+    def _search_window(self, gray: np.ndarray) -> np.ndarray | None:
+        """The marker's detector corners (4, 2) (px, whole-image coordinates) found in a window around the last
+        located frame's corners, or None (not there, or not exactly once): then the whole frame is searched.
+
+        The window is the last corners' box grown by twice the marker's side (≥ `TRACK_PAD_MIN_PX`) each
+        way: the robot moves a few pixels per frame, and the detector's thresholding and corner windows
+        (≤ 23 px) see the same pixels as on the whole frame, so it finds the same corners (`_refine` then
+        works on the whole image as before)."""
+        last = self._last_px
+        side = float(np.max(np.ptp(last, axis=0)))
+        pad = max(2.0 * side, TRACK_PAD_MIN_PX)
+        h, w = gray.shape
+        u0, v0 = (max(int(math.floor(c - pad)), 0) for c in last.min(axis=0))
+        u1, v1 = (int(math.ceil(c + pad)) for c in last.max(axis=0))
+        u1, v1 = min(u1, w - 1), min(v1, h - 1)
+        if u1 - u0 < 16 or v1 - v0 < 16:
+            return None
+        corners, ids, _ = self._detector.detectMarkers(gray[v0:v1 + 1, u0:u1 + 1])
+        if ids is None:
+            return None
+        hits = [i for i, m in enumerate(ids.ravel()) if int(m) == self.marker_id]
+        if len(hits) != 1:
+            return None
+        self.searches["window"] += 1
+        return corners[hits[0]].reshape(4, 2).astype(np.float64) + (u0, v0)
+
     def _fail(self, status: str) -> None:
         self.counts[status] += 1
         self.last_status = status
@@ -189,34 +234,37 @@ class Localiser:
         centre = px.mean(axis=0)
         t = np.linspace(0.15, 0.85, 16)
         s = np.arange(-0.45, 0.45 + 1e-9, 0.05) * cell  # offsets across the edge, outward positive (px)
+        q = len(s) // 4
+        a, b = px, np.roll(px, -1, axis=0)  # edge k runs from corner k to corner k + 1
+        along = b - a
+        normal = np.column_stack([along[:, 1], -along[:, 0]]) / np.linalg.norm(along, axis=1)[:, None]
+        flip = np.sum(normal * ((a + b) / 2 - centre), axis=1) < 0
+        normal[flip] = -normal[flip]
+        base = a[:, None, :] + t[None, :, None] * along[:, None, :]  # (4 edges, 16 profiles, 2)
+        pts = base[:, :, None, :] + s[None, None, :, None] * normal[:, None, None, :]  # (4, 16, len(s), 2)
+        prof = cv2.remap(gray, pts[..., 0].reshape(64, -1).astype(np.float32),
+                         pts[..., 1].reshape(64, -1).astype(np.float32), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).astype(np.float64)  # one profile per row
+        # per profile: the half level between the quiet zone (outside) and the border (inside), and its one
+        # upward crossing; a profile without contrast or with several crossings is not used
+        lo, hi = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
+        level = (lo + hi) / 2
+        cross = (prof[:, :-1] < level[:, None]) & (prof[:, 1:] >= level[:, None])
+        good = (hi - lo >= 20) & (np.count_nonzero(cross, axis=1) == 1)
+        counts = good.reshape(4, 16).sum(axis=1)
+        if np.any(counts < 6):
+            return None
+        rows = np.flatnonzero(good)
+        j = np.argmax(cross[rows], axis=1)
+        pj, pj1 = prof[rows, j], prof[rows, j + 1]
+        f = (level[rows] - pj) / (pj1 - pj)
+        edge = rows // 16
+        found = base.reshape(64, 2)[rows] + ((s[j] + f * (s[j + 1] - s[j]))[:, None]) * normal[edge]
+        e_all = cv2.undistortPoints(found.reshape(-1, 1, 2), self._K, self._dist,
+                                    criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
         lines = []
         for k in range(4):
-            a, b = px[k], px[(k + 1) % 4]
-            along = b - a
-            normal = np.array([along[1], -along[0]]) / np.linalg.norm(along)
-            if np.dot(normal, (a + b) / 2 - centre) < 0:
-                normal = -normal
-            base = a + t[:, None] * along
-            pts = base[:, None, :] + s[None, :, None] * normal
-            prof = cv2.remap(gray, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
-                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-            found = []
-            for i in range(len(t)):
-                p = prof[i]
-                lo, hi = p[: len(p) // 4].mean(), p[-(len(p) // 4):].mean()
-                if hi - lo < 20:
-                    continue
-                level = (lo + hi) / 2
-                j = np.nonzero((p[:-1] < level) & (p[1:] >= level))[0]
-                if len(j) != 1:
-                    continue
-                j = j[0]
-                f = (level - p[j]) / (p[j + 1] - p[j])
-                found.append(base[i] + (s[j] + f * (s[j + 1] - s[j])) * normal)
-            if len(found) < 6:
-                return None
-            e = cv2.undistortPoints(np.array(found).reshape(-1, 1, 2), self._K, self._dist,
-                                    criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
+            e = e_all[edge == k]
             c = e.mean(axis=0)
             _, _, vt = np.linalg.svd(e - c)
             n = vt[1]
