@@ -173,9 +173,9 @@ def _draw_robot(camera: CameraModel, img, pose, reach, radius, card, h, texture,
 def _draw_robot_fast(camera: CameraModel, img, pose, reach, radius, card, h, texture, ss):
     """What `_draw_robot` draws, supersampling only the pixels where it can matter.
 
-    A pixel's samples lie less than half a pixel from its centre along u and v, so on the marker plane
-    within `margin` = 1.5 × the largest centre-to-centre step of the box's pixels (m) of the centre's
-    floor point (the 1.5 covers the lens's curvature across one pixel many times over). A pixel whose
+    A pixel's samples lie at most (ss − 1) / (2 ss) px from its centre along u and v, so on the marker plane
+    within `margin` = 1.25 (ss − 1) / ss × the largest centre-to-centre step of the box's pixels (m) of the
+    centre's floor point (the 1.25 covers the lens's curvature across one pixel many times over). A pixel whose
     centre is farther than `margin` from the disc's rim and from the card has all its samples on the
     same side of both: inside the disc it is exactly ROBOT_GREY, outside it keeps its background (the
     reference's mean of ss² equal values). Only the rest, the card and a ring along the rim (~1/4 of
@@ -195,7 +195,8 @@ def _draw_robot_fast(camera: CameraModel, img, pose, reach, radius, card, h, tex
     with np.errstate(invalid="ignore"):
         step = max(np.nanmax(np.hypot(*np.moveaxis(np.diff(p, axis=a), -1, 0)), initial=0.0)
                    if p.shape[a] > 1 else 0.0 for a in (0, 1))
-        margin = 1.5 * step
+        # a sample is at most (ss - 1) / (2 ss) px from the centre along u and v: (ss - 1) / ss steps on the plane
+        margin = max(1.25 * (ss - 1) / ss * step, 1e-9)  # (the floor guards the rounding of r at the rim for ss = 1)
         dx, dy = centre[:, 0] - x, centre[:, 1] - y
         xb, yb = c * dx + s * dy, -s * dx + c * dy
         r = np.hypot(xb, yb)

@@ -47,16 +47,16 @@ class TwinCamera:
 
     def __init__(self, node, camera, world, seed: int, noise: float,
                  occlude: tuple[float, float] | None = None, quality: int = 90, keep_all: bool = False,
-                 marker_size: float = 0.20):
+                 marker_size: float = 0.20, renderer: str = "fast"):
         self.node, self.camera, self.world = node, camera, world
         self.marker_size = marker_size
         self.rng = np.random.default_rng(seed)
-        self.noise, self.quality = noise, quality
+        self.noise, self.quality, self.renderer = noise, quality, renderer
         self.occlude = occlude
         self.grid = TickGrid.per_second(camera.fps)
         self.lock = threading.Lock()
         self.pub = node.publisher("sense/camera")
-        node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0)
+        node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0, render_ms_total=0.0)
         self.mailbox = LatestMailbox(self._render, "camera-render", keep_all=keep_all)
         node.subscribe("state/plant", self.on_state)
 
@@ -85,7 +85,7 @@ class TwinCamera:
         t_start = time.perf_counter()
         try:
             img = render_frame(self.camera, self.world, (x, y, th), self.rng, noise_std=self.noise,
-                                           show_marker=show, marker_size=self.marker_size)
+                               show_marker=show, marker_size=self.marker_size, method=self.renderer)
             data = encode_jpeg(img, self.quality)
         except ValueError as exc:  # CameraError: e.g. a non-finite pose, counted not fatal
             self.node.reject("state/plant", f"cannot render: {exc}")
@@ -94,7 +94,8 @@ class TwinCamera:
                                  encoding="jpeg", frame_id="roof_camera",
                                  calibration_id=self.camera.calibration_id, data=data))
         self.node.extra["frames"] += 1
-        self.node.extra["render_ms_last"] = (time.perf_counter() - t_start) * 1e3
+        self.node.extra["render_ms_last"] = ms = (time.perf_counter() - t_start) * 1e3  # render + encode + publish
+        self.node.extra["render_ms_total"] += ms
         if not show:
             self.node.extra["occluded_frames"] += 1
 
@@ -116,6 +117,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--marker-size", type=float, default=0.20, help="side of the robot's marker (m, default 0.20)")
     p.add_argument("--noise", type=float, default=2.0, help="sensor noise std (grey levels, default 2)")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality 1-100 (default 90)")
+    p.add_argument("--renderer", choices=["fast", "reference"], default="fast",
+                   help="fast (default) or the reference renderer (the same frames, slower: the benchmarks' "
+                        "baseline, twin.camera.render_frame's method)")
     p.add_argument("--occlude-from", type=float, default=None, metavar="T",
                    help="hide the marker from T s after the first state (fault tests)")
     p.add_argument("--occlude-for", type=float, default=1.0, metavar="D", help="for D s (default 1)")
@@ -153,9 +157,10 @@ def main(argv: list[str]) -> int:
         camera = replace(camera, fps=args.fps)
         # Warm the renderer's caches (undistortion map, floor image: ~1 s) before declaring ready, with its own
         # generator so the frames' noise sequence does not depend on it.
-        render_frame(camera, world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0))
+        render_frame(camera, world, (camera.mount_x, camera.mount_y, 0.0), np.random.default_rng(0),
+                     method=args.renderer)
         cam = TwinCamera(node, camera, world, seed, args.noise, occlude, args.quality,
-                         keep_all=args.clock == "sim", marker_size=args.marker_size)
+                         keep_all=args.clock == "sim", marker_size=args.marker_size, renderer=args.renderer)
         node.ready()
         stop.wait()
         cam.stop()

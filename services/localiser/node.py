@@ -43,7 +43,8 @@ class PoseWorker:
         self.pub = node.publisher("sense/pose")
         self.pub_lost = node.publisher("sense/pose_lost")
         self.lock = threading.Lock()
-        node.extra.update(frames=0, dropped_frames=0, rejected_size=0, locate_ms_last=0.0)
+        node.extra.update(frames=0, dropped_frames=0, rejected_size=0, locate_ms_last=0.0, locate_ms_total=0.0,
+                          window_searches=0, full_searches=0)
         node.extra.update({f"lost_{s}": 0 for s in localiser.counts if s != "located"})
 
     def process(self, stamp_ns: int, *, jpeg: bytes | None = None, image=None) -> Pose2D | None:
@@ -58,7 +59,10 @@ class PoseWorker:
                 return None
             status = self.loc.last_status
         self.node.extra["frames"] += 1
-        self.node.extra["locate_ms_last"] = (time.perf_counter() - t0) * 1e3
+        self.node.extra["locate_ms_last"] = ms = (time.perf_counter() - t0) * 1e3  # decode + locate
+        self.node.extra["locate_ms_total"] += ms
+        self.node.extra["window_searches"] = self.loc.searches["window"]
+        self.node.extra["full_searches"] = self.loc.searches["full"]
         if est is None:
             self.node.extra[f"lost_{status}"] = self.node.extra.get(f"lost_{status}", 0) + 1
             self.pub_lost.put(PoseLost(stamp_ns=stamp_ns, reason=status, marker_id=self.loc.marker_id))
@@ -153,6 +157,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--marker-id", type=int, default=7)
     p.add_argument("--marker-size", type=float, default=0.20, help="marker side (m)")
     p.add_argument("--marker-height", type=float, default=MARKER_HEIGHT, help="marker above the floor (m)")
+    p.add_argument("--no-track", dest="track", action="store_false",
+                   help="search every frame whole, not a window around the last marker first (the benchmarks' "
+                        "baseline; see services.localiser.core)")
     args = p.parse_args(argv)
     if args.source == "capture" and not args.device:
         raise ConfigError("--source capture needs --device (index, file or URL)")
@@ -165,7 +172,7 @@ def main(argv: list[str]) -> int:
             camera = load_calibration(args.calibration)
         else:
             camera = CameraModel()
-        loc = Localiser(camera, args.marker_size, args.marker_height, marker_id=args.marker_id)
+        loc = Localiser(camera, args.marker_size, args.marker_height, marker_id=args.marker_id, track=args.track)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     log = setup_logging(SERVICE, args.log_level)
