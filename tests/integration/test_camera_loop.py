@@ -19,7 +19,9 @@ A = A_SAFE
 
 
 def test_camera_feedback_tracks_and_coasts_through_an_occlusion(run_args):
-    duration, occ_from, occ_for = 14.0, 6.0, 1.0
+    # eq28-room's first 14 s are one straight line at 0.1 m/s: 5 s with the occlusion from 2 s coast through the
+    # same motion as 14 s with it from 6 s did (the filter has its first fix within the first frames)
+    duration, occ_from, occ_for = 5.0, 2.0, 1.0
     code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--duration", str(duration),
                            "--occlude", f"{occ_from}:{occ_for}", "--no-record"))
     assert code == 0, s["failures"]
@@ -83,8 +85,9 @@ def test_empty_cushion_without_encoders(run_args, learn):
     mass. Trusting the nominal load, |θ̇| passes a within 2 s and the monitor has to stop it (the limit this
     guards); learning the load (the default without encoders) the run tracks safely and finds the empty
     cushion."""
-    argv = ["--scenario", "eq28-room", "--feedback", "camera", "--no-odometry", "--load-kg", "0", "--duration", "8",
-            "--no-record"] + ([] if learn else ["--no-estimate-load"])
+    # trusting the load the monitor stops the run within 2 s: 4 s show it; learning it takes the 8 s
+    argv = ["--scenario", "eq28-room", "--feedback", "camera", "--no-odometry", "--load-kg", "0", "--duration",
+            "8" if learn else "4", "--no-record"] + ([] if learn else ["--no-estimate-load"])
     code, s = run(run_args(*argv, name=f"empty-{learn}"))
     est = s["estimator"]
     assert est["load_estimated"] is learn
@@ -120,11 +123,12 @@ def test_killed_localiser_coasts_then_the_monitor_stops_the_robot(run_args):
     seen = {}
 
     def kill_localiser(stack, watch):
-        assert watch.wait_state(3_000_000_000, timeout=120), "the run did not reach t = 3 s"
+        assert watch.wait_state(1_500_000_000, timeout=120), "the run did not reach t = 1.5 s"
         stack.kill("localiser", signal.SIGKILL)
         seen["watch"] = watch
 
-    args = run_args("--scenario", "eq28-room", "--feedback", "camera", "--duration", "12", "--no-record",
+    # killed at 1.5 s (the robot is moving from t = 0), the stop comes ~2.5 s later, then 3 s at rest are checked
+    args = run_args("--scenario", "eq28-room", "--feedback", "camera", "--duration", "8.5", "--no-record",
                     name="nolocaliser")
     code, s = run(args, on_started=kill_localiser)
     assert code == 1 and any("localiser died" in f for f in s["failures"])
@@ -148,12 +152,12 @@ def test_a_stalled_localiser_is_waited_for_again_once_it_answers(run_args):
     import time
 
     def stall_localiser(stack, watch):
-        assert watch.wait_state(3_000_000_000, timeout=120), "the run did not reach t = 3 s"
+        assert watch.wait_state(1_500_000_000, timeout=120), "the run did not reach t = 1.5 s"
         stack.kill("localiser", signal.SIGSTOP)
         time.sleep(0.8)  # the fault itself is a wall-time stall
         stack.kill("localiser", signal.SIGCONT)
 
-    code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--duration", "12", "--no-record",
+    code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--duration", "6", "--no-record",
                            name="stall"), on_started=stall_localiser)
     assert code == 0, s["failures"]
     events = " | ".join(s["events"]["estimator"])
@@ -169,14 +173,15 @@ def test_a_stalled_localiser_is_waited_for_again_once_it_answers(run_args):
 def test_camera_feedback_on_the_wall_clock(run_args):
     """Real time, as with the robot: the camera drops late frames instead of pacing the twin, the
     estimator fuses poses as they arrive at their own (wall) stamps, latency compensated."""
-    code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--clock", "wall", "--duration", "8",
-                           "--no-record", name="wall"))
+    duration = 5.0
+    code, s = run(run_args("--scenario", "eq28-room", "--feedback", "camera", "--clock", "wall", "--duration",
+                           str(duration), "--no-record", name="wall"))
     assert code == 0, (s["failures"], s["safety"]["estops"])
     m, est, cam = s["messages"], s["estimator"], s["camera"]
-    # how many frames a loaded machine renders in 8 s is a benchmark (bench_camera_latency), not a test;
+    # how many frames a loaded machine renders in a few seconds is a benchmark (bench_camera_latency), not a test;
     # here: the camera ran, the bus lost none of its frames, and it never held the twin up
-    print(f"wall clock: {cam['frames'] / 8:.1f} fps rendered, {cam['dropped_frames']} dropped late")
-    assert cam["frames"] >= 8, "the camera ran (at least 1 fps)"
+    print(f"wall clock: {cam['frames'] / duration:.1f} fps rendered, {cam['dropped_frames']} dropped late")
+    assert cam["frames"] >= duration, "the camera ran (at least 1 fps)"
     assert abs(m["sense/camera"] - cam["frames"]) <= 1, "every frame arrived (one may be in flight)"
     assert m["sense/pose"] + m.get("sense/pose_lost", 0) >= 0.8 * m["sense/camera"]  # the rest: dropped when busy
     assert m["state/estimate"] >= 0.95 * m["state/plant"]
