@@ -51,6 +51,7 @@ import logging
 import math
 import queue
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -113,7 +114,7 @@ class EstimatorNode:
         self.last_lost = ""
         self.pub = node.publisher("state/estimate")
         node.extra.update(poses_fused=0, poses_rejected=0, frames_lost=0, degraded_ticks=0, degraded_episodes=0,
-                          frame_waits_timed_out=0, frames_skipped=0, pose_age_max_s=0.0)
+                          frame_waits_timed_out=0, frames_skipped=0, pose_age_max_s=0.0, frame_wait_s=0.0)
         node.subscribe("sense/pose", self.on_outcome)
         node.subscribe("sense/pose_lost", self.on_outcome)
         node.subscribe("state/plant", self.states.put)
@@ -139,12 +140,17 @@ class EstimatorNode:
         return tf in self.outcomes or self.newest_outcome_ns > tf
 
     def wait_frames(self, frames: list[int], t: int) -> None:
-        """Sim: wait for the outcome of each frame due at tick t (the camera lost: coast, see the module doc)."""
+        """Sim: wait for the outcome of each frame due at tick t (the camera lost: coast, see the module doc).
+        `extra["frame_wait_s"]` sums the wall time spent here: what the camera chain still holds the loop up."""
+        if not frames:
+            return
+        t0 = time.perf_counter()
         with self.cond:
             for tf in frames:
                 if self.camera.wait(lambda tf=tf: self._answered(tf), tf, now_ns=t) and tf not in self.outcomes:
                     self.node.extra["frames_skipped"] += 1
             self.node.extra["frame_waits_timed_out"] = self.camera.timeouts
+        self.node.extra["frame_wait_s"] += time.perf_counter() - t0
 
     def take_outcomes(self, t: int) -> list[Pose2D | PoseLost]:
         """Outcomes to fuse at tick t, oldest first: sim only those past the modelled latency."""

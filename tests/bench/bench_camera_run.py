@@ -110,8 +110,8 @@ def in_process(frames: int) -> dict[str, dict[str, float]]:
     from services.vision.camera import CameraModel
     from twin.camera import encode_jpeg, render_frame
 
-    sim = simulate("eq28-room", "paper-safe", t_end=frames / 30.0)
-    poses = sim.X[:: max(1, round(200 / 30))][:frames]
+    sim = simulate("eq28-room", "paper-safe", t_end=frames / 30.0 + 0.1)
+    poses = sim.X[np.round(np.arange(frames) * 200 / 30).astype(int)]  # the 30 fps grid on the 200 Hz ticks
     cam = CameraModel()
     out = {}
     for chain in CHAINS:
@@ -155,12 +155,14 @@ def one_run(fb: str, chain: str | None, duration: float | None, d: Path) -> dict
     diags = seen["watch"].diags if "watch" in seen else {}
     cam_x = diags["camera"].extra if "camera" in diags else {}
     loc_x = diags["localiser"].extra if "localiser" in diags else {}
+    est_x = diags["estimator"].extra if "estimator" in diags else {}
     frames = max(1.0, float(cam_x.get("frames", 0)))
     return {"summary": s, "exit": code, "wall_s": s["wall_time_s"], "cpu_s": cpu.by_name(),
             "camera_ms_per_frame": cam_x.get("render_ms_total", 0.0) / frames if cam_x else None,
             "localiser_ms_per_frame": (loc_x.get("locate_ms_total", 0.0) / max(1.0, float(loc_x.get("frames", 0)))
                                        if loc_x else None),
-            "window_searches": loc_x.get("window_searches"), "full_searches": loc_x.get("full_searches")}
+            "window_searches": loc_x.get("window_searches"), "full_searches": loc_x.get("full_searches"),
+            "estimator_frame_wait_s": est_x.get("frame_wait_s")}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -192,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             "cpu_s": rs[-1]["cpu_s"], "camera_ms_per_frame": rs[-1]["camera_ms_per_frame"],
             "localiser_ms_per_frame": rs[-1]["localiser_ms_per_frame"],
             "window_searches": rs[-1]["window_searches"], "full_searches": rs[-1]["full_searches"],
+            "estimator_frame_wait_s": rs[-1]["estimator_frame_wait_s"],
             "exit": [r["exit"] for r in rs], "frame_waits_timed_out": est.get("frame_waits_timed_out"),
             "frames": s["messages"].get("sense/camera"), "rmse": s["rmse"], "max_abs_theta_dot": s["max_abs_theta_dot"],
             "estimate_rmse_position_m": est.get("rmse_position_m"), "estimate_max_position_error_m":
@@ -232,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     row("localiser ms/frame (in run)", "{:.2f}", lambda x: x["localiser_ms_per_frame"])
     row("frames", "{}", lambda x: x["frames"])
     row("frame waits timed out", "{:.0f}", lambda x: x["frame_waits_timed_out"])
+    row("estimator waiting (s wall)", "{:.2f}", lambda x: x["estimator_frame_wait_s"])
     row("exit code (last)", "{}", lambda x: x["exit"][-1])
     row("RMSE x (m)", "{:.3e}", lambda x: x["rmse"]["x"])
     row("RMSE y (m)", "{:.3e}", lambda x: x["rmse"]["y"])
