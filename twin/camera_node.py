@@ -56,7 +56,8 @@ class TwinCamera:
         self.grid = TickGrid.per_second(camera.fps)
         self.lock = threading.Lock()
         self.pub = node.publisher("sense/camera")
-        node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0, render_ms_total=0.0)
+        node.extra.update(frames=0, dropped_frames=0, occluded_frames=0, render_ms_last=0.0, render_ms_total=0.0,
+                          render_cpu_ms_total=0.0)
         self.mailbox = LatestMailbox(self._render, "camera-render", keep_all=keep_all)
         node.subscribe("state/plant", self.on_state)
 
@@ -82,7 +83,7 @@ class TwinCamera:
         if self.occlude is not None:
             rel = (st.stamp_ns - self.t0) / 1e9
             show = not (self.occlude[0] <= rel < self.occlude[0] + self.occlude[1])
-        t_start = time.perf_counter()
+        t_start, cpu_start = time.perf_counter(), time.thread_time()
         try:
             img = render_frame(self.camera, self.world, (x, y, th), self.rng, noise_std=self.noise,
                                show_marker=show, marker_size=self.marker_size, method=self.renderer)
@@ -96,6 +97,7 @@ class TwinCamera:
         self.node.extra["frames"] += 1
         self.node.extra["render_ms_last"] = ms = (time.perf_counter() - t_start) * 1e3  # render + encode + publish
         self.node.extra["render_ms_total"] += ms
+        self.node.extra["render_cpu_ms_total"] += (time.thread_time() - cpu_start) * 1e3  # this thread's CPU only
         if not show:
             self.node.extra["occluded_frames"] += 1
 

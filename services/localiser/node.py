@@ -44,13 +44,13 @@ class PoseWorker:
         self.pub_lost = node.publisher("sense/pose_lost")
         self.lock = threading.Lock()
         node.extra.update(frames=0, dropped_frames=0, rejected_size=0, locate_ms_last=0.0, locate_ms_total=0.0,
-                          window_searches=0, full_searches=0)
+                          locate_cpu_ms_total=0.0, window_searches=0, full_searches=0)
         node.extra.update({f"lost_{s}": 0 for s in localiser.counts if s != "located"})
 
     def process(self, stamp_ns: int, *, jpeg: bytes | None = None, image=None) -> Pose2D | None:
         from .core import LocaliserError
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         with self.lock:
             try:
                 est = self.loc.locate_jpeg(jpeg) if jpeg is not None else self.loc.locate(image)
@@ -61,6 +61,7 @@ class PoseWorker:
         self.node.extra["frames"] += 1
         self.node.extra["locate_ms_last"] = ms = (time.perf_counter() - t0) * 1e3  # decode + locate
         self.node.extra["locate_ms_total"] += ms
+        self.node.extra["locate_cpu_ms_total"] += (time.thread_time() - c0) * 1e3  # this thread's CPU only
         self.node.extra["window_searches"] = self.loc.searches["window"]
         self.node.extra["full_searches"] = self.loc.searches["full"]
         if est is None:

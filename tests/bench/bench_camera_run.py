@@ -66,7 +66,7 @@ class CpuSampler:
                         continue
                     pid = int(d.name)
                     name = self.cpu[pid][0] if pid in self.cpu else None
-                    if name is None or name == d.name:  # an exited child (zombie) has no cmdline: keep its name
+                    if name not in self.names.values():  # before its exec a child shows our cmdline, a zombie none
                         argv = (d / "cmdline").read_bytes().split(b"\0")
                         module = argv[argv.index(b"-m") + 1].decode() if b"-m" in argv else d.name
                         name = self.names.get(module, module)
@@ -113,28 +113,30 @@ def in_process(frames: int) -> dict[str, dict[str, float]]:
     sim = simulate("eq28-room", "paper-safe", t_end=frames / 30.0 + 0.1)
     poses = sim.X[np.round(np.arange(frames) * 200 / 30).astype(int)]  # the 30 fps grid on the 200 Hz ticks
     cam = CameraModel()
-    out = {}
-    for chain in CHAINS:
-        loc = Localiser(cam, track=chain == "fast")
-        rng = np.random.default_rng(0)
-        render_frame(cam, None, tuple(poses[0]), rng, method=chain)  # the caches (floor, pixel rays) are built once
-        t = {k: [] for k in ("render", "encode", "decode", "locate")}
-        for p in poses:
+    locs = {chain: Localiser(cam, track=chain == "fast") for chain in CHAINS}
+    rngs = {chain: np.random.default_rng(0) for chain in CHAINS}
+    t = {chain: {k: [] for k in ("render", "encode", "decode", "locate")} for chain in CHAINS}
+    for chain in CHAINS:  # the caches (floor image, pixel rays) are built once, before timing
+        render_frame(cam, None, tuple(poses[0]), np.random.default_rng(1), method=chain)
+    for p in poses:  # the chains interleaved frame by frame, so a change of the machine's load hits both alike
+        for chain in CHAINS:
             c0 = time.process_time()
-            img = render_frame(cam, None, tuple(p), rng, method=chain)
+            img = render_frame(cam, None, tuple(p), rngs[chain], method=chain)
             c1 = time.process_time()
             data = encode_jpeg(img, 90)
             c2 = time.process_time()
             gray = decode_jpeg(data)
             c3 = time.process_time()
-            loc.locate(gray)
+            locs[chain].locate(gray)
             c4 = time.process_time()
             for k, a, b in (("render", c0, c1), ("encode", c1, c2), ("decode", c2, c3), ("locate", c3, c4)):
-                t[k].append((b - a) * 1e3)
-        med = {f"{k}_ms": float(np.median(v)) for k, v in t.items()}
-        med["total_ms"] = float(np.median(np.sum([t[k] for k in t], axis=0)))
+                t[chain][k].append((b - a) * 1e3)
+    out = {}
+    for chain in CHAINS:
+        med = {f"{k}_ms": float(np.median(v)) for k, v in t[chain].items()}
+        med["total_ms"] = float(np.median(np.sum([t[chain][k] for k in t[chain]], axis=0)))
         med["real_time_limit"] = (1e3 / 30.0) / med["total_ms"]  # sim s per wall s if the chain ran alone, serially
-        med["located"] = int(loc.counts["located"])
+        med["located"] = int(locs[chain].counts["located"])
         out[chain] = med
     return out
 
@@ -157,10 +159,12 @@ def one_run(fb: str, chain: str | None, duration: float | None, d: Path) -> dict
     loc_x = diags["localiser"].extra if "localiser" in diags else {}
     est_x = diags["estimator"].extra if "estimator" in diags else {}
     frames = max(1.0, float(cam_x.get("frames", 0)))
+    located = max(1.0, float(loc_x.get("frames", 0)))
     return {"summary": s, "exit": code, "wall_s": s["wall_time_s"], "cpu_s": cpu.by_name(),
             "camera_ms_per_frame": cam_x.get("render_ms_total", 0.0) / frames if cam_x else None,
-            "localiser_ms_per_frame": (loc_x.get("locate_ms_total", 0.0) / max(1.0, float(loc_x.get("frames", 0)))
-                                       if loc_x else None),
+            "camera_cpu_ms_per_frame": cam_x.get("render_cpu_ms_total", 0.0) / frames if cam_x else None,
+            "localiser_cpu_ms_per_frame": loc_x.get("locate_cpu_ms_total", 0.0) / located if loc_x else None,
+            "localiser_ms_per_frame": loc_x.get("locate_ms_total", 0.0) / located if loc_x else None,
             "window_searches": loc_x.get("window_searches"), "full_searches": loc_x.get("full_searches"),
             "estimator_frame_wait_s": est_x.get("frame_wait_s")}
 
@@ -193,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
             "real_time_factor": s["sim_time_s"] / wall,
             "cpu_s": rs[-1]["cpu_s"], "camera_ms_per_frame": rs[-1]["camera_ms_per_frame"],
             "localiser_ms_per_frame": rs[-1]["localiser_ms_per_frame"],
+            "camera_cpu_ms_per_frame": rs[-1]["camera_cpu_ms_per_frame"],
+            "localiser_cpu_ms_per_frame": rs[-1]["localiser_cpu_ms_per_frame"],
             "window_searches": rs[-1]["window_searches"], "full_searches": rs[-1]["full_searches"],
             "estimator_frame_wait_s": rs[-1]["estimator_frame_wait_s"],
             "exit": [r["exit"] for r in rs], "frame_waits_timed_out": est.get("frame_waits_timed_out"),
@@ -232,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     row("wall (s)", "{:.2f}", lambda x: statistics.median(x["wall_s"]))
     row("real-time factor", "{:.2f}x", lambda x: x["real_time_factor"])
     row("camera ms/frame (in run)", "{:.2f}", lambda x: x["camera_ms_per_frame"])
+    row("  of it CPU (worker thread)", "{:.2f}", lambda x: x["camera_cpu_ms_per_frame"])
     row("localiser ms/frame (in run)", "{:.2f}", lambda x: x["localiser_ms_per_frame"])
+    row("  of it CPU (worker thread)", "{:.2f}", lambda x: x["localiser_cpu_ms_per_frame"])
     row("frames", "{}", lambda x: x["frames"])
     row("frame waits timed out", "{:.0f}", lambda x: x["frame_waits_timed_out"])
     row("estimator waiting (s wall)", "{:.2f}", lambda x: x["estimator_frame_wait_s"])
