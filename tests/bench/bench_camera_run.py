@@ -118,19 +118,22 @@ def in_process(frames: int) -> dict[str, dict[str, float]]:
     t = {chain: {k: [] for k in ("render", "encode", "decode", "locate")} for chain in CHAINS}
     for chain in CHAINS:  # the caches (floor image, pixel rays) are built once, before timing
         render_frame(cam, None, tuple(poses[0]), np.random.default_rng(1), method=chain)
-    for p in poses:  # the chains interleaved frame by frame, so a change of the machine's load hits both alike
+    rounds = 4  # the chains alternate in blocks of frames, so a change of the machine's load hits both alike
+    # (blocks, not frame by frame: each chain keeps its own working set warm, as in its own process)
+    for r in range(rounds):
         for chain in CHAINS:
-            c0 = time.process_time()
-            img = render_frame(cam, None, tuple(p), rngs[chain], method=chain)
-            c1 = time.process_time()
-            data = encode_jpeg(img, 90)
-            c2 = time.process_time()
-            gray = decode_jpeg(data)
-            c3 = time.process_time()
-            locs[chain].locate(gray)
-            c4 = time.process_time()
-            for k, a, b in (("render", c0, c1), ("encode", c1, c2), ("decode", c2, c3), ("locate", c3, c4)):
-                t[chain][k].append((b - a) * 1e3)
+            for p in poses[r * len(poses) // rounds:(r + 1) * len(poses) // rounds]:
+                c0 = time.process_time()
+                img = render_frame(cam, None, tuple(p), rngs[chain], method=chain)
+                c1 = time.process_time()
+                data = encode_jpeg(img, 90)
+                c2 = time.process_time()
+                gray = decode_jpeg(data)
+                c3 = time.process_time()
+                locs[chain].locate(gray)
+                c4 = time.process_time()
+                for k, a, b in (("render", c0, c1), ("encode", c1, c2), ("decode", c2, c3), ("locate", c3, c4)):
+                    t[chain][k].append((b - a) * 1e3)
     out = {}
     for chain in CHAINS:
         med = {f"{k}_ms": float(np.median(v)) for k, v in t[chain].items()}
