@@ -144,8 +144,27 @@ def in_process(frames: int) -> dict[str, dict[str, float]]:
     return out
 
 
-def one_run(fb: str, chain: str | None, duration: float | None, d: Path) -> dict:
+def one_run(fb: str, chain: str | None, duration: float | None, d: Path, attempts: int = 2) -> dict:
+    """One run and its figures; a failed run (exit 1: on a loaded machine, e.g. the router stalled) is tried once
+    more, and the failures of the earlier attempt are kept in "retried"."""
+    retried = []
+    for attempt in range(attempts):
+        try:
+            out = _one_run(fb, chain, duration, d / f"attempt{attempt}")
+        except RuntimeError as exc:
+            if attempt + 1 == attempts:
+                raise
+            retried.append(str(exc))
+            continue
+        out["retried"] = retried
+        return out
+    raise AssertionError("unreachable")
+
+
+def _one_run(fb: str, chain: str | None, duration: float | None, d: Path) -> dict:
     from services.run.cli import parser, run
+
+    d.mkdir(parents=True, exist_ok=True)
 
     argv = ["--scenario", "eq28-room", "--feedback", fb, "--no-record", "--out", str(d / f"{fb}-{chain}")]
     if duration is not None:
@@ -204,7 +223,8 @@ def main(argv: list[str] | None = None) -> int:
             "localiser_cpu_ms_per_frame": rs[-1]["localiser_cpu_ms_per_frame"],
             "window_searches": rs[-1]["window_searches"], "full_searches": rs[-1]["full_searches"],
             "estimator_frame_wait_s": rs[-1]["estimator_frame_wait_s"],
-            "exit": [r["exit"] for r in rs], "frame_waits_timed_out": est.get("frame_waits_timed_out"),
+            "exit": [r["exit"] for r in rs], "retried": [f for r in rs for f in r["retried"]],
+            "frame_waits_timed_out": est.get("frame_waits_timed_out"),
             "frames": s["messages"].get("sense/camera"), "rmse": s["rmse"], "max_abs_theta_dot": s["max_abs_theta_dot"],
             "estimate_rmse_position_m": est.get("rmse_position_m"), "estimate_max_position_error_m":
                 est.get("max_position_error_m"), "estimate_rmse_theta_rad": est.get("rmse_theta_rad"),
@@ -248,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     row("frame waits timed out", "{:.0f}", lambda x: x["frame_waits_timed_out"])
     row("estimator waiting (s wall)", "{:.2f}", lambda x: x["estimator_frame_wait_s"])
     row("exit code (last)", "{}", lambda x: x["exit"][-1])
+    row("runs retried", "{}", lambda x: len(x["retried"]))
     row("RMSE x (m)", "{:.3e}", lambda x: x["rmse"]["x"])
     row("RMSE y (m)", "{:.3e}", lambda x: x["rmse"]["y"])
     row("max |θ̇| (rad/s)", "{:.4f}", lambda x: x["max_abs_theta_dot"])
