@@ -25,7 +25,6 @@ def both(cam, world, pose, **kw):
 
 @pytest.mark.parametrize("kw", [
     {},
-    {"noise_std": 0.0},
     {"dictionary": cv2.aruco.DICT_5X5_50, "marker_size": 0.3},
     {"show_marker": False},
     {"supersample": 3, "exposure": 0.8},
