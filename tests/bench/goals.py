@@ -49,12 +49,16 @@ GOALS: tuple[Goal, ...] = (
          lambda v, r: v <= 8.0 and v <= 1.5 * r["floor_s_median"],
          _bus_floor),
     Goal("eq28-room through the roof camera, sim clock", "camera_run",
-         lambda r: _f(r, "camera_real_time_factor"),
+         lambda r: _f(r, "runs", "fast", "real_time_factor"),
          lambda v, r: f"{v:.2f}× real time",
          "≥ 4× real time",
          lambda v, r: v >= 4.0,
-         lambda r: (f"true-state feedback {r['sim_time_s'] / min(r['wall_state_s']):.1f}× real time"
-                    if r.get("wall_state_s") else "")),
+         lambda r: ", ".join(
+             [f"true-state feedback {r['runs']['state']['real_time_factor']:.1f}×"]
+             + ([f"previous camera chain {r['runs']['reference']['real_time_factor']:.2f}×"]
+                if "reference" in r["runs"] else [])
+             + [f"render + encode + decode + locate in-process {r['in_process']['fast']['total_ms']:.1f} ms a frame "
+                f"(previous {r['in_process']['reference']['total_ms']:.1f} ms)"])),
     Goal("LMI synthesis, 3 axes with the numpy check: first solve", "gains",
          lambda r: _f(r, "methods", "fast", "first_ms"),
          lambda v, r: f"{v:.0f} ms wall ({r['methods']['fast']['first_cpu_ms']:.0f} ms CPU, "
