@@ -33,7 +33,10 @@ def test_load_change_resolves_and_the_controller_adopts_without_a_bump(run_args)
     assert any("true load 15 kg" in e for e in s["events"]["twin"])
 
     # Bumpless: a hard switch at t_adopt would have stepped the wheel forces by `hard` (from the
-    # tracking error then); the blended switch changes them per tick by a small fraction of it.
+    # tracking error then); the blended switch changes them per tick by a small fraction of it. The
+    # forces are still settling from the heading step at 10 s (over 1 N a tick when a quick re-solve
+    # is adopted at once), so what is judged is the change of the per-tick change: a smooth transient
+    # keeps it small, a switch of gains shows in it as the step it adds (a hard switch: `hard`).
     watch = seen["watch"]
     states = [watch.states[t] for t in sorted(watch.states)]
     t = np.array([st.stamp_ns / 1e9 for st in states])
@@ -47,6 +50,6 @@ def test_load_change_resolves_and_the_controller_adopts_without_a_bump(run_args)
     p = ctl.ControllerParams()
     hard = ctl.gain_bump_bound(old, new, e1, e2, p.M0_nom, p.l, 1.0, 1.0)
     assert hard > 0.2, f"the switch came when there was nothing to bump (hard-switch jump {hard:.3f} N)"
-    du = np.max(np.abs(np.diff(u, axis=0)), axis=1)
-    window = du[(t[1:] >= t_adopt) & (t[1:] < t_adopt + 0.6)]
-    assert window.max() <= hard / 20, (window.max(), hard)
+    d2u = np.max(np.abs(np.diff(u, n=2, axis=0)), axis=1)  # N per tick per tick; d2u[i] ends at t[i + 2]
+    window = d2u[(t[2:] >= t_adopt) & (t[2:] < t_adopt + 0.6)]
+    assert window.size and window.max() <= hard / 20, (window.max(), hard)
