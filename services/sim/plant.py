@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.common.gate import Command, GateReport, PlantGate
-from services.common.model import PlantParams, integrate, integrate_f, wheel_speeds
+from services.common.model import PlantParams, _floats3, integrate_f, wheel_speeds
 
 
 def plant_step(
@@ -37,10 +37,12 @@ def plant_step(
     is decided and reported but not integrated (X, Xdot come back unchanged). estop_since_ns,
     zero_since_ns: the gate's e-stop latch and hold timer (pass back report.zero_since_ns).
     """
-    rep = gate.force(t_ns, cmd, lambda: wheel_speeds(float(X[2]), Xdot, plant.l), estop_since_ns, zero_since_ns)
-    if advance:
-        X, Xdot = integrate(X, Xdot, rep.u_applied, dt, substeps, plant)
-    return rep, X, Xdot
+    # One step, two state forms: the arrays go through the float form (the same gate call, the same kernel).
+    rep, nxt = plant_step_f(gate, plant, t_ns, _floats3(X) + _floats3(Xdot), cmd, dt, substeps, advance=advance,
+                            estop_since_ns=estop_since_ns, zero_since_ns=zero_since_ns)
+    if not advance:
+        return rep, X, Xdot
+    return rep, np.array(nxt[:3]), np.array(nxt[3:])
 
 
 def plant_step_f(
